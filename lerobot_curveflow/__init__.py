@@ -1,0 +1,11 @@
+"""CurveFlow for LeRobot: curvature-guided flow matching on SE(3)-canonical point clouds.
+
+Importing this package registers everything the LeRobot CLIs need to find by name (the policy
+config ``curveflow``, the depth-to-points processor step, the Fetch point-cloud envs and the
+``kinova_gen3`` robot). Heavy dependencies (MuJoCo, rendering) are imported lazily by those modules.
+"""
+
+__version__ = "0.1.0"
+
+# --- registrations (each line imports one module that registers with LeRobot) ---
+# --- end registrations ---
