@@ -8,4 +8,6 @@ config ``curveflow``, the depth-to-points processor step, the Fetch point-cloud 
 __version__ = "0.1.0"
 
 # --- registrations (each line imports one module that registers with LeRobot) ---
+from lerobot_curveflow import configuration_curveflow  # noqa: F401,E402  policy type 'curveflow'
+from lerobot_curveflow import processor_curveflow  # noqa: F401,E402  step 'curveflow_normalizer'
 # --- end registrations ---

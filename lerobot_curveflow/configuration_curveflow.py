@@ -1,0 +1,200 @@
+"""Configuration of the CurveFlow policy (``--policy.type=curveflow``).
+
+Every ablation of the paper is a field of this one config, so it is a flag of the same command:
+``--policy.flow_schedule=linear`` (rectified flow instead of the curved path), ``--policy.curvature_weight=0``
+(curved path without the regulariser of eq. 23), ``--policy.use_temporal=false`` (per-frame encoder only),
+``--policy.use_canonical=false`` (the paper's non-canonical variant), ``--policy.encoder_type=dp3``
+(DP3-style per-point MLP + max-pool baseline).
+"""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+OBS_POINTS = "observation.points"
+OBS_STATE = "observation.state"
+ACTION = "action"
+
+# Fetch benchmark: state = gripper position, goal position, two finger joints; action = world-frame
+# delta xyz + gripper command.
+FETCH_STATE_LAYOUT = ["position:3", "position:3", "scalar:2"]
+FETCH_ACTION_LAYOUT = ["vector:3", "scalar:1"]
+
+
+@PreTrainedConfig.register_subclass("curveflow")
+@dataclass
+class CurveFlowConfig(PreTrainedConfig):
+    """CurveFlow: curvature-guided flow matching on SE(3)-canonical point clouds.
+
+    Inputs: ``observation.points`` (N, 3) in the robot base frame, or depth images that the
+    ``curveflow_depth_to_points`` preprocessor step turns into it, and ``observation.state``.
+    Output: ``action``.
+
+    Args (the ones most likely to change):
+        n_obs_steps: observation window m (paper: 2).
+        horizon: length of the predicted action chunk (paper and DP3: 16).
+        n_action_steps: actions executed per chunk (8).
+        state_layout / action_layout: how each slice of the state / action transforms under SE(3):
+            "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``).
+        position_scale: metres per unit once canonical (points and position slices are divided by it
+            after centring; a scalar, so it commutes with rotations).
+        flow_schedule: "curved" (learnable a(t), b(t), eq. 20-21) or "linear" (rectified flow, eq. 6).
+        curvature_weight: lambda of eq. 23/25.
+        num_inference_steps / solver: the ODE sampler (NFE and method).
+    """
+
+    # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    drop_n_last_frames: int = 7  # horizon - n_action_steps - n_obs_steps + 1, as Diffusion Policy
+
+    # All normalisation is done by the rotation-commuting ``curveflow_normalizer`` step; LeRobot's own
+    # normalizer stays in the pipeline as identity so that lerobot-train/eval overrides find it.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # Geometry (eqs. 8-13).
+    num_points: int = 512
+    state_layout: list[str] = field(default_factory=lambda: list(FETCH_STATE_LAYOUT))
+    action_layout: list[str] = field(default_factory=lambda: list(FETCH_ACTION_LAYOUT))
+    use_canonical: bool = True
+    canonical_group: str = "se3"  # "se3" | "so2" (yaw about gravity only)
+    position_scale: float = 0.1
+
+    # Spatio-temporal encoder (eqs. 14-19).
+    encoder_type: str = "equivariant"  # "equivariant" | "dp3"
+    use_temporal: bool = True
+    encoder_scalar_dim: int = 64
+    encoder_vector_dim: int = 16
+    encoder_num_layers: int = 2
+    encoder_k_neighbors: int = 16
+    encoder_num_rbf: int = 16
+
+    # Curvature-guided flow matching head (eqs. 20-25).
+    flow_schedule: str = "curved"  # "curved" | "linear"
+    curvature_weight: float = 0.1
+    curvature_grid_size: int = 64
+    time_sampling: str = "uniform"
+    num_inference_steps: int = 10
+    solver: str = "euler"
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    time_embed_dim: int = 128
+
+    # Normalisation statistics (used only by the processor factory).
+    scalar_norm_eps: float = 1e-4
+
+    # Training presets: AdamW + warmup/cosine (Diffusion Policy / DP3 values), EMA of the weights.
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 100_000
+    scheduler_decay_lr: float = 0.0
+    use_ema: bool = True
+    ema_decay: float = 0.995
+    ema_warmup_steps: int = 100
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        choices = {
+            "canonical_group": ("se3", "so2"),
+            "encoder_type": ("equivariant", "dp3"),
+            "flow_schedule": ("curved", "linear"),
+            "solver": ("euler", "midpoint", "heun", "rk4"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"`n_obs_steps` must be >= 1, got {self.n_obs_steps}.")
+        if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                "`n_action_steps` must satisfy 1 <= n_action_steps <= horizon - n_obs_steps + 1; got "
+                f"n_action_steps={self.n_action_steps}, horizon={self.horizon}, n_obs_steps={self.n_obs_steps}."
+            )
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor != 0:
+            raise ValueError(
+                f"`horizon` ({self.horizon}) must be a multiple of 2**(len(down_dims) - 1) = {factor} "
+                f"(down_dims={tuple(self.down_dims)})."
+            )
+        if self.position_scale <= 0:
+            raise ValueError(f"`position_scale` must be > 0, got {self.position_scale}.")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
+
+    # --- LeRobot hooks -------------------------------------------------------------------------
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    @property
+    def depth_features(self) -> dict:
+        """Depth image inputs (``observation.images.*depth*``), turned into points by the preprocessor."""
+        return {
+            k: v
+            for k, v in (self.input_features or {}).items()
+            if v.type is FeatureType.VISUAL and "depth" in k
+        }
+
+    def validate_features(self) -> None:
+        """Check that the inputs hold a point cloud (or depth), the state, and the action."""
+        inputs = dict(self.input_features or {})
+        outputs = dict(self.output_features or {})
+        found = sorted(inputs) + sorted(outputs)
+        missing = []
+        if OBS_POINTS not in inputs and not self.depth_features:
+            missing.append(f"'{OBS_POINTS}' (or a depth image 'observation.images.<camera>_depth')")
+        if OBS_STATE not in inputs:
+            missing.append(f"'{OBS_STATE}'")
+        if ACTION not in outputs:
+            missing.append(f"'{ACTION}'")
+        if missing:
+            raise ValueError(f"CurveFlow needs {', '.join(missing)}; the features found are {found}.")
+        if OBS_POINTS in inputs and tuple(inputs[OBS_POINTS].shape)[-1:] != (3,):
+            raise ValueError(
+                f"'{OBS_POINTS}' must have shape (N, 3); the feature has shape {tuple(inputs[OBS_POINTS].shape)}."
+            )
+        # Layouts must add up to the feature sizes (raises naming both numbers).
+        from lerobot_curveflow.geometry.layout import parse_layout
+
+        parse_layout(self.state_layout, size=int(inputs[OBS_STATE].shape[-1]), name="state_layout")
+        parse_layout(self.action_layout, size=int(outputs[ACTION].shape[-1]), name="action_layout")

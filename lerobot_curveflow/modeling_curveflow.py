@@ -1,0 +1,285 @@
+"""CurveFlowPolicy: the LeRobot policy that joins the canonical encoder and the curved flow head.
+
+Data flow for one observation window (paper Fig. 1):
+
+1. ``CurveFlowEncoder`` (``geometry/encoder.py``): points (B, m, N, 3) and state (B, m, S) in the base
+   frame -> canonical frame (R, o) of the latest frame (eqs. 11-12) and an invariant condition c (B, C)
+   from the spatio-temporal equivariant transformer (eqs. 14-19) and the canonical state (eq. 13).
+2. Actions (B, H, A) are mapped into that frame with ``to_canonical`` (eq. 13; position slices then divided
+   by ``position_scale``), where ``CurveFlowHead`` (``flow/head.py``) learns them (eqs. 20-25).
+3. At inference the head samples a canonical chunk from noise (t = 1 -> 0) and ``from_canonical`` maps it
+   back to the base frame, which makes the whole policy SE(3)-equivariant (eq. 5).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from pathlib import Path
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from torch import Tensor, nn
+
+from lerobot_curveflow import hub
+from lerobot_curveflow.configuration_curveflow import ACTION, OBS_POINTS, OBS_STATE, CurveFlowConfig
+from lerobot_curveflow.flow.head import CurveFlowHead
+from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
+from lerobot_curveflow.geometry.layout import from_canonical, parse_layout, to_canonical
+
+
+def _check_finite(x: Tensor, key: str) -> None:
+    if not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).sum().item()
+        raise ValueError(f"'{key}' contains {bad} NaN or inf values (shape {tuple(x.shape)}).")
+
+
+class CurveFlowModel(nn.Module):
+    """Encoder + flow head, operating in the canonical frame. Everything here is differentiable."""
+
+    def __init__(self, config: CurveFlowConfig, *, state_dim: int, action_dim: int):
+        super().__init__()
+        self.config = config
+        self.action_slices = parse_layout(config.action_layout, size=action_dim, name="action_layout")
+        self.encoder = CurveFlowEncoder(
+            n_obs_steps=config.n_obs_steps,
+            state_dim=state_dim,
+            state_layout=config.state_layout,
+            encoder_type=config.encoder_type,
+            use_temporal=config.use_temporal,
+            use_canonical=config.use_canonical,
+            canonical_group=config.canonical_group,
+            position_scale=config.position_scale,
+            scalar_dim=config.encoder_scalar_dim,
+            vector_dim=config.encoder_vector_dim,
+            num_layers=config.encoder_num_layers,
+            k_neighbors=config.encoder_k_neighbors,
+            num_rbf=config.encoder_num_rbf,
+        )
+        self.head = CurveFlowHead(
+            action_dim=action_dim,
+            horizon=config.horizon,
+            cond_dim=self.encoder.out_dim,
+            schedule=config.flow_schedule,
+            curvature_weight=config.curvature_weight,
+            curvature_grid_size=config.curvature_grid_size,
+            time_sampling=config.time_sampling,
+            num_inference_steps=config.num_inference_steps,
+            solver=config.solver,
+            down_dims=tuple(config.down_dims),
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+            time_embed_dim=config.time_embed_dim,
+        )
+        position_mask = torch.zeros(action_dim)
+        for part in self.action_slices:
+            if part.kind == "position":
+                position_mask[part.start : part.start + part.size] = 1.0
+        # Canonical position slices are divided by position_scale (a scalar: commutes with rotations).
+        self.register_buffer(
+            "action_unit", 1.0 + position_mask * (config.position_scale - 1.0), persistent=False
+        )
+
+    def _actions_to_canonical(self, actions: Tensor, rotation: Tensor, origin: Tensor) -> Tensor:
+        cn = to_canonical(actions, self.action_slices, rotation=rotation, origin=origin)
+        return cn / self.action_unit.to(cn)
+
+    def _actions_from_canonical(self, actions_cn: Tensor, rotation: Tensor, origin: Tensor) -> Tensor:
+        return from_canonical(
+            actions_cn * self.action_unit.to(actions_cn), self.action_slices, rotation=rotation, origin=origin
+        )
+
+    def compute_loss(self, points: Tensor, state: Tensor, actions: Tensor, *, reduction: str = "mean"):
+        enc = self.encoder(points, state)
+        actions_cn = self._actions_to_canonical(actions, enc.rotation, enc.origin)
+        return self.head.compute_loss(actions_cn, enc.cond, reduction=reduction)
+
+    @torch.no_grad()
+    def generate_actions(
+        self,
+        points: Tensor,
+        state: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        enc = self.encoder(points, state)
+        actions_cn = self.head.sample(enc.cond, generator=generator, noise=noise)
+        return self._actions_from_canonical(actions_cn, enc.rotation, enc.origin)
+
+
+class CurveFlowPolicy(PreTrainedPolicy):
+    """CurveFlow (curvature-guided flow matching on SE(3)-canonical point clouds) for LeRobot."""
+
+    config_class = CurveFlowConfig
+    name = "curveflow"
+
+    def __init__(self, config: CurveFlowConfig, **kwargs):
+        """``kwargs`` takes what ``make_policy`` passes (``dataset_stats``, ``dataset_meta``); the
+        normalisation statistics live in the processors, so they are not needed here."""
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        state_dim = int(config.input_features[OBS_STATE].shape[-1])
+        action_dim = int(config.output_features[ACTION].shape[-1])
+        self.model = CurveFlowModel(config, state_dim=state_dim, action_dim=action_dim)
+        if config.use_ema:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+            self.register_buffer("ema_num_updates", torch.zeros((), dtype=torch.long))
+        else:
+            self.ema_model = None
+        self._dataset_info = _dataset_info(kwargs.get("dataset_meta"))
+        self._queues: dict[str, deque] = {}
+        self.reset()
+
+    # --- LeRobot API ----------------------------------------------------------------------------
+    def get_optim_params(self) -> dict:
+        return self.model.parameters()
+
+    def reset(self) -> None:
+        """Clear the observation and action queues; call on ``env.reset()``."""
+        self._queues = {
+            OBS_POINTS: deque(maxlen=self.config.n_obs_steps),
+            OBS_STATE: deque(maxlen=self.config.n_obs_steps),
+            ACTION: deque(maxlen=self.config.n_action_steps),
+        }
+
+    def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key."""
+        for key in (OBS_POINTS, OBS_STATE):
+            if key not in batch:
+                raise KeyError(
+                    f"CurveFlow needs '{key}' in the batch; found {sorted(batch)}. Depth inputs are turned into "
+                    f"'{OBS_POINTS}' by the policy's preprocessor: run the batch through it first."
+                )
+        points, state = batch[OBS_POINTS], batch[OBS_STATE]
+        m = self.config.n_obs_steps
+        if m == 1 and points.ndim == 3:  # (B, N, 3) without a window dim
+            points = points.unsqueeze(1)
+            state = state.unsqueeze(1) if state.ndim == 2 else state
+        if points.ndim != 4 or points.shape[-1] != 3 or points.shape[1] != m:
+            raise ValueError(
+                f"'{OBS_POINTS}' must have shape (B, {m}, N, 3) (n_obs_steps={m}); got {tuple(points.shape)}."
+            )
+        if points.shape[2] == 0:
+            raise ValueError(f"'{OBS_POINTS}' is an empty point cloud (shape {tuple(points.shape)}).")
+        if state.ndim != 3 or state.shape[:2] != points.shape[:2]:
+            raise ValueError(
+                f"'{OBS_STATE}' must have shape (B, {m}, S) matching '{OBS_POINTS}' {tuple(points.shape)}; "
+                f"got {tuple(state.shape)}."
+            )
+        _check_finite(points, OBS_POINTS)
+        _check_finite(state, OBS_STATE)
+        return points, state
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Training loss (eq. 25) and a dict of plain floats (flow loss, curvature loss)."""
+        points, state = self._inputs(batch)
+        if ACTION not in batch:
+            raise KeyError(f"Training needs '{ACTION}' in the batch; found {sorted(batch)}.")
+        actions = batch[ACTION]
+        if actions.ndim != 3 or actions.shape[1] != self.config.horizon:
+            raise ValueError(
+                f"'{ACTION}' must have shape (B, horizon={self.config.horizon}, A); got {tuple(actions.shape)}."
+            )
+        _check_finite(actions, ACTION)
+        loss, parts = self.model.compute_loss(points, state, actions, reduction=reduction)
+        info = {k: float(v.detach().mean()) for k, v in parts.items()}
+        return loss, info
+
+    def _inference_model(self) -> CurveFlowModel:
+        return self.ema_model if self.ema_model is not None else self.model
+
+    @torch.no_grad()
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """A chunk (B, horizon, A) of (normalised) base-frame actions for a batch of observation windows.
+
+        Uses the queues when ``select_action`` filled them, else the batch itself ((B, m, ...) windows).
+        """
+        queues_populated = len(self._queues[OBS_POINTS]) > 0
+        if queues_populated:
+            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in (OBS_POINTS, OBS_STATE)}
+        points, state = self._inputs(batch)
+        return self._inference_model().generate_actions(points, state, generator=generator, noise=noise)
+
+    @torch.no_grad()
+    def select_action(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """One action (B, A): keeps ``n_obs_steps`` observations and executes ``n_action_steps`` of each chunk.
+
+        As in Diffusion Policy, the chunk starts at the oldest observation of the window, so the executed
+        actions are ``chunk[:, m - 1 : m - 1 + n_action_steps]``.
+        """
+        batch = {k: v for k, v in batch.items() if k != ACTION}
+        for key in (OBS_POINTS, OBS_STATE):
+            if key not in batch:
+                raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            chunk = self.predict_action_chunk(batch, noise=noise, generator=generator)
+            start = self.config.n_obs_steps - 1
+            self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """EMA of the weights, called by lerobot-train after every optimiser step.
+
+        decay_n = min(ema_decay, (1 + n) / (ema_warmup_steps + n)), so early averages follow the model.
+        """
+        if self.ema_model is None:
+            return
+        n = int(self.ema_num_updates.item())
+        decay = min(self.config.ema_decay, (1 + n) / (self.config.ema_warmup_steps + n))
+        for ema_p, p in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
+            ema_p.lerp_(p.detach(), 1.0 - decay)
+        for ema_b, b in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
+            ema_b.copy_(b)
+        self.ema_num_updates += 1
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+    # --- checkpoints and the Hub ------------------------------------------------------------------
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Weights and config as LeRobot saves them, plus a local model card (``README.md``, no Hub call)."""
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        hub.write_model_card(save_directory, dataset=self._dataset_info)
+
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):  # noqa: D102
+        """lerobot-train's push at the end of training, through ``hub.push_checkpoint``.
+
+        lerobot-train has saved the last checkpoint before it calls this; offline, this raises a clear error
+        that names that checkpoint and the command to push it later, and leaves it untouched.
+        """
+        if peft_model is not None:
+            raise NotImplementedError("CurveFlow does not support PEFT adapters.")
+        directory = Path(cfg.output_dir) / "checkpoints" / "last" / "pretrained_model"
+        if not directory.is_dir():  # trained with --save_checkpoint=false: save the weights locally first
+            directory = Path(cfg.output_dir) / "pretrained_model"
+            self.save_pretrained(directory, state_dict=state_dict)
+        if dataset_meta is not None:
+            hub.write_model_card(directory, dataset=_dataset_info(dataset_meta))
+        hub.push_checkpoint(directory, self.config.repo_id, private=self.config.private)
+
+
+def _dataset_info(meta) -> dict | None:
+    """What the model card says about the training data, from LeRobot's dataset metadata."""
+    if meta is None:
+        return None
+    return {
+        "repo_id": getattr(meta, "repo_id", None),
+        "episodes": getattr(meta, "total_episodes", None),
+        "frames": getattr(meta, "total_frames", None),
+        "fps": getattr(meta, "fps", None),
+    }
