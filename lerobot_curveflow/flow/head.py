@@ -1,0 +1,196 @@
+"""CurveFlowHead: curvature-guided flow matching over action chunks (paper Sec. IV-C, eqs. 20-25).
+
+Training (``compute_loss``): t ~ time sampling, eps ~ N(0, I), z_t = a(t) x0 + b(t) eps (eq. 20), loss
+||v(z_t, t, c) - (a'(t) x0 + b'(t) eps)||^2 (eq. 24) plus lambda * int (a' b'' - b' a'')^2 dt (eqs. 23, 25).
+Sampling (``sample``): integrate dz/dt = v(z, t, c) from eps at t = 1 to t = 0 with a fixed-step solver.
+``schedule="linear"`` is the same code with the schedule frozen at a = 1 - t, b = t (rectified flow).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_curveflow.flow.curvature import curvature_regulariser
+from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
+from lerobot_curveflow.flow.schedule import CurvedSchedule, make_schedule
+from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate
+from lerobot_curveflow.flow.unet import ConditionalUnet1d
+
+
+def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
+    """Draw on the generator's device (so a CPU generator reproduces the same numbers anywhere)."""
+    return generator.device if generator is not None else device
+
+
+def _check_finite(x: Tensor, name: str) -> None:
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or inf values")
+
+
+class CurveFlowHead(nn.Module):
+    """Action head: (action chunk (B, H, A), condition (B, C)) -> loss; (condition, generator) -> chunk.
+
+    Args:
+        action_dim, horizon, cond_dim: A, H, C.
+        schedule: "curved" (learnable a, b; see ``schedule.py``) or "linear" (exact rectified flow).
+        curvature_weight: lambda of eqs. 23/25 (0: curved path without the regulariser).
+        curvature_grid_size: G of the finite-difference grid t_i = i / G (see ``curvature.py``).
+        curvature_method: "finite_difference" (paper) or "analytic" derivatives on the same grid.
+        time_sampling: "uniform" | "stratified" | "logit_normal" training times.
+        num_inference_steps, solver: default solver steps and method for ``sample``.
+        down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
+        **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
+    """
+
+    def __init__(
+        self,
+        *,
+        action_dim: int,
+        horizon: int,
+        cond_dim: int,
+        schedule: str = "curved",
+        curvature_weight: float = 0.1,
+        curvature_grid_size: int = 64,
+        curvature_method: str = "finite_difference",
+        time_sampling: str = "uniform",
+        num_inference_steps: int = 10,
+        solver: str = "euler",
+        down_dims: tuple[int, ...] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        time_embed_dim: int = 128,
+        time_scale: float = 100.0,
+        **schedule_options,
+    ):
+        super().__init__()
+        if curvature_weight < 0:
+            raise ValueError(f"curvature_weight (lambda) must be >= 0, got {curvature_weight}")
+        if time_sampling not in TIME_SAMPLINGS:
+            raise ValueError(f"unknown time_sampling {time_sampling!r}; expected one of {TIME_SAMPLINGS}")
+        if solver not in EVALUATIONS_PER_STEP:
+            raise ValueError(f"unknown solver {solver!r}; expected one of {tuple(EVALUATIONS_PER_STEP)}")
+        if curvature_method not in ("finite_difference", "analytic"):
+            raise ValueError(f"unknown curvature_method {curvature_method!r}")
+        self.action_dim = action_dim
+        self.horizon = horizon
+        self.cond_dim = cond_dim
+        self.schedule_name = schedule
+        self.curvature_weight = float(curvature_weight)
+        self.curvature_grid_size = curvature_grid_size
+        self.curvature_method = curvature_method
+        self.time_sampling = time_sampling
+        self.num_inference_steps = num_inference_steps
+        self.solver = solver
+        self.schedule: CurvedSchedule = make_schedule(schedule, **schedule_options)
+        self.unet = ConditionalUnet1d(
+            input_dim=action_dim,
+            cond_dim=cond_dim,
+            down_dims=down_dims,
+            kernel_size=kernel_size,
+            n_groups=n_groups,
+            time_embed_dim=time_embed_dim,
+            time_scale=time_scale,
+        )
+        self.unet.check_horizon(horizon)
+
+    # ---- checks -------------------------------------------------------------------------------------
+    def _check_cond(self, cond: Tensor) -> None:
+        if cond.ndim != 2 or cond.shape[1] != self.cond_dim:
+            raise ValueError(f"cond must be (B, {self.cond_dim}), got {tuple(cond.shape)}")
+        _check_finite(cond, "cond")
+
+    def _check_actions(self, actions: Tensor, cond: Tensor) -> None:
+        expected = (cond.shape[0], self.horizon, self.action_dim)
+        if actions.ndim != 3 or tuple(actions.shape) != expected:
+            raise ValueError(f"actions must be (B, H, A) = {expected}, got {tuple(actions.shape)}")
+        _check_finite(actions, "actions")
+
+    # ---- training -----------------------------------------------------------------------------------
+    def curvature_loss(self) -> Tensor:
+        """lambda * eq. (23) on the configured grid; exactly 0 for the linear schedule or lambda = 0."""
+        p = next(self.unet.parameters())
+        if self.curvature_weight == 0 or not self.schedule.learnable:
+            return torch.zeros((), dtype=p.dtype, device=p.device)
+        reg = curvature_regulariser(
+            self.schedule,
+            grid_size=self.curvature_grid_size,
+            method=self.curvature_method,
+            dtype=p.dtype,
+            device=p.device,
+        )
+        return self.curvature_weight * reg
+
+    def compute_loss(
+        self,
+        actions: Tensor,
+        cond: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        reduction: str = "mean",
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Eq. (25) = eq. (24) + lambda eq. (23); actions (B, H, A), cond (B, C).
+
+        ``reduction="mean"``: scalar total. ``"none"``: per-sample total (B,) (flow loss per sample plus the
+        scalar curvature term). The dict holds ``flow_loss`` ((,) or (B,)) and ``curvature_loss`` (scalar).
+        """
+        if reduction not in ("mean", "none"):
+            raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+        self._check_cond(cond)
+        self._check_actions(actions, cond)
+        batch = actions.shape[0]
+        draw = _draw_device(generator, actions.device)
+        t = sample_time(
+            batch, method=self.time_sampling, generator=generator, device=draw, dtype=actions.dtype
+        ).to(actions.device)
+        eps = torch.randn(actions.shape, generator=generator, device=draw, dtype=actions.dtype)
+        eps = eps.to(actions.device)
+        s = self.schedule.derivatives(t)
+        z_t = interpolate(actions, eps, s.a, s.b)
+        target = target_velocity(actions, eps, s.a_dot, s.b_dot)
+        pred = self.unet(z_t, t, cond)
+        flow = (pred - target).square().mean(dim=(1, 2))
+        curv = self.curvature_loss()
+        if reduction == "mean":
+            flow = flow.mean()
+        return flow + curv, {"flow_loss": flow, "curvature_loss": curv}
+
+    # ---- sampling -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+        method: str | None = None,
+        noise: Tensor | None = None,
+        return_trajectory: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """Action chunks (B, H, A) from cond (B, C), integrating from eps (t = 1) to t = 0.
+
+        ``num_steps`` solver steps (NFE = steps x evaluations per step of ``method``). ``noise`` (B, H, A)
+        replaces the draw from ``generator``. With ``return_trajectory`` also the states at the step
+        boundaries, (num_steps + 1, B, H, A).
+        """
+        self._check_cond(cond)
+        num_steps = self.num_inference_steps if num_steps is None else num_steps
+        method = self.solver if method is None else method
+        shape = (cond.shape[0], self.horizon, self.action_dim)
+        if noise is None:
+            draw = _draw_device(generator, cond.device)
+            noise = torch.randn(shape, generator=generator, device=draw, dtype=cond.dtype).to(cond.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
+        else:
+            _check_finite(noise, "noise")
+        times = evaluation_times(num_steps, method)
+        film = self.unet.precompute_film(cond, torch.tensor(times, dtype=cond.dtype, device=cond.device))
+        lookup = {t: f for t, f in zip(times, film, strict=True)}
+
+        def velocity(z: Tensor, t: float) -> Tensor:
+            return self.unet.forward_with_film(z, lookup[t])
+
+        return integrate(
+            velocity, noise, num_steps=num_steps, method=method, return_trajectory=return_trajectory
+        )
