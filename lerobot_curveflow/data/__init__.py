@@ -1,0 +1,1 @@
+"""Demonstration datasets (LeRobotDataset v3): collector, tiny test datasets, viewer."""

@@ -1,0 +1,259 @@
+"""Fetch Push / PickAndPlace / Reach with point-cloud observations from an external depth camera.
+
+Observation (gym Dict): `agent_pos` (8,) = [gripper position (3, world), goal position (3, world),
+finger joints (2)] and `points` (N, 3) float32 in the world frame (= the Fetch base frame used here).
+The goal is a MuJoCo site, invisible to depth; it is given as a `position` slice of the state so that it
+rotates and translates with the scene under the policy's SE(3) canonicalisation (a marker in the cloud
+would be lost to FPS/crop and confound object and goal). The object's pose is NOT in the state: the
+policy must see the object through the points. Action (4,): world-frame delta xyz (x 0.05 m per unit)
+and the gripper command (positive opens; ignored by Push and Reach).
+
+Variants: `sector` ("all" | "train" | "test") places object and goal in disjoint half-planes of directions
+about the table centre; `camera_orbit_deg` orbits the depth camera about the vertical axis through the
+table centre (clouds stay in the world frame, occlusion changes); `noise_std` / `drop_fraction` perturb
+one frame out of every `perturb_every` (with a window of 2 frames and perturb_every=2, every window the
+policy sees holds exactly one perturbed frame, as in the paper's Table III).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from lerobot_curveflow.pointcloud.depth import CameraSpec, mujoco_camera_to_base, mujoco_intrinsics
+from lerobot_curveflow.pointcloud.processor import DepthToPointsStep
+
+TASKS = {"push": "FetchPush-v4", "pick_and_place": "FetchPickAndPlace-v4", "reach": "FetchReach-v4"}
+TASK_STRINGS = {
+    "push": "Push the block to the goal.",
+    "pick_and_place": "Pick up the block and place it at the goal.",
+    "reach": "Move the gripper to the goal.",
+}
+# Workspace crop in the world frame (table top at z = 0.40 removed by the z lower bound).
+CROP_MIN = (1.0, 0.35, 0.405)
+CROP_MAX = (1.65, 1.15, 1.0)
+SECTORS = {"all": (0.0, 360.0), "train": (0.0, 180.0), "test": (180.0, 360.0)}
+MAX_EPISODE_STEPS = 50
+STATE_NAMES = ["grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "finger_r", "finger_l"]
+
+
+def _inner_env(task: str):
+    import gymnasium_robotics  # noqa: F401  (registers the Fetch ids)
+
+    gym.register_envs(gymnasium_robotics)
+    if task not in TASKS:
+        raise ValueError(f"Unknown Fetch task '{task}'; expected one of {sorted(TASKS)}")
+    return gym.make(TASKS[task], disable_env_checker=True).unwrapped
+
+
+class FetchPointCloudEnv(gym.Env):
+    """A Fetch task observed through a depth camera as a fixed-size point cloud (see module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(
+        self,
+        *,
+        task: str = "push",
+        num_points: int = 512,
+        image_size: int = 128,
+        camera: str = "external_camera_0",
+        camera_orbit_deg: float = 0.0,
+        sector: str = "all",
+        noise_std: float = 0.0,
+        drop_fraction: float = 0.0,
+        perturb_every: int = 2,
+        perturb_phase: int = 1,
+        render_mode: str | None = "rgb_array",
+        render_size: int = 256,
+    ):
+        if sector not in SECTORS:
+            raise ValueError(f"sector must be one of {sorted(SECTORS)}, got '{sector}'")
+        if not 0.0 <= drop_fraction < 1.0 or noise_std < 0:
+            raise ValueError("drop_fraction must be in [0, 1) and noise_std >= 0")
+        self.task = task
+        self.num_points = num_points
+        self.image_size = image_size
+        self.camera = camera
+        self.camera_orbit_deg = float(camera_orbit_deg)
+        self.sector = sector
+        self.noise_std = float(noise_std)
+        self.drop_fraction = float(drop_fraction)
+        self.perturb_every = max(int(perturb_every), 1)
+        self.perturb_phase = int(perturb_phase)
+        self.render_mode = render_mode
+        self.render_size = render_size
+        self.task_description = TASK_STRINGS[task] if task in TASKS else ""
+
+        self._env = _inner_env(task)
+        import mujoco
+
+        self._mj = mujoco
+        self.model, self.data = self._env.model, self._env.data
+        self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if self._cam_id < 0:
+            raise ValueError(f"Camera '{camera}' not in the Fetch model")
+        self.table_centre = np.array(self._env.initial_gripper_xpos[:2], dtype=np.float64)
+        self._orbit_camera()
+        self._depth_renderer = None
+        self._rgb_renderer = None
+        self._step_count = 0
+        self._last_raw: dict[str, Any] = {}
+        self.last_depth: np.ndarray | None = None
+
+        self.observation_space = gym.spaces.Dict(
+            {
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64),
+                "points": gym.spaces.Box(-np.inf, np.inf, shape=(num_points, 3), dtype=np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self._points_step = DepthToPointsStep(
+            cameras=[self.camera_spec(depth_scale=1.0).to_dict()],
+            crop_min=list(CROP_MIN),
+            crop_max=list(CROP_MAX),
+            num_points=num_points,
+        )
+
+    # ---------- camera ----------
+    def _orbit_camera(self) -> None:
+        """Rotate the camera about the world z axis through the table centre by camera_orbit_deg."""
+        mj = self._mj
+        mj.mj_forward(self.model, self.data)
+        if self.camera_orbit_deg == 0.0:
+            return
+        a = math.radians(self.camera_orbit_deg)
+        Rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        c = np.array([*self.table_centre, 0.0])
+        p_w = self.data.cam_xpos[self._cam_id].copy()
+        R_w = self.data.cam_xmat[self._cam_id].reshape(3, 3).copy()
+        p_new, R_new = c + Rz @ (p_w - c), Rz @ R_w
+        body = self.model.cam_bodyid[self._cam_id]
+        R_b = self.data.xmat[body].reshape(3, 3)
+        p_b = self.data.xpos[body]
+        self.model.cam_pos[self._cam_id] = R_b.T @ (p_new - p_b)
+        q = np.zeros(4)
+        mj.mju_mat2Quat(q, (R_b.T @ R_new).flatten())
+        self.model.cam_quat[self._cam_id] = q
+        mj.mj_forward(self.model, self.data)
+
+    def camera_spec(self, *, depth_scale: float = 1.0, key: str | None = None) -> CameraSpec:
+        """Intrinsics + OpenCV-convention camera-to-world extrinsic of the depth camera at image_size."""
+        fx, fy, cx, cy = mujoco_intrinsics(
+            fovy_deg=float(self.model.cam_fovy[self._cam_id]), height=self.image_size, width=self.image_size
+        )
+        T = mujoco_camera_to_base(
+            cam_xpos=self.data.cam_xpos[self._cam_id], cam_xmat=self.data.cam_xmat[self._cam_id]
+        )
+        return CameraSpec(
+            key=key or f"observation.images.{self.camera}_depth",
+            height=self.image_size,
+            width=self.image_size,
+            fx=fx,
+            fy=fy,
+            cx=cx,
+            cy=cy,
+            extrinsic=T.tolist(),
+            depth_scale=depth_scale,
+            min_depth=0.05 / depth_scale,
+            max_depth=5.0 / depth_scale,
+        )
+
+    def render_depth(self) -> np.ndarray:
+        """Planar depth (H, W) float32 in metres from the depth camera."""
+        if self._depth_renderer is None:
+            self._depth_renderer = self._mj.Renderer(self.model, self.image_size, self.image_size)
+            self._depth_renderer.enable_depth_rendering()
+        self._depth_renderer.update_scene(self.data, camera=self._cam_id)
+        return np.asarray(self._depth_renderer.render(), dtype=np.float32)
+
+    def render(self) -> np.ndarray:
+        """RGB (render_size, render_size, 3) uint8 from the same external camera."""
+        if self._rgb_renderer is None:
+            self._rgb_renderer = self._mj.Renderer(self.model, self.render_size, self.render_size)
+        self._rgb_renderer.update_scene(self.data, camera=self._cam_id)
+        return self._rgb_renderer.render().copy()
+
+    # ---------- placement ----------
+    def _apply_sector(self) -> None:
+        """Map object and goal angles about the table centre into the chosen sector (radius kept)."""
+        lo, hi = SECTORS[self.sector]
+        if (lo, hi) == (0.0, 360.0):
+            return
+
+        def remap(xy: np.ndarray) -> np.ndarray:
+            rel = xy - self.table_centre
+            r, ang = np.hypot(*rel), math.degrees(math.atan2(rel[1], rel[0])) % 360.0
+            new = math.radians(lo + ang / 360.0 * (hi - lo))
+            return self.table_centre + r * np.array([math.cos(new), math.sin(new)])
+
+        env = self._env
+        if env.has_object:
+            qpos = env._utils.get_joint_qpos(self.model, self.data, "object0:joint").copy()
+            qpos[:2] = remap(qpos[:2])
+            env._utils.set_joint_qpos(self.model, self.data, "object0:joint", qpos)
+        env.goal = env.goal.copy()
+        env.goal[:2] = remap(env.goal[:2])
+        self._mj.mj_forward(self.model, self.data)
+
+    # ---------- gym API ----------
+    def _observe(self) -> dict[str, np.ndarray]:
+        raw = self._env._get_obs()
+        self._last_raw = raw
+        o = raw["observation"]
+        state = np.concatenate([o[0:3], raw["desired_goal"], o[9:11]]).astype(np.float64)
+        depth = self.render_depth()
+        self.last_depth = depth
+        key = self._points_step.camera_keys[0]
+        points = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
+        points = self._perturb(points)
+        return {"agent_pos": state, "points": points.astype(np.float32)}
+
+    def _perturb(self, points: np.ndarray) -> np.ndarray:
+        if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or (
+            self._step_count % self.perturb_every != self.perturb_phase % self.perturb_every
+        ):
+            return points
+        rng = self.np_random
+        if self.drop_fraction > 0.0:
+            keep = rng.permutation(len(points))[: max(1, round(len(points) * (1.0 - self.drop_fraction)))]
+            points = points[np.sort(keep)][np.arange(len(points)) % len(keep)]
+        if self.noise_std > 0.0:
+            points = points + rng.normal(0.0, self.noise_std, size=points.shape)
+        return points
+
+    def privileged_obs(self) -> dict[str, np.ndarray]:
+        """The underlying Fetch observation dict (object pose etc.), for scripted experts only."""
+        return self._last_raw
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._env.reset(seed=seed)
+        self._apply_sector()
+        self._step_count = 0
+        return self._observe(), {"is_success": False}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (4,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be a finite (4,) vector, got shape {action.shape}")
+        _, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._step_count += 1
+        obs = self._observe()
+        success = bool(info.get("is_success", 0.0) > 0.5)
+        return obs, float(reward), False, False, {"is_success": success}
+
+    def close(self):
+        for r in (self._depth_renderer, self._rgb_renderer):
+            if r is not None:
+                r.close()
+        self._depth_renderer = self._rgb_renderer = None
+        self._env.close()
+
+
+def make_fetch_env(*, max_episode_steps: int = MAX_EPISODE_STEPS, **kwargs) -> gym.Env:
+    """FetchPointCloudEnv wrapped in a TimeLimit (default 50 steps, the Fetch tasks' length)."""
+    return gym.wrappers.TimeLimit(FetchPointCloudEnv(**kwargs), max_episode_steps=max_episode_steps)

@@ -1,0 +1,141 @@
+"""Depth image -> point cloud in the robot base frame (pinhole back-projection), crop and plane removal.
+
+Camera convention (OpenCV, also what RealSense intrinsics use): x right, y down, z forward (along the
+optical axis); pixel (u, v) = (column, row) has its centre at integer coordinates, so a camera whose
+principal point is the image centre has cx = (W - 1) / 2, cy = (H - 1) / 2. A point at planar depth d
+back-projects to p_cam = ((u - cx) d / fx, (v - cy) d / fy, d), then p_base = R p_cam + t with the 4x4
+camera-to-base extrinsic T = [[R, t], [0, 1]].
+
+MuJoCo cameras look along -z with y up; `mujoco_camera_to_base` converts a MuJoCo camera pose to the
+OpenCV-convention extrinsic used here (flip of the y and z axes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+_OPENCV_FROM_MUJOCO = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass
+class CameraSpec:
+    """One depth camera: the batch key of its depth image, intrinsics, extrinsic and depth units.
+
+    `extrinsic` is the 4x4 camera(OpenCV)-to-base transform as nested lists (row-major).
+    `depth_scale` is metres per stored depth unit (1.0 for metres, 0.001 for millimetres).
+    Pixels with depth <= `min_depth` or >= `max_depth` (metres) are invalid (sensor holes, far plane).
+    """
+
+    key: str
+    height: int
+    width: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    extrinsic: list[list[float]] = field(default_factory=lambda: np.eye(4).tolist())
+    depth_scale: float = 1.0
+    min_depth: float = 1e-3
+    max_depth: float = 10.0
+
+    def __post_init__(self):
+        ext = np.asarray(self.extrinsic, dtype=np.float64)
+        if ext.shape == (16,):
+            ext = ext.reshape(4, 4)
+        if ext.shape != (4, 4) or not np.all(np.isfinite(ext)):
+            raise ValueError(
+                f"Camera '{self.key}': extrinsic must be a finite 4x4 matrix, got shape {ext.shape}"
+            )
+        rot = ext[:3, :3]
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5) or np.linalg.det(rot) < 0:
+            raise ValueError(f"Camera '{self.key}': extrinsic rotation block is not a proper rotation")
+        self.extrinsic = ext.tolist()
+        for name in ("fx", "fy", "cx", "cy", "depth_scale"):
+            value = getattr(self, name)
+            if value is None or not math.isfinite(float(value)):
+                raise ValueError(f"Camera '{self.key}': missing or non-finite intrinsic '{name}' ({value})")
+        if self.fx <= 0 or self.fy <= 0 or self.depth_scale <= 0:
+            raise ValueError(f"Camera '{self.key}': fx, fy and depth_scale must be positive")
+        if self.height <= 0 or self.width <= 0:
+            raise ValueError(f"Camera '{self.key}': height/width must be positive")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CameraSpec:
+        required = ("key", "height", "width", "fx", "fy", "cx", "cy")
+        missing = [k for k in required if k not in d or d[k] is None]
+        if missing:
+            raise ValueError(f"Camera spec for '{d.get('key', '?')}' is missing {missing}")
+        return cls(**d)
+
+
+def mujoco_intrinsics(*, fovy_deg: float, height: int, width: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a MuJoCo camera: f = 0.5 H / tan(fovy / 2), square pixels, centred."""
+    f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
+    return f, f, (width - 1) / 2.0, (height - 1) / 2.0
+
+
+def mujoco_camera_to_base(*, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
+    """4x4 OpenCV-convention camera-to-world transform from MuJoCo's `data.cam_xpos`, `data.cam_xmat`."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3) @ _OPENCV_FROM_MUJOCO
+    T[:3, 3] = np.asarray(cam_xpos, dtype=np.float64)
+    return T
+
+
+def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+    """Back-project depth (B, H, W) in stored units to base-frame points (B, H*W, 3) and a validity mask (B, H*W).
+
+    Raises on NaN/inf depth (naming the camera key); invalid pixels (holes, far plane) are masked out.
+    """
+    if depth.ndim != 3 or tuple(depth.shape[-2:]) != (camera.height, camera.width):
+        raise ValueError(
+            f"'{camera.key}': expected depth of shape (B, {camera.height}, {camera.width}), "
+            f"got {tuple(depth.shape)}"
+        )
+    if not torch.isfinite(depth).all():
+        raise ValueError(f"'{camera.key}': depth contains NaN or inf values")
+    dtype = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
+    d = depth.to(dtype) * camera.depth_scale
+    B, H, W = d.shape
+    v, u = torch.meshgrid(
+        torch.arange(H, device=d.device, dtype=dtype),
+        torch.arange(W, device=d.device, dtype=dtype),
+        indexing="ij",
+    )
+    x = (u - camera.cx) / camera.fx * d
+    y = (v - camera.cy) / camera.fy * d
+    p_cam = torch.stack([x, y, d], dim=-1).reshape(B, H * W, 3)
+    T = torch.as_tensor(camera.extrinsic, dtype=dtype, device=d.device)
+    points = p_cam @ T[:3, :3].T + T[:3, 3]
+    flat = d.reshape(B, H * W)
+    valid = (flat > camera.min_depth) & (flat < camera.max_depth)
+    return points, valid
+
+
+def crop_mask(
+    *,
+    points: torch.Tensor,
+    box_min: list[float] | None,
+    box_max: list[float] | None,
+    plane_z: float | None = None,
+) -> torch.Tensor:
+    """Mask (...,) of points (..., 3) inside the closed crop box and strictly above the plane z = plane_z.
+
+    Plane removal drops the support plane (table top) given its height in the base frame; points with
+    z <= plane_z are removed.
+    """
+    mask = torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+    if box_min is not None:
+        mask &= (points >= torch.as_tensor(box_min, dtype=points.dtype, device=points.device)).all(-1)
+    if box_max is not None:
+        mask &= (points <= torch.as_tensor(box_max, dtype=points.dtype, device=points.device)).all(-1)
+    if plane_z is not None:
+        mask &= points[..., 2] > plane_z
+    return mask

@@ -1,0 +1,172 @@
+"""The LeRobot processor step `curveflow_depth_to_points`: depth images -> `observation.points`.
+
+One code path for simulation, datasets and deployment: depth images of one or more cameras (intrinsics,
+camera-to-base extrinsics and units in the step's config, saved in `policy_preprocessor.json`) are
+back-projected into the robot base frame, fused, cropped to a workspace box, the support plane removed,
+and reduced to N points by farthest point sampling (cyclic padding when fewer survive, see sampling.py).
+
+Datasets written by `lerobot_curveflow.data.collect` carry the step's config in
+`<root>/meta/curveflow_pointcloud.json`; `depth_to_points_step_from_dataset_meta(meta)` rebuilds the
+step from a `LeRobotDatasetMetadata`, so camera parameters travel with the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRegistry
+
+from .depth import CameraSpec, backproject, crop_mask
+from .sampling import sample_fixed
+
+POINTS_KEY = "observation.points"
+DATASET_POINTCLOUD_META = "meta/curveflow_pointcloud.json"
+STEP_NAME = "curveflow_depth_to_points"
+
+
+@ProcessorStepRegistry.register(name=STEP_NAME)
+@dataclass
+class DepthToPointsStep(ObservationProcessorStep):
+    """Depth (B, [m,] 1, H, W) per camera -> points (B, [m,] N, 3) float32 in the base frame.
+
+    cameras: list of `CameraSpec` dicts (key, height, width, fx, fy, cx, cy, extrinsic, depth_scale,
+        min_depth, max_depth). crop_min / crop_max: the workspace box corners in the base frame (closed box).
+    plane_z: support-plane height; points with z <= plane_z are removed (None: keep).
+    If no camera key is in the observation but `points_key` is, the observation passes through unchanged.
+    drop_depth: remove the depth keys from the observation after conversion.
+    """
+
+    cameras: list[dict[str, Any]] = field(default_factory=list)
+    crop_min: list[float] | None = None
+    crop_max: list[float] | None = None
+    plane_z: float | None = None
+    num_points: int = 512
+    points_key: str = POINTS_KEY
+    drop_depth: bool = True
+
+    def __post_init__(self):
+        if not self.cameras:
+            raise ValueError(f"{STEP_NAME}: at least one camera spec is required")
+        specs = [c if isinstance(c, CameraSpec) else CameraSpec.from_dict(dict(c)) for c in self.cameras]
+        self._specs = specs
+        self.cameras = [s.to_dict() for s in specs]
+        if self.num_points <= 0:
+            raise ValueError(f"{STEP_NAME}: num_points must be positive, got {self.num_points}")
+        for name in ("crop_min", "crop_max"):
+            box = getattr(self, name)
+            if box is not None:
+                if len(box) != 3:
+                    raise ValueError(f"{STEP_NAME}: {name} must have 3 entries, got {box}")
+                setattr(self, name, [float(x) for x in box])
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return [s.key for s in self._specs]
+
+    def points_from_depth(self, depths: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Fuse cameras' depth (*lead, 1, H, W) or (*lead, H, W) into points (*lead, N, 3) float32."""
+        lead: tuple[int, ...] | None = None
+        all_pts, all_valid = [], []
+        for spec in self._specs:
+            if spec.key not in depths:
+                raise KeyError(f"{STEP_NAME}: depth key '{spec.key}' missing from the observation")
+            d = torch.as_tensor(depths[spec.key])
+            if d.ndim >= 3 and d.shape[-3] == 1:
+                d = d.squeeze(-3)
+            if d.ndim < 2 or tuple(d.shape[-2:]) != (spec.height, spec.width):
+                raise ValueError(
+                    f"'{spec.key}': expected depth of shape (B, [m,] 1, {spec.height}, {spec.width}), "
+                    f"got {tuple(torch.as_tensor(depths[spec.key]).shape)}"
+                )
+            this_lead = tuple(d.shape[:-2])
+            if lead is None:
+                lead = this_lead
+            elif this_lead != lead:
+                raise ValueError(
+                    f"'{spec.key}': batch/window dims {this_lead} differ from other cameras' {lead}"
+                )
+            pts, valid = backproject(depth=d.reshape(-1, spec.height, spec.width), camera=spec)
+            valid &= crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
+            all_pts.append(pts)
+            all_valid.append(valid)
+        pts = torch.cat(all_pts, dim=1)
+        valid = torch.cat(all_valid, dim=1)
+        out = sample_fixed(
+            points=pts, valid=valid, num_points=self.num_points, key=",".join(self.camera_keys)
+        )
+        return out.to(torch.float32).reshape(*lead, self.num_points, 3)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        present = [k for k in self.camera_keys if k in observation]
+        if not present:
+            if self.points_key in observation:
+                return observation
+            raise KeyError(
+                f"{STEP_NAME}: observation has neither depth keys {self.camera_keys} nor '{self.points_key}' "
+                f"(keys: {sorted(observation)})"
+            )
+        missing = [k for k in self.camera_keys if k not in observation]
+        if missing:
+            raise KeyError(f"{STEP_NAME}: depth key(s) {missing} missing from the observation")
+        observation = dict(observation)
+        device = torch.as_tensor(observation[present[0]]).device
+        observation[self.points_key] = self.points_from_depth({k: observation[k] for k in present}).to(device)
+        if self.drop_depth:
+            for k in present:
+                observation.pop(k)
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "cameras": [dict(c) for c in self.cameras],
+            "crop_min": self.crop_min,
+            "crop_max": self.crop_max,
+            "plane_z": self.plane_z,
+            "num_points": self.num_points,
+            "points_key": self.points_key,
+            "drop_depth": self.drop_depth,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        if self.drop_depth:
+            for k in self.camera_keys:
+                obs.pop(k, None)
+        obs[self.points_key] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+        return {**features, PipelineFeatureType.OBSERVATION: obs}
+
+
+def write_pointcloud_meta(*, root: str | Path, step: DepthToPointsStep) -> Path:
+    """Write the step's config to `<root>/meta/curveflow_pointcloud.json` (read back by the function below)."""
+    path = Path(root) / DATASET_POINTCLOUD_META
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"step": STEP_NAME, "config": step.get_config()}, indent=2))
+    return path
+
+
+def depth_to_points_step_from_dataset_meta(
+    meta: Any, *, num_points: int | None = None
+) -> DepthToPointsStep | None:
+    """Rebuild the dataset's `DepthToPointsStep` from a `LeRobotDatasetMetadata` (or a dataset root path).
+
+    Returns None when the dataset has no `meta/curveflow_pointcloud.json` (e.g. it stores points directly).
+    `num_points` overrides the stored N (the policy's choice wins).
+    """
+    root = Path(meta) if isinstance(meta, (str, Path)) else Path(getattr(meta, "root", ""))
+    path = root / DATASET_POINTCLOUD_META
+    if not path.is_file():
+        return None
+    payload = json.loads(path.read_text())
+    if payload.get("step") != STEP_NAME or "config" not in payload:
+        raise ValueError(f"{path}: not a {STEP_NAME} config")
+    config = dict(payload["config"])
+    if num_points is not None:
+        config["num_points"] = int(num_points)
+    return DepthToPointsStep(**config)
