@@ -1,0 +1,77 @@
+"""CurveFlowConfig: registration, defaults from the paper, LeRobot hooks and feature validation."""
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+
+def _features(points=(512, 3), state=(8,), action=(4,)):
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=state)}
+    if points is not None:
+        inputs["observation.points"] = PolicyFeature(type=FeatureType.STATE, shape=points)
+    return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=action)}
+
+
+def test_registered_under_curveflow():
+    assert PreTrainedConfig.get_choice_class("curveflow") is CurveFlowConfig
+    assert CurveFlowConfig(device="cpu").type == "curveflow"
+
+
+def test_defaults_follow_the_paper():
+    cfg = CurveFlowConfig(device="cpu")
+    assert (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps) == (2, 16, 8)
+    assert cfg.observation_delta_indices == [-1, 0]
+    assert cfg.action_delta_indices == list(range(-1, 15))
+    assert cfg.reward_delta_indices is None
+    assert cfg.flow_schedule == "curved" and cfg.curvature_weight > 0
+    assert cfg.use_canonical and cfg.use_temporal and cfg.encoder_type == "equivariant"
+    assert cfg.drop_n_last_frames == cfg.horizon - cfg.n_action_steps - cfg.n_obs_steps + 1
+    opt = cfg.get_optimizer_preset()
+    assert isinstance(opt, AdamWConfig) and opt.lr == cfg.optimizer_lr
+    sched = cfg.get_scheduler_preset()
+    assert isinstance(sched, CosineDecayWithWarmupSchedulerConfig) and sched.peak_lr == cfg.optimizer_lr
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"flow_schedule": "spline"}, "flow_schedule"),
+        ({"solver": "dopri5"}, "solver"),
+        ({"n_action_steps": 20}, "n_action_steps"),
+        ({"horizon": 10}, "horizon"),
+        ({"position_scale": 0.0}, "position_scale"),
+    ],
+)
+def test_bad_values_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CurveFlowConfig(device="cpu", **kwargs)
+
+
+def test_validate_features_names_what_is_missing_and_found():
+    inputs, outputs = _features(points=None)
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
+    with pytest.raises(ValueError, match=r"observation\.points.*found.*observation\.state"):
+        cfg.validate_features()
+    inputs, _ = _features()
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features={})
+    with pytest.raises(ValueError, match="'action'"):
+        cfg.validate_features()
+
+
+def test_depth_input_counts_as_point_source():
+    inputs, outputs = _features(points=None)
+    inputs["observation.images.external_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(1, 64, 64))
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
+    cfg.validate_features()
+    assert list(cfg.depth_features) == ["observation.images.external_depth"]
+
+
+def test_layout_sizes_must_add_up():
+    inputs, outputs = _features(action=(7,))
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
+    with pytest.raises(ValueError, match=r"action_layout.*(4.*7|7.*4)"):
+        cfg.validate_features()

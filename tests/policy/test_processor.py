@@ -1,0 +1,109 @@
+"""The rotation-commuting normalizer and the processor pipelines (round trip, save/load)."""
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.processor import PolicyProcessorPipeline
+
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.geometry.rotations import random_rotation
+from lerobot_curveflow.processor_curveflow import (
+    CurveFlowNormalizerStep,
+    layout_scales,
+    make_curveflow_pre_post_processors,
+)
+
+
+def _stats(gen):
+    def block(d):
+        lo = -torch.rand(d, generator=gen) - 0.5
+        hi = torch.rand(d, generator=gen) + 0.5
+        return {
+            "mean": torch.randn(d, generator=gen),
+            "std": torch.rand(d, generator=gen) + 0.1,
+            "min": lo,
+            "max": hi,
+        }
+
+    return {"observation.state": block(8), "action": block(4)}
+
+
+def _config():
+    return CurveFlowConfig(
+        device="cpu",
+        input_features={
+            "observation.points": PolicyFeature(type=FeatureType.STATE, shape=(64, 3)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+    )
+
+
+def test_vector_slices_get_one_isotropic_scale_and_positions_are_untouched():
+    gen = torch.Generator().manual_seed(0)
+    stats = _stats(gen)
+    off, scale = layout_scales(
+        ["vector:3", "scalar:1"], stats["action"], name="action_layout", size=4, eps=1e-4
+    )
+    assert torch.all(off[:3] == 0) and torch.allclose(scale[:3], scale[0].expand(3))
+    expected = torch.sqrt((stats["action"]["std"][:3] ** 2 + stats["action"]["mean"][:3] ** 2).mean())
+    assert torch.allclose(scale[0], expected)
+    lo, hi = stats["action"]["min"][3], stats["action"]["max"][3]
+    assert torch.allclose(off[3], (hi + lo) / 2) and torch.allclose(scale[3], (hi - lo) / 2)
+    off, scale = layout_scales(FETCH := ["position:3", "position:3", "scalar:2"], stats["observation.state"],
+                               name="state_layout", size=8, eps=1e-4)  # fmt: skip
+    assert FETCH and torch.all(off[:6] == 0) and torch.all(scale[:6] == 1)
+
+
+def test_normalisation_commutes_with_rotations():
+    gen = torch.Generator().manual_seed(1)
+    step = CurveFlowNormalizerStep(
+        state_layout=["position:3", "position:3", "scalar:2"], action_layout=["vector:3", "scalar:1"],
+        state_dim=8, action_dim=4, stats=_stats(gen),
+    )  # fmt: skip
+    rot = random_rotation(1, generator=gen, dtype=torch.float32)[0]
+    action = torch.randn(5, 4, generator=gen)
+    rotated = action.clone()
+    rotated[:, :3] = action[:, :3] @ rot.T
+    norm, norm_rot = step.normalize_action(action), step.normalize_action(rotated)
+    assert torch.allclose(norm_rot[:, :3], norm[:, :3] @ rot.T, atol=1e-6)
+    assert torch.allclose(norm_rot[:, 3], norm[:, 3])
+    assert torch.allclose(step.unnormalize_action(norm), action, atol=1e-6)
+
+
+def test_wrong_size_names_the_key():
+    step = CurveFlowNormalizerStep(
+        state_layout=["scalar:2"], action_layout=["scalar:1"], state_dim=2, action_dim=1
+    )
+    with pytest.raises(ValueError, match="'action' has last dimension 3"):
+        step.normalize_action(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match=r"Statistics 'mean' of 'action_layout' have 2 values, expected 1"):
+        layout_scales(["scalar:1"], {k: torch.zeros(2) for k in ("mean", "std", "min", "max")},
+                      name="action_layout", size=1, eps=1e-4)  # fmt: skip
+
+
+def test_pipelines_round_trip_and_reload(tmp_path):
+    gen = torch.Generator().manual_seed(2)
+    cfg = _config()
+    pre, post = make_curveflow_pre_post_processors(cfg, dataset_stats=_stats(gen))
+    batch = {
+        "observation.points": torch.randn(2, 64, 3, generator=gen),
+        "observation.state": torch.randn(2, 8, generator=gen),
+        "action": torch.randn(2, 4, generator=gen),
+    }
+    out = pre(dict(batch))
+    assert out["observation.points"].shape == (2, 64, 3)
+    assert torch.equal(out["observation.points"], batch["observation.points"])  # points are untouched
+    assert not torch.allclose(out["action"], batch["action"])
+    assert torch.allclose(post(out["action"]), batch["action"], atol=1e-6)
+
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    pre2 = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    out2 = pre2(dict(batch))
+    for key in out:
+        if isinstance(out[key], torch.Tensor):
+            assert torch.equal(out[key], out2[key]), key
+    # lerobot-train --resume and lerobot-eval --policy.path address LeRobot's steps by name.
+    names = [type(s).__name__ for s in pre2.steps]
+    assert "NormalizerProcessorStep" in names and "DeviceProcessorStep" in names
