@@ -26,28 +26,28 @@ def _check(method: str, num_steps: int) -> None:
         raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
 
 
-def _step_starts(num_steps: int, t_start: float, t_end: float) -> tuple[list[float], float]:
-    h = (t_end - t_start) / num_steps
-    return [t_start + k * h for k in range(num_steps)], h
+def _step_bounds(num_steps: int, t_start: float, t_end: float) -> list[tuple[float, float]]:
+    """(t_k, t_{k+1}) per step on the uniform grid; the last step ends exactly at t_end."""
+    grid = [t_start + (t_end - t_start) * k / num_steps for k in range(num_steps)] + [t_end]
+    return list(zip(grid[:-1], grid[1:], strict=True))
 
 
-def _stage_times(t: float, h: float, method: str) -> tuple[float, ...]:
+def _stage_times(t0: float, t1: float, method: str) -> tuple[float, ...]:
     if method == "euler":
-        return (t,)
+        return (t0,)
     if method == "midpoint":
-        return (t, t + 0.5 * h)
+        return (t0, 0.5 * (t0 + t1))
     if method == "heun":
-        return (t, t + h)
-    return (t, t + 0.5 * h, t + h)  # rk4: the midpoint time is used twice
+        return (t0, t1)
+    return (t0, 0.5 * (t0 + t1), t1)  # rk4: the midpoint time is used twice
 
 
 def evaluation_times(num_steps: int, method: str = "euler", *, t_start: float = 1.0, t_end: float = 0.0):
     """Distinct times (in call order) at which ``integrate`` evaluates the velocity; list of floats."""
     _check(method, num_steps)
-    starts, h = _step_starts(num_steps, t_start, t_end)
     seen: dict[float, None] = {}
-    for t in starts:
-        for s in _stage_times(t, h, method):
+    for t0, t1 in _step_bounds(num_steps, t_start, t_end):
+        for s in _stage_times(t0, t1, method):
             seen.setdefault(s, None)
     return list(seen)
 
@@ -67,11 +67,11 @@ def integrate(
     With ``return_trajectory`` also returns the states at the step boundaries, (num_steps + 1, B, ...).
     """
     _check(method, num_steps)
-    starts, h = _step_starts(num_steps, t_start, t_end)
     z = x_init
     states = [z] if return_trajectory else None
-    for t in starts:
-        times = _stage_times(t, h, method)
+    for t0, t1 in _step_bounds(num_steps, t_start, t_end):
+        h = t1 - t0
+        times = _stage_times(t0, t1, method)
         if method == "euler":
             z = z + h * velocity_fn(z, times[0])
         elif method == "midpoint":

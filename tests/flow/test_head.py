@@ -1,0 +1,146 @@
+"""CurveFlowHead: loss terms, reductions, reproducible sampling, bad inputs, training lowers the loss."""
+
+import pytest
+import torch
+
+from lerobot_curveflow.flow.head import CurveFlowHead
+from lerobot_curveflow.flow.solver import integrate
+
+SMALL = dict(
+    action_dim=3, horizon=8, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16
+)
+
+
+def make_head(**kw):
+    torch.manual_seed(0)
+    return CurveFlowHead(**{**SMALL, **kw})
+
+
+def batch(b=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, 8, 3, generator=g), torch.randn(b, 5, generator=g)
+
+
+def test_default_head_accepts_horizon_16():
+    head = CurveFlowHead(action_dim=10, horizon=16, cond_dim=7, down_dims=(16, 32, 64), time_embed_dim=16)
+    loss, terms = head.compute_loss(torch.randn(2, 16, 10), torch.randn(2, 7))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert head.sample(torch.randn(2, 7), num_steps=2).shape == (2, 16, 10)
+
+
+def test_horizon_must_be_a_power_of_two_multiple():
+    with pytest.raises(ValueError, match="horizon 6"):
+        CurveFlowHead(action_dim=10, horizon=6, cond_dim=7, down_dims=(16, 32, 64), time_embed_dim=16)
+
+
+def test_reductions_agree_and_generator_reproduces():
+    head = make_head(curvature_weight=0.5, init_std=1.0)
+    x, c = batch()
+    total, terms = head.compute_loss(x, c, generator=torch.Generator().manual_seed(1))
+    per, terms_none = head.compute_loss(x, c, generator=torch.Generator().manual_seed(1), reduction="none")
+    assert per.shape == (6,) and terms_none["flow_loss"].shape == (6,)
+    assert terms["curvature_loss"].item() > 0
+    torch.testing.assert_close(per.mean(), total)
+    torch.testing.assert_close(terms_none["flow_loss"].mean(), terms["flow_loss"])
+    torch.testing.assert_close(total, terms["flow_loss"] + terms["curvature_loss"])
+
+
+def test_linear_head_loss_is_rectified_flow_and_has_no_curvature_term():
+    head = make_head(schedule="linear", curvature_weight=1.0)
+    x, c = batch()
+    g = torch.Generator().manual_seed(2)
+    total, terms = head.compute_loss(x, c, generator=g)
+    assert terms["curvature_loss"].item() == 0.0
+    g = torch.Generator().manual_seed(2)
+    t = torch.rand(6, generator=g)
+    eps = torch.randn(x.shape, generator=g)
+    z = (1 - t)[:, None, None] * x + t[:, None, None] * eps
+    expected = (head.unet(z, t, c) - (eps - x)).square().mean()
+    torch.testing.assert_close(total, expected)
+
+
+def test_zero_lambda_curved_has_zero_curvature_term_but_learnable_schedule():
+    head = make_head(curvature_weight=0.0)
+    x, c = batch()
+    total, terms = head.compute_loss(x, c)
+    assert terms["curvature_loss"].item() == 0.0
+    total.backward()
+    assert head.schedule.warp_a.logits.grad is not None
+
+
+def test_sample_is_reproducible_and_matches_plain_integration():
+    head = make_head(init_std=1.0).eval()
+    _, c = batch(4)
+    s1 = head.sample(c, generator=torch.Generator().manual_seed(5), num_steps=3, method="rk4")
+    s2 = head.sample(c, generator=torch.Generator().manual_seed(5), num_steps=3, method="rk4")
+    assert torch.equal(s1, s2)
+    noise = torch.randn(4, 8, 3, generator=torch.Generator().manual_seed(5))
+    s3 = head.sample(c, noise=noise, num_steps=3, method="rk4")
+    assert torch.equal(s1, s3)
+    with torch.no_grad():
+        ref = integrate(lambda z, t: head.unet(z, torch.tensor(t), c), noise, num_steps=3, method="rk4")
+    torch.testing.assert_close(s1, ref)
+
+
+def test_sample_is_batch_independent():
+    head = make_head().eval()
+    _, c = batch(4)
+    noise = torch.randn(4, 8, 3)
+    full = head.sample(c, noise=noise, num_steps=2, method="heun")
+    torch.testing.assert_close(head.sample(c[1:2], noise=noise[1:2], num_steps=2, method="heun"), full[1:2])
+
+
+def test_trajectory_output():
+    head = make_head().eval()
+    out, traj = head.sample(torch.randn(2, 5), num_steps=4, return_trajectory=True)
+    assert traj.shape == (5, 2, 8, 3) and torch.equal(traj[-1], out)
+
+
+@pytest.mark.parametrize("schedule", ["linear", "curved"])
+def test_a_few_training_steps_lower_the_loss(schedule):
+    head = make_head(schedule=schedule, curvature_weight=0.1)
+    x, c = batch(32, seed=3)
+    x = x.cumsum(dim=1) * 0.3  # smooth chunks
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+
+    def eval_loss():
+        with torch.no_grad():
+            return head.compute_loss(x, c, generator=torch.Generator().manual_seed(0))[0].item()
+
+    before = eval_loss()
+    g = torch.Generator().manual_seed(1)
+    for _ in range(40):
+        loss, _ = head.compute_loss(x, c, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert eval_loss() < 0.8 * before
+
+
+def test_bad_inputs_raise():
+    head = make_head()
+    x, c = batch()
+    with pytest.raises(ValueError, match=r"actions must be \(B, H, A\)"):
+        head.compute_loss(x[:, :4], c)
+    with pytest.raises(ValueError, match="cond must be"):
+        head.compute_loss(x, c[:, :3])
+    bad = x.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="actions contains NaN"):
+        head.compute_loss(bad, c)
+    badc = c.clone()
+    badc[1, 2] = float("inf")
+    with pytest.raises(ValueError, match="cond contains NaN"):
+        head.sample(badc)
+    with pytest.raises(ValueError, match="noise must be"):
+        head.sample(c, noise=torch.zeros(6, 8, 4))
+    with pytest.raises(ValueError, match="reduction"):
+        head.compute_loss(x, c, reduction="sum")
+    for kw, match in [
+        ({"solver": "ab2"}, "solver"),
+        ({"time_sampling": "beta"}, "time_sampling"),
+        ({"curvature_weight": -1.0}, "curvature_weight"),
+        ({"schedule": "cosine"}, "schedule"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            make_head(**kw)
