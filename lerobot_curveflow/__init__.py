@@ -10,4 +10,6 @@ __version__ = "0.1.0"
 # --- registrations (each line imports one module that registers with LeRobot) ---
 from lerobot_curveflow import configuration_curveflow  # noqa: F401,E402  policy type 'curveflow'
 from lerobot_curveflow import processor_curveflow  # noqa: F401,E402  step 'curveflow_normalizer'
+from lerobot_curveflow.pointcloud import processor as _pc_processor  # noqa: F401,E402  'curveflow_depth_to_points'
+from lerobot_curveflow.envs import configs as _env_configs  # noqa: F401,E402  env type 'curveflow_fetch'
 # --- end registrations ---

@@ -158,8 +158,8 @@ class FetchPointCloudEnv(gym.Env):
             cy=cy,
             extrinsic=T.tolist(),
             depth_scale=depth_scale,
-            min_depth=0.05 / depth_scale,
-            max_depth=5.0 / depth_scale,
+            min_depth=0.05,
+            max_depth=5.0,
         )
 
     def render_depth(self) -> np.ndarray:

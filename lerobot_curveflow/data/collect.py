@@ -1,0 +1,230 @@
+"""Collect scripted-expert demonstrations on the Fetch point-cloud envs into a LeRobotDataset v3.
+
+    python -m lerobot_curveflow.data.collect --task push --episodes 100 --root <dir>
+
+Layouts (`--layout`):
+- `depth` (default): the camera's depth as a LeRobot depth-image feature
+  `observation.images.<camera>_depth` (float32 metres, lossless raw TIFF inside the parquet files,
+  `info.is_depth_map = true`); LeRobot returns it as (1, H, W) in millimetres. The step config that turns
+  it into points (intrinsics, extrinsic with depth_scale = 0.001 m/mm, crop, N) is written to
+  `<root>/meta/curveflow_pointcloud.json` (see `depth_to_points_step_from_dataset_meta`).
+- `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
+- `points_flat`: `observation.points_flat` (3N,) float32.
+Every layout also stores `observation.state` (8,), `action` (4,) and the task string.
+
+Episode i uses env seed `seed + i` (seeds of failed expert runs are skipped and listed in the meta JSON,
+so the dataset holds successful demonstrations only). lerobot-eval seeds from 1000 on: keep seeds apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+LAYOUTS = ("depth", "points", "points_flat")
+DEFAULT_LAYOUT = "depth"
+
+
+def dataset_features(*, layout: str, camera_key: str, image_size: int, num_points: int) -> dict:
+    """LeRobot feature dict for a layout (state, action, and the layout's observation key)."""
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
+    }
+    if layout == "depth":
+        features[camera_key] = {
+            "dtype": "image",
+            "shape": (image_size, image_size, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        }
+    elif layout == "points":
+        features["observation.points"] = {"dtype": "float32", "shape": (num_points, 3), "names": None}
+    elif layout == "points_flat":
+        features["observation.points_flat"] = {"dtype": "float32", "shape": (num_points * 3,), "names": None}
+    else:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got '{layout}'")
+    return features
+
+
+def collect(
+    *,
+    task: str = "push",
+    episodes: int = 100,
+    root: str | Path,
+    repo_id: str | None = None,
+    layout: str = DEFAULT_LAYOUT,
+    seed: int = 0,
+    max_steps: int = 50,
+    num_points: int = 512,
+    image_size: int = 128,
+    sector: str = "all",
+    camera_orbit_deg: float = 0.0,
+    overwrite: bool = False,
+    progress: bool = True,
+    max_failures: int | None = None,
+):
+    """Run the scripted expert for `episodes` successful episodes and write a LeRobotDataset v3 at `root`.
+
+    Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.envs.experts import make_expert
+    from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, TASK_STRINGS, FetchPointCloudEnv
+    from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
+
+    root = Path(root)
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
+        shutil.rmtree(root)
+    repo_id = repo_id or f"local/curveflow_fetch_{task}"
+    env = FetchPointCloudEnv(
+        task=task,
+        num_points=num_points,
+        image_size=image_size,
+        sector=sector,
+        camera_orbit_deg=camera_orbit_deg,
+        render_mode=None,
+    )
+    expert = make_expert(task)
+    # The dataset is read back in millimetres (LeRobot's default depth_output_unit).
+    spec_mm = env.camera_spec(depth_scale=1e-3)
+    camera_key = spec_mm.key
+    features = dataset_features(
+        layout=layout, camera_key=camera_key, image_size=image_size, num_points=num_points
+    )
+    ds = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=env.metadata["render_fps"],
+        features=features,
+        root=root,
+        robot_type="fetch",
+        use_videos=False,
+    )
+    max_failures = episodes if max_failures is None else max_failures
+    kept, failed, s = [], [], seed
+    bar = tqdm(total=episodes, desc=f"collect {task}", disable=not progress)
+    try:
+        while len(kept) < episodes:
+            obs, _ = env.reset(seed=s)
+            expert.reset()
+            success = False
+            for _ in range(max_steps):
+                action = expert(env.privileged_obs())
+                frame = {
+                    "observation.state": obs["agent_pos"].astype(np.float32),
+                    "action": action,
+                    "task": TASK_STRINGS[task],
+                }
+                if layout == "depth":
+                    frame[camera_key] = env.last_depth[..., None].astype(np.float32)
+                elif layout == "points":
+                    frame["observation.points"] = obs["points"]
+                else:
+                    frame["observation.points_flat"] = obs["points"].reshape(-1)
+                ds.add_frame(frame)
+                obs, _, _, _, info = env.step(action)
+                success = info["is_success"]
+            # Fetch's success is judged at the episode's end (the object must rest at the goal).
+            if success or max_steps < 50:
+                ds.save_episode()
+                kept.append(s)
+                bar.update(1)
+            else:
+                ds.clear_episode_buffer()
+                failed.append(s)
+                if len(failed) > max_failures:
+                    raise RuntimeError(f"expert failed on {len(failed)} seeds: {failed}")
+            s += 1
+    finally:
+        bar.close()
+        env.close()
+        ds.finalize()
+    step = DepthToPointsStep(
+        cameras=[spec_mm.to_dict()], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), num_points=num_points
+    )
+    meta_path = write_pointcloud_meta(root=root, step=step)
+    payload = json.loads(meta_path.read_text())
+    payload.update(
+        {
+            "layout": layout,
+            "task": task,
+            "seeds": kept,
+            "failed_seeds": failed,
+            "sector": sector,
+            "camera_orbit_deg": camera_orbit_deg,
+            "state_layout": ["position:3", "position:3", "scalar:2"],
+            "action_layout": ["vector:3", "scalar:1"],
+        }
+    )
+    meta_path.write_text(json.dumps(payload, indent=2))
+    return ds
+
+
+def make_tiny_dataset(
+    root: str | Path,
+    *,
+    task: str = "push",
+    episodes: int = 2,
+    max_steps: int = 10,
+    layout: str = DEFAULT_LAYOUT,
+    num_points: int = 512,
+    image_size: int = 128,
+):
+    """A small dataset for tests (default 2 episodes x 10 steps, seeds 0, 1); returns the LeRobotDataset."""
+    return collect(
+        task=task,
+        episodes=episodes,
+        root=root,
+        layout=layout,
+        max_steps=max_steps,
+        num_points=num_points,
+        image_size=image_size,
+        overwrite=True,
+        progress=False,
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="push", choices=["push", "pick_and_place", "reach"])
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--root", required=True)
+    p.add_argument("--repo-id", default=None)
+    p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=LAYOUTS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=50)
+    p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--sector", default="all", choices=["all", "train", "test"])
+    p.add_argument("--camera-orbit-deg", type=float, default=0.0)
+    p.add_argument("--overwrite", action="store_true")
+    a = p.parse_args(argv)
+    ds = collect(
+        task=a.task,
+        episodes=a.episodes,
+        root=a.root,
+        repo_id=a.repo_id,
+        layout=a.layout,
+        seed=a.seed,
+        max_steps=a.max_steps,
+        num_points=a.num_points,
+        image_size=a.image_size,
+        sector=a.sector,
+        camera_orbit_deg=a.camera_orbit_deg,
+        overwrite=a.overwrite,
+    )
+    print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
+
+
+if __name__ == "__main__":
+    main()

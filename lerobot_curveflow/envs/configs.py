@@ -1,0 +1,96 @@
+"""`--env.type=curveflow_fetch`: the Fetch point-cloud envs as a LeRobot EnvConfig for lerobot-eval.
+
+The env outputs `agent_pos` -> `observation.state` (8,) and `points` -> `observation.points` (N, 3)
+directly (computed with the same DepthToPointsStep code the policy preprocessor runs on depth datasets);
+the preprocessor's `curveflow_depth_to_points` step passes points through unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+from .fetch import MAX_EPISODE_STEPS, SECTORS, TASKS
+
+ENV_TYPE = "curveflow_fetch"
+
+
+@EnvConfig.register_subclass(ENV_TYPE)
+@dataclass
+class CurveFlowFetchEnvConfig(EnvConfig):
+    """Fetch Push / PickAndPlace / Reach with point clouds; variants as options (see envs/fetch.py)."""
+
+    task: str | None = "push"
+    fps: int = 25
+    episode_length: int = MAX_EPISODE_STEPS
+    num_points: int = 512
+    image_size: int = 128
+    camera: str = "external_camera_0"
+    camera_orbit_deg: float = 0.0
+    sector: str = "all"
+    noise_std: float = 0.0
+    drop_fraction: float = 0.0
+    perturb_every: int = 2
+    perturb_phase: int = 1
+    render_mode: str = "rgb_array"
+    render_size: int = 256
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            "action": "action",
+            "agent_pos": "observation.state",
+            "points": "observation.points",
+        }
+    )
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"--env.task must be one of {sorted(TASKS)}, got '{self.task}'")
+        if self.sector not in SECTORS:
+            raise ValueError(f"--env.sector must be one of {sorted(SECTORS)}, got '{self.sector}'")
+        self.features = {
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+            "points": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3)),
+        }
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "task": self.task,
+            "num_points": self.num_points,
+            "image_size": self.image_size,
+            "camera": self.camera,
+            "camera_orbit_deg": self.camera_orbit_deg,
+            "sector": self.sector,
+            "noise_std": self.noise_std,
+            "drop_fraction": self.drop_fraction,
+            "perturb_every": self.perturb_every,
+            "perturb_phase": self.perturb_phase,
+            "render_mode": self.render_mode,
+            "render_size": self.render_size,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def make_env(self) -> gym.Env:
+        """One TimeLimit-wrapped FetchPointCloudEnv with this config."""
+        from .fetch import make_fetch_env
+
+        return make_fetch_env(**self.gym_kwargs)
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        from gymnasium.vector import AutoresetMode
+
+        make_one = self.make_env
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(
+                [make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver"
+            )
+        else:
+            vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+        return {ENV_TYPE: {0: vec}}
