@@ -240,7 +240,38 @@ def make_curveflow_pre_post_processors(
 
 
 def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
-    """The depth -> points step, when the policy's inputs are depth images (filled in with the data side)."""
+    """The ``curveflow_depth_to_points`` step, when the policy's inputs are depth images.
+
+    Its camera parameters come from the training dataset (``meta/curveflow_pointcloud.json``, written by the
+    collectors), found through the dataset metadata that ``make_policy`` attaches to the config. Once saved,
+    the step's config lives in ``policy_preprocessor.json`` and loading a checkpoint needs no dataset.
+    """
     if not config.depth_features:
         return []
-    raise NotImplementedError("depth inputs are wired in with the point-cloud processor step")
+    from lerobot_curveflow.pointcloud.processor import (
+        DATASET_POINTCLOUD_META,
+        depth_to_points_step_from_dataset_meta,
+    )
+
+    meta = getattr(config, "_runtime_dataset_meta", None)
+    step = (
+        depth_to_points_step_from_dataset_meta(meta, num_points=config.num_points)
+        if meta is not None
+        else None
+    )
+    if step is None:
+        raise ValueError(
+            f"The inputs {sorted(config.depth_features)} are depth images, but no camera parameters were found: "
+            f"the dataset needs '{DATASET_POINTCLOUD_META}' (written by lerobot_curveflow's collectors)"
+            + (
+                f"; looked in {getattr(meta, 'root', meta)}."
+                if meta is not None
+                else "; no dataset was given."
+            )
+        )
+    missing = sorted(set(config.depth_features) - set(step.camera_keys))
+    if missing:
+        raise ValueError(
+            f"Depth inputs {missing} have no camera in '{DATASET_POINTCLOUD_META}' ({step.camera_keys})."
+        )
+    return [step]
