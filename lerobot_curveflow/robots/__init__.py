@@ -1,0 +1,1 @@
+"""Robots that run CurveFlow policies through LeRobot's ``Robot`` interface."""

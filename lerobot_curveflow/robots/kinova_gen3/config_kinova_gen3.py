@@ -1,0 +1,214 @@
+"""Configuration of the Kinova Gen3 robot (registered with LeRobot as ``kinova_gen3``).
+
+Cheap to import (no MuJoCo, no Kortex): the policy distribution imports it at package import so that
+``lerobot-rollout --robot.type=kinova_gen3`` resolves with no extra flag.
+
+Frames and units: positions in metres in the robot BASE frame (x forward, z up, origin at the base
+mounting plate = table surface in the twin), joint angles in radians, the gripper as an opening fraction
+in [0, 1] (1 = fully open, 85 mm on a 2F-85). The camera extrinsic ``camera_to_base`` is the 4x4
+row-major transform of the OpenCV optical frame (x right, y down, z forward) into the base frame, and the
+intrinsics are OpenCV pinhole values in pixels (pixel (0, 0) centred at (0, 0)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from lerobot.cameras import CameraConfig
+from lerobot.robots.config import RobotConfig
+
+BACKENDS = ("twin", "kortex")
+# Kortex "Home" pose of the 7-DoF arm (degrees), as in Kinova's user guide.
+KORTEX_HOME_DEG = (0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0)
+
+
+def look_at_camera_to_base(
+    *, position: tuple[float, float, float], target: tuple[float, float, float]
+) -> np.ndarray:
+    """4x4 camera-to-base transform of an OpenCV optical frame at ``position`` looking at ``target``.
+
+    The image "up" is the base +z projected on the image plane (so the horizon is level).
+    """
+    p = np.asarray(position, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - p
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("camera looks straight up or down: choose a target that is not below it")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    tf = np.eye(4)
+    tf[:3, :3] = np.stack([x, y, z], axis=1)
+    tf[:3, 3] = p
+    return tf
+
+
+@dataclass(kw_only=True)
+class KinovaGen3CameraConfig:
+    """The eye-to-hand depth camera: stream size, pinhole intrinsics and camera-to-base extrinsic.
+
+    ``fx, fy, cx, cy`` and ``camera_to_base`` left unset are filled for the twin from
+    ``twin_fovy_deg`` / ``twin_position`` / ``twin_target`` (the twin renders exactly that camera); the
+    kortex backend requires them (from the RealSense factory intrinsics and your hand-eye calibration).
+    ``realsense`` configures LeRobot's ``intelrealsense`` camera for the real robot (``use_depth`` on).
+    """
+
+    name: str = "front"
+    width: int = 160
+    height: int = 120
+    fps: int = 30
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    # Metres per unit of the uint16 depth map (RealSense D4xx default 1 mm).
+    depth_scale: float = 0.001
+    # Depths beyond this (metres) are reported as 0 = invalid, as the RealSense does.
+    max_depth_m: float = 3.0
+    camera_to_base: list[float] | None = None
+    twin_fovy_deg: float = 58.0
+    twin_position: list[float] = field(default_factory=lambda: [1.25, 0.0, 0.85])
+    twin_target: list[float] = field(default_factory=lambda: [0.5, 0.0, 0.0])
+    realsense: CameraConfig | None = None
+
+    def fill_twin_defaults(self) -> None:
+        """Set unset intrinsics/extrinsic to the values the twin renders with."""
+        f = 0.5 * self.height / math.tan(math.radians(self.twin_fovy_deg) / 2.0)
+        self.fx = f if self.fx is None else self.fx
+        self.fy = f if self.fy is None else self.fy
+        # MuJoCo pixel centres sit at +0.5 from the image corner: OpenCV cx = W/2 - 0.5.
+        self.cx = self.width / 2.0 - 0.5 if self.cx is None else self.cx
+        self.cy = self.height / 2.0 - 0.5 if self.cy is None else self.cy
+        if self.camera_to_base is None:
+            tf = look_at_camera_to_base(position=tuple(self.twin_position), target=tuple(self.twin_target))
+            self.camera_to_base = [float(v) for v in tf.reshape(-1)]
+
+    def check_complete(self) -> None:
+        """Raise if an intrinsic or the extrinsic is missing or malformed."""
+        missing = [k for k in ("fx", "fy", "cx", "cy", "camera_to_base") if getattr(self, k) is None]
+        if missing:
+            raise ValueError(
+                f"kinova_gen3 camera '{self.name}': {missing} not set. The real robot needs the camera "
+                "intrinsics (RealSense factory values for the chosen stream) and the calibrated "
+                "camera-to-base extrinsic (--robot.camera.camera_to_base='[16 row-major values]')."
+            )
+        tf = self.camera_to_base_matrix()
+        rot = tf[:3, :3]
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+            raise ValueError(f"camera_to_base rotation is not a proper rotation: {rot.tolist()}")
+        if not np.allclose(tf[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError(f"camera_to_base last row must be [0, 0, 0, 1], got {tf[3].tolist()}")
+
+    def camera_to_base_matrix(self) -> np.ndarray:
+        """The extrinsic as a (4, 4) float64 array."""
+        if self.camera_to_base is None:
+            raise ValueError(f"camera '{self.name}' has no camera_to_base extrinsic")
+        vals = np.asarray(self.camera_to_base, dtype=np.float64)
+        if vals.shape != (16,):
+            raise ValueError(f"camera_to_base must hold 16 values (4x4 row-major), got {vals.shape[0]}")
+        return vals.reshape(4, 4)
+
+    def depth_to_points_spec(self, *, min_depth: float = 0.05) -> dict:
+        """This camera as a camera spec of the ``curveflow_depth_to_points`` processor step.
+
+        Keys: key (``observation.images.<name>_depth``), height, width, fx, fy, cx, cy, extrinsic (4x4
+        camera-to-base, OpenCV optical frame), depth_scale, min_depth, max_depth.
+        """
+        self.check_complete()
+        return {
+            "key": f"observation.images.{self.name}_depth",
+            "height": self.height,
+            "width": self.width,
+            "fx": float(self.fx),
+            "fy": float(self.fy),
+            "cx": float(self.cx),
+            "cy": float(self.cy),
+            "extrinsic": self.camera_to_base_matrix().tolist(),
+            "depth_scale": float(self.depth_scale),
+            "min_depth": float(min_depth),
+            "max_depth": float(self.max_depth_m),
+        }
+
+    def intrinsics_matrix(self) -> np.ndarray:
+        """OpenCV camera matrix K (3, 3)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@RobotConfig.register_subclass("kinova_gen3")
+@dataclass(kw_only=True)
+class KinovaGen3Config(RobotConfig):
+    """Kinova Gen3 7-DoF + Robotiq 2F-85 + eye-to-hand depth camera, real (Kortex) or MuJoCo twin."""
+
+    backend: str = "twin"
+    # Control rate of the arm server: one end-effector target per period (the paper's 20 Hz).
+    fps: int = 20
+
+    # --- real arm (Kortex API over TCP); factory defaults of the Gen3 ---
+    ip: str = "192.168.1.10"
+    port: int = 10000
+    username: str = "admin"
+    password: str = "admin"
+    session_timeout_ms: int = 60000
+    connection_timeout_ms: int = 2000
+    # Proportional gain (1/s) of the Cartesian servo that turns pose targets into twist commands.
+    servo_gain: float = 4.0
+
+    # --- safety ---
+    workspace_min: list[float] = field(default_factory=lambda: [0.20, -0.45, 0.01])
+    workspace_max: list[float] = field(default_factory=lambda: [0.80, 0.45, 0.55])
+    # Largest angle between the tool approach axis and straight down.
+    max_tilt_deg: float = 60.0
+    # Per command, relative to the measured pose.
+    max_position_step_m: float = 0.05
+    max_rotation_step_deg: float = 20.0
+    # While executing.
+    max_ee_speed_m_s: float = 0.25
+    max_ee_angular_speed_deg_s: float = 90.0
+    gripper_min: float = 0.0
+    gripper_max: float = 1.0
+    # No command for this many periods -> the arm stops.
+    watchdog_periods: int = 5
+    home_joints_deg: list[float] = field(default_factory=lambda: list(KORTEX_HOME_DEG))
+    # Move to home_joints_deg on connect (the twin always starts there).
+    home_on_connect: bool = False
+
+    # --- twin ---
+    # True: the simulation follows the wall clock (lerobot-rollout); False: one period per send_action.
+    twin_realtime: bool = True
+    twin_seed: int = 0
+    twin_timestep: float = 0.002
+
+    camera: KinovaGen3CameraConfig = field(default_factory=KinovaGen3CameraConfig)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.backend not in BACKENDS:
+            raise ValueError(f"kinova_gen3 backend must be one of {BACKENDS}, got '{self.backend}'")
+        if self.fps <= 0:
+            raise ValueError(f"fps must be positive, got {self.fps}")
+        if len(self.home_joints_deg) != 7:
+            raise ValueError(f"home_joints_deg needs 7 values, got {len(self.home_joints_deg)}")
+        if self.backend == "twin":
+            self.camera.fill_twin_defaults()
+        self.camera.check_complete()
+        self.safety_limits()  # validates the box, steps and gripper range
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.fps
+
+    def safety_limits(self):
+        """The :class:`~.safety.SafetyLimits` these settings define."""
+        from .safety import SafetyLimits
+
+        return SafetyLimits(
+            workspace_min=np.asarray(self.workspace_min),
+            workspace_max=np.asarray(self.workspace_max),
+            max_tilt=math.radians(self.max_tilt_deg),
+            max_position_step=self.max_position_step_m,
+            max_rotation_step=math.radians(self.max_rotation_step_deg),
+            gripper_min=self.gripper_min,
+            gripper_max=self.gripper_max,
+        )

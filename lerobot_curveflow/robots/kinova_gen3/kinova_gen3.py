@@ -1,0 +1,320 @@
+"""Kinova Gen3 7-DoF + 2F-85 + eye-to-hand depth camera as a LeRobot ``Robot`` (real arm or MuJoCo twin).
+
+Observation (all scalars ``*.pos`` so that ``lerobot-rollout`` keeps them, plus the camera):
+``ee.x.pos, ee.y.pos, ee.z.pos`` (tool centre point, m, base frame), ``ee.r6_0.pos .. ee.r6_5.pos``
+(6-D rotation = first two columns of the tool rotation matrix), ``gripper.pos`` (opening fraction, 1 =
+open), ``joint_1.pos .. joint_7.pos`` (rad), ``<camera>`` RGB uint8 (H, W, 3) and ``<camera>_depth``
+uint16 (H, W, 1) in ``camera.depth_scale`` units. ``observation.state`` therefore is, in this order:
+[ee xyz (3), ee rotation6d (6), gripper (1), joints (7)] = 17 values.
+Action: the absolute tool pose target and gripper, ``ee.x.pos .. ee.r6_5.pos, gripper.pos`` (10 values,
+the policy's ``action_layout = ["position:3", "rotation6d:6", "scalar:1"]``).
+
+Every action goes through the safety layer (safety.py); ``send_action`` returns what was actually sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from lerobot.robots.robot import Robot
+
+from .backend import ArmBackend, ArmConnectionError, ArmFaultError, KinovaGen3Error
+from .config_kinova_gen3 import KinovaGen3Config
+from .safety import UnsafeActionError, Watchdog, make_safe, rotation_from_6d, rotation_to_6d
+
+logger = logging.getLogger(__name__)
+
+EE_POSITION_KEYS = ("ee.x.pos", "ee.y.pos", "ee.z.pos")
+EE_ROTATION_KEYS = tuple(f"ee.r6_{i}.pos" for i in range(6))
+GRIPPER_KEY = "gripper.pos"
+JOINT_KEYS = tuple(f"joint_{i + 1}.pos" for i in range(7))
+ACTION_KEYS = (*EE_POSITION_KEYS, *EE_ROTATION_KEYS, GRIPPER_KEY)
+STATE_KEYS = (*ACTION_KEYS, *JOINT_KEYS)
+ACTION_LAYOUT = ["position:3", "rotation6d:6", "scalar:1"]
+STATE_LAYOUT = ["position:3", "rotation6d:6", "scalar:1", "scalar:7"]
+
+
+def make_backend(config: KinovaGen3Config) -> ArmBackend:
+    """The backend named by ``config.backend`` (imports MuJoCo or kortex_api only here)."""
+    if config.backend == "twin":
+        from .twin import KinovaTwin
+
+        return KinovaTwin(config)
+    from .kortex_backend import KortexBackend
+
+    return KortexBackend(config)
+
+
+class KinovaGen3(Robot):
+    """LeRobot robot for the Kinova Gen3 (see module docstring for features and units)."""
+
+    config_class = KinovaGen3Config
+    name = "kinova_gen3"
+
+    def __init__(self, config: KinovaGen3Config):
+        super().__init__(config)
+        self.config = config
+        self.limits = config.safety_limits()
+        self.backend: ArmBackend | None = None
+        self._connected = False
+        self._lock = threading.RLock()
+        self._error: KinovaGen3Error | None = None
+        self._clock = time.monotonic
+        self.watchdog = Watchdog(periods=config.watchdog_periods, period_s=config.period_s)
+        self.last_clamps: dict[str, str] = {}
+        self.safety_events: list[str] = []
+        self._supervisor: threading.Thread | None = None
+        self._stop_supervisor = threading.Event()
+
+    # --- features ---
+    @cached_property
+    def observation_features(self) -> dict[str, type | tuple]:
+        cam = self.config.camera
+        feats: dict[str, type | tuple] = dict.fromkeys(STATE_KEYS, float)
+        feats[cam.name] = (cam.height, cam.width, 3)
+        feats[f"{cam.name}_depth"] = (cam.height, cam.width, 1)
+        return feats
+
+    @cached_property
+    def action_features(self) -> dict[str, type]:
+        return dict.fromkeys(ACTION_KEYS, float)
+
+    @property
+    def cameras(self) -> dict[str, Any]:
+        return {self.config.camera.name: self.config.camera}
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:
+        """Nothing to calibrate: Kinova actuators have absolute encoders (hand-eye calibration is config)."""
+
+    def configure(self) -> None:
+        """Backend-specific one-time setup happens in ``connect`` (servoing mode, gripper, camera)."""
+
+    # --- connection ---
+    def connect(self, calibrate: bool = True) -> None:
+        if self._connected:
+            raise KinovaGen3Error(f"{self} is already connected")
+        with self._lock:
+            if self.backend is None:
+                self.backend = make_backend(self.config)
+            self.backend.connect()
+            self._connected = True
+            self._error = None
+            if self.config.home_on_connect:
+                self.backend.move_joints(np.radians(self.config.home_joints_deg))
+            self.backend.stop()
+            self.watchdog = Watchdog(periods=self.config.watchdog_periods, period_s=self.config.period_s)
+            if self.config.backend == "twin" and not self.config.twin_realtime:
+                twin = self.backend
+                self._clock = lambda: twin.sim_time  # the synchronous twin's clock is simulated time
+        self._stop_supervisor.clear()
+        self._supervisor = threading.Thread(
+            target=self._supervise, name="kinova_gen3_supervisor", daemon=True
+        )
+        self._supervisor.start()
+        logger.info("%s connected (backend=%s)", self, self.config.backend)
+
+    def disconnect(self) -> None:
+        """Stop the arm, then close the session. Safe to call after a fault or a lost connection."""
+        self._stop_supervisor.set()
+        if self._supervisor is not None and self._supervisor is not threading.current_thread():
+            self._supervisor.join(timeout=2.0)
+        self._supervisor = None
+        with self._lock:
+            if self.backend is not None:
+                self.backend.stop()
+                self.backend.close()
+            self._connected = False
+        logger.info("%s disconnected (arm stopped)", self)
+
+    # --- supervision ---
+    def _supervise(self) -> None:
+        period = self.config.period_s
+        while not self._stop_supervisor.wait(period):
+            try:
+                self.poll()
+            except Exception as e:  # the next get_observation/send_action raises it
+                logger.error("kinova_gen3 supervisor: %s", e)
+
+    def poll(self) -> None:
+        """Advance the real-time twin, check the watchdog (the supervisor thread calls this every period)."""
+        with self._lock:
+            if not self._connected or self.backend is None:
+                return
+            if self._error is None:
+                try:
+                    self.backend.tick()
+                except KinovaGen3Error as e:
+                    self._fail(e)
+                    return
+            if self.watchdog.check(self._clock()):
+                self.backend.stop()
+                msg = (
+                    f"watchdog: no command for {self.config.watchdog_periods} periods "
+                    f"({self.watchdog.timeout_s:.3f} s): arm stopped"
+                )
+                self.safety_events.append(msg)
+                logger.warning(msg)
+
+    def _fail(self, err: KinovaGen3Error) -> KinovaGen3Error:
+        """Stop the arm and keep a clear error for every later call."""
+        if self.backend is not None:
+            self.backend.stop()
+        if isinstance(err, ArmConnectionError):
+            self._connected = False
+            wrapped: KinovaGen3Error = ArmConnectionError(
+                f"kinova_gen3: connection to the arm lost ({err}). The arm was told to stop (on a real "
+                "Gen3 the session timeout stops it too). Check the network/E-stop, then disconnect() and "
+                "connect() again."
+            )
+        else:
+            wrapped = ArmFaultError(
+                f"kinova_gen3: arm fault ({err}). The arm is stopped. Fix the cause, then call "
+                "clear_fault() (or clear it in the Kortex web app) before sending actions again."
+            )
+        self._error = wrapped
+        self.safety_events.append(str(wrapped))
+        logger.error(str(wrapped))
+        return wrapped
+
+    def _ensure_ok(self) -> ArmBackend:
+        if self._error is not None:
+            raise self._error
+        if not self._connected or self.backend is None:
+            raise KinovaGen3Error(f"{self} is not connected: call connect() first")
+        return self.backend
+
+    def clear_fault(self) -> None:
+        """Clear an arm fault (not a lost connection: reconnect for that)."""
+        with self._lock:
+            if isinstance(self._error, ArmConnectionError) or self.backend is None:
+                raise KinovaGen3Error("kinova_gen3: cannot clear a fault without a connection: reconnect")
+            self.backend.clear_fault()
+            self.backend.stop()
+            self._error = None
+
+    # --- I/O ---
+    def get_observation(self) -> dict[str, Any]:
+        with self._lock:
+            backend = self._ensure_ok()
+            try:
+                backend.tick()
+                state = backend.read_state()
+                rgb, depth = backend.read_camera()
+            except KinovaGen3Error as e:
+                raise self._fail(e) from e
+        obs: dict[str, Any] = {}
+        for k, v in zip(EE_POSITION_KEYS, state.position):
+            obs[k] = float(v)
+        for k, v in zip(EE_ROTATION_KEYS, rotation_to_6d(state.rotation)):
+            obs[k] = float(v)
+        obs[GRIPPER_KEY] = float(state.gripper)
+        for k, v in zip(JOINT_KEYS, state.joints):
+            obs[k] = float(v)
+        cam = self.config.camera
+        obs[cam.name] = rgb
+        obs[f"{cam.name}_depth"] = depth
+        return obs
+
+    def _parse_action(self, action: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
+        missing = [k for k in ACTION_KEYS if k not in action]
+        if missing:
+            raise UnsafeActionError(
+                f"kinova_gen3: action is missing key(s) {missing}; expected {list(ACTION_KEYS)}"
+            )
+        unknown = [k for k in action if k not in ACTION_KEYS and k not in self.observation_features]
+        if unknown:
+            raise UnsafeActionError(
+                f"kinova_gen3: unknown action key(s) {unknown}; expected {list(ACTION_KEYS)}"
+            )
+        values = {}
+        bad = []
+        for k in ACTION_KEYS:
+            try:
+                v = float(np.asarray(action[k], dtype=np.float64).reshape(()))
+            except (TypeError, ValueError) as e:
+                raise UnsafeActionError(f"kinova_gen3: action['{k}'] is not a scalar number ({e})") from e
+            if not math.isfinite(v):
+                bad.append(f"{k}={v}")
+            values[k] = v
+        if bad:
+            raise UnsafeActionError(f"kinova_gen3: non-finite action value(s) {bad}: rejected, arm holds")
+        pos = np.array([values[k] for k in EE_POSITION_KEYS])
+        try:
+            rot = rotation_from_6d(np.array([values[k] for k in EE_ROTATION_KEYS]))
+        except UnsafeActionError as e:
+            raise UnsafeActionError(f"kinova_gen3: action keys {list(EE_ROTATION_KEYS)}: {e}") from e
+        return pos, rot, values[GRIPPER_KEY]
+
+    def send_action(self, action: dict[str, Any]) -> dict[str, float]:
+        """Validate, make safe and send a tool pose target; returns the values actually sent.
+
+        A NaN/inf value, a missing key or a degenerate rotation raises :class:`UnsafeActionError`
+        naming the key, after stopping the arm where it is (it holds its pose).
+        """
+        with self._lock:
+            backend = self._ensure_ok()
+            try:
+                pos, rot, grip = self._parse_action(action)
+            except UnsafeActionError:
+                backend.stop()
+                self.safety_events.append("rejected action: arm holds")
+                raise
+            try:
+                backend.tick()
+                state = backend.read_state()
+                safe = make_safe(
+                    position=pos,
+                    rotation=rot,
+                    gripper=grip,
+                    current_position=state.position,
+                    current_rotation=state.rotation,
+                    limits=self.limits,
+                )
+                backend.command_pose(
+                    position=safe.position,
+                    rotation=safe.rotation,
+                    gripper=safe.gripper,
+                    max_speed=self.config.max_ee_speed_m_s,
+                    max_angular_speed=math.radians(self.config.max_ee_angular_speed_deg_s),
+                )
+            except KinovaGen3Error as e:
+                raise self._fail(e) from e
+            self.watchdog.arm(self._clock())
+            self.last_clamps = safe.clamps
+            if safe.clamps:
+                logger.warning("kinova_gen3 safety clamp: %s", "; ".join(safe.clamps.values()))
+            if not self.config.twin_realtime and self.config.backend == "twin":
+                backend.step_period()  # synchronous twin: one period per command
+        sent = dict(zip(EE_POSITION_KEYS, map(float, safe.position)))
+        sent.update(zip(EE_ROTATION_KEYS, map(float, rotation_to_6d(safe.rotation))))
+        sent[GRIPPER_KEY] = float(safe.gripper)
+        return sent
+
+    # --- twin helpers (tests, collector) ---
+    def advance_twin(self, periods: int) -> None:
+        """Synchronous twin: let ``periods`` control periods pass without a command (watchdog included)."""
+        if self.config.backend != "twin" or self.config.twin_realtime:
+            raise KinovaGen3Error("advance_twin() needs backend='twin' with twin_realtime=False")
+        for _ in range(periods):
+            with self._lock:
+                self._ensure_ok()
+                self.backend.step_period()
+            self.poll()
+
+    def depth_to_points_camera_spec(self) -> dict[str, Any]:
+        """This robot's camera as a ``curveflow_depth_to_points`` camera spec (see the config)."""
+        return self.config.camera.depth_to_points_spec()

@@ -1,0 +1,305 @@
+"""MuJoCo twin of the Kinova Gen3 behind the same backend interface as the real arm.
+
+Motion model (mirrors an arm server that executes end-effector targets): every control period the
+servo setpoint moves towards the latest safe target at most ``max_speed * dt`` (and the angular
+limit), inverse kinematics (mink, differential IK with joint limits) turns that setpoint into joint
+targets, and joint position actuators track them over the physics substeps (bodies gravity-compensated).
+``stop()`` freezes the setpoint at the measured pose. Faults and connection loss can be injected.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mink  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState  # noqa: E402
+from .config_kinova_gen3 import KinovaGen3Config  # noqa: E402
+from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step  # noqa: E402
+from .task import SortLayout, part_in_bin, sample_layout  # noqa: E402
+from .twin_model import (  # noqa: E402
+    FINGER_JOINTS,
+    FINGER_TRAVEL,
+    JOINT_NAMES,
+    TCP_SITE,
+    arm_xml,
+    scene_xml,
+)
+
+# Tool pointing straight down, fingers closing along the base y axis.
+DOWN_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+# Joint angles (deg) of the twin's start pose: TCP at (0.45, 0, 0.30) pointing down with DOWN_ROTATION
+# (a coarse FK grid search over joints 2, 4, 6, refined with the IK below).
+READY_JOINTS_DEG = (0.149, 20.745, 180.032, -86.049, -0.012, -73.205, 0.183)
+MAX_CATCH_UP_PERIODS = 5
+
+
+class InverseKinematics:
+    """Differential IK (mink 1.3) of the TCP site on the arm-only model, joint limits enforced."""
+
+    def __init__(self, *, posture: np.ndarray, iterations: int = 15):
+        self.model = mujoco.MjModel.from_xml_string(arm_xml())
+        self.configuration = mink.Configuration(self.model)
+        self.frame = mink.FrameTask(
+            TCP_SITE, "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-4
+        )
+        self.posture = mink.PostureTask(self.model, cost=1e-3)
+        self.posture.set_target(np.asarray(posture, dtype=np.float64))
+        self.limits = [mink.ConfigurationLimit(self.model)]
+        self.iterations = iterations
+
+    def solve(self, *, q_start: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """Joint angles (7,) that put the TCP at ``position`` (3,) with ``rotation`` (3, 3)."""
+        self.configuration.update(np.asarray(q_start, dtype=np.float64))
+        target = mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rotation), position)
+        self.frame.set_target(target)
+        dt = 0.1
+        for _ in range(self.iterations):
+            err = self.frame.compute_error(self.configuration)
+            if np.linalg.norm(err[:3]) < 2e-5 and np.linalg.norm(err[3:]) < 2e-4:
+                break
+            vel = mink.solve_ik(
+                self.configuration, [self.frame, self.posture], dt, "daqp", damping=1e-4, limits=self.limits
+            )
+            self.configuration.integrate_inplace(vel, dt)
+        return self.configuration.q.copy()
+
+
+class KinovaTwin(ArmBackend):
+    """The simulated Gen3 with its depth camera and the sorting task."""
+
+    def __init__(self, config: KinovaGen3Config):
+        self.config = config
+        cam = config.camera
+        self.model = mujoco.MjModel.from_xml_string(
+            scene_xml(
+                camera_to_base=cam.camera_to_base_matrix(),
+                camera_name=cam.name,
+                fovy_deg=cam.twin_fovy_deg,
+                width=cam.width,
+                height=cam.height,
+                timestep=config.twin_timestep,
+            )
+        )
+        self.data = mujoco.MjData(self.model)
+        self.substeps = max(1, round(config.period_s / self.model.opt.timestep))
+        self.period_s = self.substeps * self.model.opt.timestep
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._dadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._fadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINTS])
+        self._act = np.array([self.model.actuator(f"act_{n}").id for n in JOINT_NAMES])
+        self._fact = np.array([self.model.actuator(f"act_{n}").id for n in FINGER_JOINTS])
+        self._site = self.model.site(TCP_SITE).id
+        self._part_q = self.model.joint("part_free").qposadr[0]
+        self._part_d = self.model.joint("part_free").dofadr[0]
+        self._bin = self.model.body("bin").id
+        self.ready_joints = np.radians(READY_JOINTS_DEG)
+        self.ik = InverseKinematics(posture=self.ready_joints)
+        self.rng = np.random.default_rng(config.twin_seed)
+        self.renderer: mujoco.Renderer | None = None
+        self.connected = False
+        self.fault: str | None = None
+        self.connection_lost = False
+        self.stopped = True
+        self.layout: SortLayout | None = None
+        self._target_pos = np.zeros(3)
+        self._target_rot = np.eye(3)
+        self._servo_pos = np.zeros(3)
+        self._servo_rot = np.eye(3)
+        self._max_speed = config.max_ee_speed_m_s
+        self._max_ang = np.radians(config.max_ee_angular_speed_deg_s)
+        self._q_set = self.ready_joints.copy()
+        self._wall0 = 0.0
+        self._periods_done = 0
+        self.reset()
+
+    # --- task / episode ---
+    def reset(self, *, seed: int | None = None, layout: SortLayout | None = None) -> SortLayout:
+        """Arm at the ready pose, gripper open, a new random (or given) layout; clock restarted."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.layout = layout if layout is not None else sample_layout(self.rng)
+        self.model.body_pos[self._bin] = self.layout.bin_position
+        yaw = self.layout.part_yaw
+        self.data.qpos[self._part_q : self._part_q + 3] = self.layout.part_position
+        self.data.qpos[self._part_q + 3 : self._part_q + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        self._set_joints(self.ready_joints)
+        self.data.qpos[self._fadr] = FINGER_TRAVEL
+        self.data.ctrl[self._fact] = FINGER_TRAVEL
+        mujoco.mj_forward(self.model, self.data)
+        self.stop()
+        self._wall0 = time.monotonic()
+        self._periods_done = 0
+        return self.layout
+
+    def _set_joints(self, q: np.ndarray) -> None:
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[self._dadr] = 0.0
+        self.data.ctrl[self._act] = q
+        self._q_set = np.array(q, dtype=np.float64)
+
+    def part_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Part centre (3,) and rotation (3, 3) in the base frame."""
+        pos = self.data.qpos[self._part_q : self._part_q + 3].copy()
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, self.data.qpos[self._part_q + 3 : self._part_q + 7])
+        return pos, rot.reshape(3, 3)
+
+    def bin_position(self) -> np.ndarray:
+        return self.model.body_pos[self._bin].copy()
+
+    def is_success(self) -> bool:
+        return part_in_bin(part_position=self.part_pose()[0], bin_position=self.bin_position())
+
+    @property
+    def sim_time(self) -> float:
+        return float(self.data.time)
+
+    # --- backend interface ---
+    def connect(self) -> None:
+        if self.connection_lost:
+            raise ArmConnectionError("twin: connection is marked lost (call restore_connection())")
+        self.connected = True
+
+    def _check(self) -> None:
+        if self.connection_lost:
+            raise ArmConnectionError("twin: connection to the arm lost (injected)")
+        if not self.connected:
+            raise ArmConnectionError("twin: not connected")
+        if self.fault is not None:
+            raise ArmFaultError(f"twin: arm in fault: {self.fault}")
+
+    def measured_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.site_xpos[self._site].copy(), self.data.site_xmat[self._site].reshape(3, 3).copy()
+
+    def read_state(self) -> ArmState:
+        self._check()
+        pos, rot = self.measured_pose()
+        opening = float(np.sum(self.data.qpos[self._fadr]) / (2 * FINGER_TRAVEL))
+        return ArmState(joints=self.data.qpos[self._qadr].copy(), position=pos, rotation=rot, gripper=opening)
+
+    def read_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        self._check()
+        cam = self.config.camera
+        if self.renderer is None:
+            self.renderer = mujoco.Renderer(self.model, cam.height, cam.width)
+        r = self.renderer
+        r.update_scene(self.data, camera=cam.name)
+        rgb = r.render().copy()
+        r.enable_depth_rendering()
+        r.update_scene(self.data, camera=cam.name)
+        depth_m = r.render().copy()
+        r.disable_depth_rendering()
+        depth_m[(depth_m >= cam.max_depth_m) | ~np.isfinite(depth_m)] = 0.0
+        depth = np.round(depth_m / cam.depth_scale)
+        depth = np.clip(depth, 0, np.iinfo(np.uint16).max).astype(np.uint16)[..., None]
+        return rgb, depth
+
+    def command_pose(
+        self,
+        *,
+        position: np.ndarray,
+        rotation: np.ndarray,
+        gripper: float,
+        max_speed: float,
+        max_angular_speed: float,
+    ) -> None:
+        self._check()
+        self._target_pos = np.array(position, dtype=np.float64)
+        self._target_rot = np.array(rotation, dtype=np.float64)
+        self._max_speed = max_speed
+        self._max_ang = max_angular_speed
+        self.data.ctrl[self._fact] = float(np.clip(gripper, 0.0, 1.0)) * FINGER_TRAVEL
+        self.stopped = False
+
+    def move_joints(self, joints: np.ndarray) -> None:
+        self._check()
+        self._set_joints(np.asarray(joints, dtype=np.float64))
+        mujoco.mj_forward(self.model, self.data)
+        self.stop()
+
+    def stop(self) -> None:
+        """Freeze the servo at the measured pose and the joint targets at the measured joints."""
+        pos, rot = self.measured_pose()
+        self._target_pos, self._target_rot = pos, rot
+        self._servo_pos, self._servo_rot = pos.copy(), rot.copy()
+        self._q_set = self.data.qpos[self._qadr].copy()
+        self.data.ctrl[self._act] = self._q_set
+        self.stopped = True
+
+    def clear_fault(self) -> None:
+        if self.connection_lost:
+            raise ArmConnectionError("twin: cannot clear a fault without a connection")
+        self.fault = None
+
+    def close(self) -> None:
+        self.stop()
+        self.connected = False
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+    def tick(self) -> None:
+        """Real-time mode: advance the simulation to the wall clock (at most a few periods at once)."""
+        if not self.config.twin_realtime or not self.connected or self.connection_lost:
+            return
+        due = int((time.monotonic() - self._wall0) / self.period_s) - self._periods_done
+        if due > MAX_CATCH_UP_PERIODS:  # the process stalled: do not replay the backlog
+            self._periods_done += due - MAX_CATCH_UP_PERIODS
+            due = MAX_CATCH_UP_PERIODS
+        for _ in range(max(0, due)):
+            self.step_period()
+
+    # --- simulation ---
+    def step_period(self) -> None:
+        """One control period: move the servo setpoint, solve IK, track it over the substeps."""
+        self._periods_done += 1
+        q_prev = self._q_set.copy()
+        if not self.stopped:
+            self._servo_pos, _ = limit_position_step(
+                self._target_pos, self._servo_pos, max_step=self._max_speed * self.period_s
+            )
+            self._servo_rot, _ = limit_rotation_step(
+                self._target_rot, self._servo_rot, max_angle=self._max_ang * self.period_s
+            )
+            # Re-orthonormalise against drift of repeated products.
+            u, _, vt = np.linalg.svd(self._servo_rot)
+            self._servo_rot = u @ vt
+            self._q_set = self.ik.solve(q_start=q_prev, position=self._servo_pos, rotation=self._servo_rot)
+        if self.fault is not None or self.connection_lost:
+            # A faulted arm (or one whose session dropped) brakes where it is.
+            self.stop()
+            q_prev = self._q_set.copy()
+        for k in range(1, self.substeps + 1):
+            self.data.ctrl[self._act] = q_prev + (self._q_set - q_prev) * (k / self.substeps)
+            mujoco.mj_step(self.model, self.data)
+
+    def advance(self, periods: int) -> None:
+        """Simulate ``periods`` control periods with the current target (tests, collector)."""
+        for _ in range(periods):
+            self.step_period()
+
+    def ee_speed(self) -> float:
+        """Linear speed (m/s) of the TCP."""
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site, vel, 0)
+        return float(np.linalg.norm(vel[3:]))
+
+    # --- failure injection (tests) ---
+    def inject_fault(self, message: str) -> None:
+        self.fault = message
+
+    def inject_connection_loss(self) -> None:
+        self.connection_lost = True
+
+    def restore_connection(self) -> None:
+        self.connection_lost = False
+
+
+__all__ = ["DOWN_ROTATION", "InverseKinematics", "KinovaTwin", "axis_angle_matrix"]
