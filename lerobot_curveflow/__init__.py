@@ -12,4 +12,5 @@ from lerobot_curveflow import configuration_curveflow  # noqa: F401,E402  policy
 from lerobot_curveflow import processor_curveflow  # noqa: F401,E402  step 'curveflow_normalizer'
 from lerobot_curveflow.pointcloud import processor as _pc_processor  # noqa: F401,E402  'curveflow_depth_to_points'
 from lerobot_curveflow.envs import configs as _env_configs  # noqa: F401,E402  env type 'curveflow_fetch'
+from lerobot_curveflow.robots import kinova_gen3 as _kinova_gen3  # noqa: F401,E402  robot type 'kinova_gen3'
 # --- end registrations ---
