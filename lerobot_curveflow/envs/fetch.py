@@ -204,7 +204,8 @@ class FetchPointCloudEnv(gym.Env):
         raw = self._env._get_obs()
         self._last_raw = raw
         o = raw["observation"]
-        state = np.concatenate([o[0:3], raw["desired_goal"], o[9:11]]).astype(np.float64)
+        fingers = o[9:11] if self._env.has_object else o[3:5]  # Reach's vector has no object block
+        state = np.concatenate([o[0:3], raw["desired_goal"], fingers]).astype(np.float64)
         depth = self.render_depth()
         self.last_depth = depth
         key = self._points_step.camera_keys[0]

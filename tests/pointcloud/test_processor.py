@@ -1,0 +1,150 @@
+"""The registered `curveflow_depth_to_points` step: shapes, fusion, pass-through, config round trip, errors."""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor.pipeline import DataProcessorPipeline, ProcessorStepRegistry
+
+from lerobot_curveflow.pointcloud.processor import (
+    STEP_NAME,
+    DepthToPointsStep,
+    depth_to_points_step_from_dataset_meta,
+    write_pointcloud_meta,
+)
+
+H, W = 16, 20
+
+
+def _cam(key: str, tz: float) -> dict:
+    T = np.eye(4)
+    T[2, 3] = tz
+    return {
+        "key": key,
+        "height": H,
+        "width": W,
+        "fx": 15.0,
+        "fy": 15.0,
+        "cx": 9.5,
+        "cy": 7.5,
+        "extrinsic": T.tolist(),
+        "depth_scale": 1e-3,
+    }
+
+
+def _step(**kw) -> DepthToPointsStep:
+    return DepthToPointsStep(
+        cameras=[_cam("observation.images.a_depth", 0.0), _cam("observation.images.b_depth", 5.0)],
+        crop_min=[-10, -10, -10],
+        crop_max=[10, 10, 10],
+        num_points=kw.pop("num_points", 32),
+        **kw,
+    )
+
+
+def _depth(*lead) -> torch.Tensor:
+    return torch.rand(*lead, 1, H, W) * 1000 + 500  # 0.5 .. 1.5 m in mm
+
+
+def test_registered_under_the_agreed_name():
+    assert ProcessorStepRegistry.get(STEP_NAME) is DepthToPointsStep
+
+
+@pytest.mark.parametrize("lead", [(3,), (3, 2)])
+def test_shapes_with_and_without_window(lead):
+    step = _step()
+    obs = {
+        "observation.images.a_depth": _depth(*lead),
+        "observation.images.b_depth": _depth(*lead),
+        "observation.state": torch.zeros(*lead, 8),
+    }
+    out = step.observation(obs)
+    assert (
+        out["observation.points"].shape == (*lead, 32, 3) and out["observation.points"].dtype == torch.float32
+    )
+    assert "observation.images.a_depth" not in out and out["observation.state"].shape == (*lead, 8)
+
+
+def test_fuses_cameras_in_the_base_frame():
+    step = _step(num_points=2 * H * W)
+    obs = {"observation.images.a_depth": _depth(1), "observation.images.b_depth": _depth(1)}
+    pts = step.observation(obs)["observation.points"][0]
+    # Camera b sits 5 m up: its points have z in 5.5..6.5, camera a's in 0.5..1.5; all pixels kept.
+    assert ((pts[:, 2] > 5.4).sum(), (pts[:, 2] < 1.6).sum()) == (H * W, H * W)
+
+
+def test_crop_and_plane_remove_points():
+    step = _step(num_points=8)
+    step_cropped = DepthToPointsStep(**{**step.get_config(), "plane_z": 5.0})
+    obs = {"observation.images.a_depth": _depth(2), "observation.images.b_depth": _depth(2)}
+    assert (step_cropped.observation(obs)["observation.points"][..., 2] > 5.0).all()
+
+
+def test_points_pass_through_unchanged_without_depth():
+    pts = torch.randn(2, 512, 3)
+    out = _step().observation({"observation.points": pts, "observation.state": torch.zeros(2, 8)})
+    assert out["observation.points"] is pts
+
+
+def test_missing_keys_raise_naming_them():
+    with pytest.raises(KeyError, match="observation.images.b_depth"):
+        _step().observation({"observation.images.a_depth": _depth(1)})
+    with pytest.raises(KeyError, match="neither depth keys"):
+        _step().observation({"observation.state": torch.zeros(1, 8)})
+
+
+def test_no_valid_pixel_and_wrong_shape_and_nan_raise_naming_key():
+    zeros = {
+        "observation.images.a_depth": torch.zeros(1, 1, H, W),
+        "observation.images.b_depth": torch.zeros(1, 1, H, W),
+    }
+    with pytest.raises(
+        ValueError, match="observation.images.a_depth,observation.images.b_depth': no valid point"
+    ):
+        _step().observation(zeros)
+    with pytest.raises(ValueError, match="'observation.images.a_depth': expected depth"):
+        _step().observation(
+            {
+                "observation.images.a_depth": torch.ones(1, 1, H, W + 1),
+                "observation.images.b_depth": _depth(1),
+            }
+        )
+    nan = _depth(1)
+    nan[0, 0, 2, 2] = float("nan")
+    with pytest.raises(ValueError, match="'observation.images.b_depth': depth contains NaN"):
+        _step().observation({"observation.images.a_depth": _depth(1), "observation.images.b_depth": nan})
+    with pytest.raises(ValueError, match="missing"):
+        DepthToPointsStep(cameras=[{k: v for k, v in _cam("x", 0).items() if k != "cx"}])
+
+
+def test_transform_features_reports_points():
+    feats = {
+        PipelineFeatureType.OBSERVATION: {
+            "observation.images.a_depth": PolicyFeature(type=FeatureType.VISUAL, shape=(1, H, W)),
+            "observation.images.b_depth": PolicyFeature(type=FeatureType.VISUAL, shape=(1, H, W)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+        }
+    }
+    out = _step().transform_features(feats)[PipelineFeatureType.OBSERVATION]
+    assert set(out) == {"observation.state", "observation.points"}
+    assert out["observation.points"].shape == (32, 3)
+
+
+def test_config_round_trip_through_pipeline_json(tmp_path):
+    step = _step(plane_z=-1.0)
+    DataProcessorPipeline(steps=[step], name="pre").save_pretrained(tmp_path)
+    loaded = DataProcessorPipeline.from_pretrained(tmp_path, config_filename="pre.json")
+    (step2,) = loaded.steps
+    assert isinstance(step2, DepthToPointsStep) and step2.get_config() == step.get_config()
+    obs = {"observation.images.a_depth": _depth(2), "observation.images.b_depth": _depth(2)}
+    torch.testing.assert_close(
+        step2.observation(obs)["observation.points"], step.observation(obs)["observation.points"]
+    )
+
+
+def test_dataset_meta_round_trip(tmp_path):
+    assert depth_to_points_step_from_dataset_meta(tmp_path) is None
+    step = _step()
+    write_pointcloud_meta(root=tmp_path, step=step)
+    back = depth_to_points_step_from_dataset_meta(tmp_path, num_points=64)
+    assert back.num_points == 64 and back.cameras == step.cameras and back.crop_min == step.crop_min
