@@ -156,7 +156,9 @@ class KinovaGen3Config(RobotConfig):
     servo_gain: float = 4.0
 
     # --- safety ---
-    workspace_min: list[float] = field(default_factory=lambda: [0.20, -0.45, 0.01])
+    # Box for the tool centre point (between the fingertips). The 2F-85 pads reach ~2.2 cm below it,
+    # hence the 3 cm floor above the table (base z = 0 at the mounting surface).
+    workspace_min: list[float] = field(default_factory=lambda: [0.20, -0.45, 0.03])
     workspace_max: list[float] = field(default_factory=lambda: [0.80, 0.45, 0.55])
     # Largest angle between the tool approach axis and straight down.
     max_tilt_deg: float = 60.0

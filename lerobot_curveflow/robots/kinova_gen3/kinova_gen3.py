@@ -294,9 +294,12 @@ class KinovaGen3(Robot):
             except KinovaGen3Error as e:
                 raise self._fail(e) from e
             self.watchdog.arm(self._clock())
+            new_kinds = set(safe.clamps) - set(self.last_clamps)
             self.last_clamps = safe.clamps
-            if safe.clamps:
-                logger.warning("kinova_gen3 safety clamp: %s", "; ".join(safe.clamps.values()))
+            if new_kinds:  # log when a kind of clamp starts, not on every command of a streak
+                logger.warning(
+                    "kinova_gen3 safety clamp: %s", "; ".join(safe.clamps[k] for k in sorted(new_kinds))
+                )
             if not self.config.twin_realtime and self.config.backend == "twin":
                 backend.step_period()  # synchronous twin: one period per command
         sent = dict(zip(EE_POSITION_KEYS, map(float, safe.position)))
