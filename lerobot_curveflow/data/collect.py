@@ -10,6 +10,7 @@ Layouts (`--layout`):
   `<root>/meta/curveflow_pointcloud.json` (see `depth_to_points_step_from_dataset_meta`).
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
 - `points_flat`: `observation.points_flat` (3N,) float32.
+- `state_only`: no observation of the scene (LeRobot's loading floor, for benchmarks).
 Every layout also stores `observation.state` (8,), `action` (4,) and the task string.
 
 Episode i uses env seed `seed + i` (seeds of failed expert runs are skipped and listed in the meta JSON,
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-LAYOUTS = ("depth", "points", "points_flat")
+LAYOUTS = ("depth", "points", "points_flat", "state_only")
 DEFAULT_LAYOUT = "depth"
 
 
@@ -48,7 +49,7 @@ def dataset_features(*, layout: str, camera_key: str, image_size: int, num_point
         features["observation.points"] = {"dtype": "float32", "shape": (num_points, 3), "names": None}
     elif layout == "points_flat":
         features["observation.points_flat"] = {"dtype": "float32", "shape": (num_points * 3,), "names": None}
-    else:
+    elif layout != "state_only":
         raise ValueError(f"layout must be one of {LAYOUTS}, got '{layout}'")
     return features
 
@@ -129,7 +130,7 @@ def collect(
                     frame[camera_key] = env.last_depth[..., None].astype(np.float32)
                 elif layout == "points":
                     frame["observation.points"] = obs["points"]
-                else:
+                elif layout == "points_flat":
                     frame["observation.points_flat"] = obs["points"].reshape(-1)
                 ds.add_frame(frame)
                 obs, _, _, _, info = env.step(action)
