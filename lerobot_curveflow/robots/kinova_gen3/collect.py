@@ -1,0 +1,214 @@
+"""Collect scripted-expert demonstrations of the twin's sorting task into a LeRobotDataset v3.
+
+    python -m lerobot_curveflow.robots.kinova_gen3.collect --episodes 50 --root <dir>
+
+Layout, as the Fetch collector's ``depth`` layout (lerobot_curveflow.data.collect):
+- ``observation.state`` (17,) float32 = the robot's scalar features in order
+  [ee.x/y/z (3), ee.r6_0..5 (6), gripper (1), joint_1..7 (7)] (``STATE_KEYS``),
+- ``action`` (10,) float32 = what the robot's safety layer actually sent (``ACTION_KEYS``: absolute tool
+  pose target and gripper), the policy's action_layout ["position:3", "rotation6d:6", "scalar:1"],
+- ``observation.images.<camera>_depth`` float32 metres (H, W, 1), ``info.is_depth_map``; LeRobot returns
+  it in millimetres, like the robot's uint16 depth at deployment,
+- optionally (``--rgb``) ``observation.images.<camera>`` (H, W, 3) uint8,
+- ``<root>/meta/curveflow_pointcloud.json``: the ``curveflow_depth_to_points`` step config (this camera's
+  intrinsics and camera-to-base extrinsic, depth_scale = 0.001 m/mm, crop box, table removal), layouts.
+
+Episode i uses twin seed ``seed + i``; seeds where the expert fails are skipped and listed in the meta.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .config_kinova_gen3 import KinovaGen3Config
+from .kinova_gen3 import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT, KinovaGen3
+from .safety import rotation_from_6d, rotation_to_6d
+from .task import TASK_DESCRIPTION
+
+# Point-cloud crop for the sorting scene (base frame): the table area in reach, up to 0.6 m; the table
+# plane (z = 0) is removed at 4 mm (depth quantisation at ~1.2 m is ~1 mm).
+CROP_MIN = (0.05, -0.6, -0.01)
+CROP_MAX = (0.95, 0.6, 0.6)
+PLANE_Z = 0.004
+
+
+def dataset_features(*, config: KinovaGen3Config, rgb: bool) -> dict:
+    cam = config.camera
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (len(STATE_KEYS),), "names": list(STATE_KEYS)},
+        "action": {"dtype": "float32", "shape": (len(ACTION_KEYS),), "names": list(ACTION_KEYS)},
+        f"observation.images.{cam.name}_depth": {
+            "dtype": "image",
+            "shape": (cam.height, cam.width, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        },
+    }
+    if rgb:
+        features[f"observation.images.{cam.name}"] = {
+            "dtype": "image",
+            "shape": (cam.height, cam.width, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def run_expert_episode(robot: KinovaGen3, *, seed: int, max_steps: int, on_frame=None) -> bool:
+    """Reset the twin with ``seed`` and run the expert; ``on_frame(obs, sent)`` per step. True on success."""
+    from .expert import SortExpert
+
+    twin = robot.backend
+    twin.reset(seed=seed)
+    expert = SortExpert(period_s=robot.config.period_s)
+    for _ in range(max_steps):
+        obs = robot.get_observation()
+        part_pos, part_rot = twin.part_pose()
+        pos, rot, grip = expert(
+            ee_position=np.array([obs["ee.x.pos"], obs["ee.y.pos"], obs["ee.z.pos"]]),
+            ee_rotation=rotation_from_6d(np.array([obs[f"ee.r6_{i}.pos"] for i in range(6)])),
+            part_position=part_pos,
+            part_rotation=part_rot,
+            bin_position=twin.bin_position(),
+        )
+        action = dict(zip(ACTION_KEYS, [*pos, *rotation_to_6d(rot), grip]))
+        sent = robot.send_action(action)
+        if on_frame is not None:
+            on_frame(obs, sent)
+        if expert.done:
+            break
+    robot.advance_twin(10)  # let the part settle before judging
+    return twin.is_success()
+
+
+def collect(
+    *,
+    episodes: int = 50,
+    root: str | Path,
+    repo_id: str | None = None,
+    seed: int = 0,
+    max_steps: int = 300,
+    rgb: bool = False,
+    num_points: int = 512,
+    overwrite: bool = False,
+    progress: bool = True,
+    max_failures: int | None = None,
+    config: KinovaGen3Config | None = None,
+):
+    """Write ``episodes`` successful expert episodes to a LeRobotDataset v3 at ``root``; returns it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
+
+    root = Path(root)
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
+        shutil.rmtree(root)
+    config = config or KinovaGen3Config(
+        twin_realtime=False, calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib"
+    )
+    if config.backend != "twin" or config.twin_realtime:
+        raise ValueError("the collector needs backend='twin' with twin_realtime=False")
+    cam = config.camera
+    depth_key = f"observation.images.{cam.name}_depth"
+    ds = LeRobotDataset.create(
+        repo_id=repo_id or "local/kinova_gen3_sort",
+        fps=config.fps,
+        features=dataset_features(config=config, rgb=rgb),
+        root=root,
+        robot_type="kinova_gen3",
+        use_videos=False,
+    )
+    robot = KinovaGen3(config)
+    robot.connect()
+    max_failures = episodes if max_failures is None else max_failures
+    kept, failed, s = [], [], seed
+
+    def on_frame(obs, sent):
+        frame = {
+            "observation.state": np.array([obs[k] for k in STATE_KEYS], dtype=np.float32),
+            "action": np.array([sent[k] for k in ACTION_KEYS], dtype=np.float32),
+            depth_key: obs[f"{cam.name}_depth"].astype(np.float32) * cam.depth_scale,
+            "task": TASK_DESCRIPTION,
+        }
+        if rgb:
+            frame[f"observation.images.{cam.name}"] = obs[cam.name]
+        ds.add_frame(frame)
+
+    bar = tqdm(total=episodes, desc="collect kinova sort", disable=not progress)
+    try:
+        while len(kept) < episodes:
+            if run_expert_episode(robot, seed=s, max_steps=max_steps, on_frame=on_frame):
+                ds.save_episode()
+                kept.append(s)
+                bar.update(1)
+            else:
+                ds.clear_episode_buffer()
+                failed.append(s)
+                if len(failed) > max_failures:
+                    raise RuntimeError(f"expert failed on {len(failed)} seeds: {failed}")
+            s += 1
+    finally:
+        bar.close()
+        robot.disconnect()
+        ds.finalize()
+    spec = cam.depth_to_points_spec()
+    spec["depth_scale"] = 1e-3  # LeRobot returns stored depth maps in millimetres
+    step = DepthToPointsStep(
+        cameras=[spec],
+        crop_min=list(CROP_MIN),
+        crop_max=list(CROP_MAX),
+        plane_z=PLANE_Z,
+        num_points=num_points,
+    )
+    meta_path = write_pointcloud_meta(root=root, step=step)
+    payload = json.loads(meta_path.read_text())
+    payload.update(
+        {
+            "layout": "depth",
+            "task": "kinova_gen3_sort",
+            "seeds": kept,
+            "failed_seeds": failed,
+            "state_keys": list(STATE_KEYS),
+            "action_keys": list(ACTION_KEYS),
+            "state_layout": STATE_LAYOUT,
+            "action_layout": ACTION_LAYOUT,
+        }
+    )
+    meta_path.write_text(json.dumps(payload, indent=2))
+    return ds
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--root", required=True)
+    p.add_argument("--repo-id", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--rgb", action="store_true", help="also store the RGB image")
+    p.add_argument("--overwrite", action="store_true")
+    a = p.parse_args(argv)
+    ds = collect(
+        episodes=a.episodes,
+        root=a.root,
+        repo_id=a.repo_id,
+        seed=a.seed,
+        max_steps=a.max_steps,
+        rgb=a.rgb,
+        num_points=a.num_points,
+        overwrite=a.overwrite,
+    )
+    print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""KinovaGen3Config: registration, discovery through the installed distribution, defaults, errors."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from lerobot.robots.config import RobotConfig
+
+from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3CameraConfig, KinovaGen3Config
+from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import look_at_camera_to_base
+
+
+def test_registered_and_factory_builds_robot(tmp_path):
+    from lerobot.robots import make_robot_from_config
+
+    assert RobotConfig.get_choice_class("kinova_gen3") is KinovaGen3Config
+    robot = make_robot_from_config(KinovaGen3Config(calibration_dir=tmp_path))
+    assert type(robot).__name__ == "KinovaGen3" and robot.name == "kinova_gen3"
+    assert not robot.is_connected  # building does not connect (nor import MuJoCo)
+
+
+def test_lerobot_rollout_cli_accepts_robot_type():
+    """The real CLI path: plugin discovery by distribution name, then draccus parsing of --robot.type."""
+    code = (
+        "import sys; from lerobot.scripts.lerobot_rollout import main; "
+        "sys.argv = ['lerobot-rollout', '--robot.type=kinova_gen3', '--robot.twin_realtime=false', "
+        "'--robot.camera.width=64']; main()"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    text = out.stdout + out.stderr
+    assert "invalid choice" not in text
+    # Parsing got past the robot: what stops it is the missing policy.
+    assert "--policy.path is required for rollout" in text, text[-2000:]
+
+
+def test_twin_defaults_fill_camera_and_match_look_at():
+    cfg = KinovaGen3Config()
+    cam = cfg.camera
+    assert cam.fx == cam.fy > 0 and cam.cx == (cam.width - 1) / 2 and cam.cy == (cam.height - 1) / 2
+    tf = cam.camera_to_base_matrix()
+    np.testing.assert_allclose(tf, look_at_camera_to_base(position=cam.twin_position, target=cam.twin_target))
+    # The optical axis points at the target.
+    z = tf[:3, 2]
+    to_target = np.asarray(cam.twin_target) - tf[:3, 3]
+    np.testing.assert_allclose(z, to_target / np.linalg.norm(to_target), atol=1e-12)
+    spec = cam.depth_to_points_spec()
+    assert spec["key"] == "observation.images.front_depth" and spec["depth_scale"] == 0.001
+
+
+def test_kortex_backend_requires_calibration():
+    with pytest.raises(ValueError, match="camera_to_base"):
+        KinovaGen3Config(backend="kortex")
+    tf = look_at_camera_to_base(position=(1.0, 0.0, 1.0), target=(0.5, 0.0, 0.0))
+    cam = KinovaGen3CameraConfig(
+        width=640, height=480, fx=600.0, fy=600.0, cx=319.5, cy=239.5, camera_to_base=tf.reshape(-1).tolist()
+    )
+    cfg = KinovaGen3Config(backend="kortex", camera=cam)
+    assert cfg.camera.fx == 600.0  # given values are kept, not replaced by twin defaults
+    np.testing.assert_allclose(cfg.camera.camera_to_base_matrix(), tf)
+
+
+def test_bad_settings_raise():
+    with pytest.raises(ValueError, match="backend"):
+        KinovaGen3Config(backend="ros")
+    with pytest.raises(ValueError, match="empty workspace"):
+        KinovaGen3Config(workspace_min=[0.5, 0, 0], workspace_max=[0.4, 1, 1])
+    cfg = KinovaGen3Config()
+    cfg.camera.camera_to_base = [1.0] * 16
+    with pytest.raises(ValueError, match="not a proper rotation"):
+        cfg.camera.check_complete()

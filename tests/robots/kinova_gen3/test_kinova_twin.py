@@ -1,0 +1,54 @@
+"""The twin's camera agrees with the config's intrinsics/extrinsic (through the depth-to-points maths)."""
+
+import numpy as np
+import torch
+
+from lerobot_curveflow.pointcloud.depth import CameraSpec, backproject
+from lerobot_curveflow.robots.kinova_gen3.twin_model import PART_HALF
+
+
+def test_depth_backprojects_onto_table_and_part(robot):
+    twin = robot.backend
+    obs = robot.get_observation()
+    spec = CameraSpec.from_dict(robot.depth_to_points_camera_spec())
+    depth = torch.from_numpy(obs["front_depth"][..., 0].astype(np.int32))[None]
+    pts, valid = backproject(depth=depth, camera=spec)
+    pts, valid = pts[0].numpy(), valid[0].numpy()
+    assert valid.mean() > 0.5  # the top rows see past the floor (beyond max_depth -> 0 = invalid)
+    # Table pixels: points around the part (but not on it) lie on z = 0 within depth quantisation.
+    part_pos, _ = twin.part_pose()
+    near = valid & (np.linalg.norm(pts[:, :2] - part_pos[:2], axis=1) < 0.08)
+    on_part = near & (pts[:, 2] > 0.01)
+    on_table = near & (np.linalg.norm(pts[:, :2] - part_pos[:2], axis=1) > 0.045)
+    assert on_table.sum() > 10 and on_part.sum() > 3
+    assert np.abs(pts[on_table, 2]).max() < 0.004
+    # The part's visible surface: its top face sits at 2 * PART_HALF.
+    assert abs(pts[on_part, 2].max() - 2 * PART_HALF) < 0.004
+    assert np.linalg.norm(pts[on_part, :2].mean(0) - part_pos[:2]) < 0.02
+
+
+def test_camera_pose_in_model_matches_config(robot):
+    twin = robot.backend
+    cam = twin.model.camera(robot.config.camera.name)
+    tf = robot.config.camera.camera_to_base_matrix()
+    mj_rot = twin.data.cam_xmat[cam.id].reshape(3, 3)
+    np.testing.assert_allclose(twin.data.cam_xpos[cam.id], tf[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(mj_rot @ np.diag([1.0, -1.0, -1.0]), tf[:3, :3], atol=1e-6)
+
+
+def test_ik_reaches_and_respects_joint_limits(robot):
+    twin = robot.backend
+    ik = twin.ik
+    rng = np.random.default_rng(0)
+    lo, hi = ik.model.jnt_range[:, 0], ik.model.jnt_range[:, 1]
+    for _ in range(5):
+        q = twin.ready_joints + rng.uniform(-0.3, 0.3, size=7)
+        ik.configuration.update(q)
+        tf = ik.configuration.get_transform_frame_to_world("pinch", "site")
+        sol = ik.solve(
+            q_start=twin.ready_joints, position=tf.translation(), rotation=tf.rotation().as_matrix()
+        )
+        assert np.all(sol >= lo - 1e-6) and np.all(sol <= hi + 1e-6)
+        ik.configuration.update(sol)
+        got = ik.configuration.get_transform_frame_to_world("pinch", "site")
+        assert np.linalg.norm(got.translation() - tf.translation()) < 1e-3
