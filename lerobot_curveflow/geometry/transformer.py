@@ -5,7 +5,8 @@ vectors ``v`` (P, C_v, 3) (equivariant), positions ``x`` (P, 3). Neighbourhoods 
 ``idx`` (P, K): within a frame for the spatial branch (kNN, cost O(P K)), across all frames of the
 window for the temporal branch (the k_t nearest points of every frame, with the frame offset psi(t - k)).
 Attention logits use only invariants (eq. 16, 18) and the vector update uses relative positions (eq. 17),
-so the whole stack is rotation-equivariant and translation-invariant in ``x - x_i``.
+so the whole stack is rotation-equivariant. The per-frame encoder also uses ``x_i`` itself as a vector
+feature, so points must be given relative to an origin (the canonical origin, eq. 12).
 """
 
 from __future__ import annotations

@@ -1,0 +1,106 @@
+"""Canonicaliser (eq. 11-12): R(g x) = R_g R(x), det R = +1, invariant canonical points, degenerate clouds."""
+
+import pytest
+import torch
+
+from lerobot_curveflow.geometry.canonical import Canonicalizer
+from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
+
+
+def _net(group="se3", seed=0):
+    torch.manual_seed(seed)
+    return Canonicalizer(group=group, hidden_channels=8, k_neighbors=8).double()
+
+
+def _cloud(b, n, gen):
+    return torch.randn(b, n, 3, generator=gen, dtype=torch.float64) * torch.tensor(
+        [1.0, 0.6, 0.3], dtype=torch.float64
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_rotation_equivariant_and_points_invariant(seed):
+    gen = torch.Generator().manual_seed(seed)
+    net = _net(seed=seed)
+    x = _cloud(4, 64, gen)
+    g, t = random_rotation(4, generator=gen), torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    gx = x @ g.transpose(1, 2) + t[:, None]
+    r, o = net(x)
+    rg, og = net(gx)
+    torch.testing.assert_close(rg, g @ r, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(og, (g @ o.unsqueeze(-1)).squeeze(-1) + t)
+    torch.testing.assert_close(torch.linalg.det(r), torch.ones(4, dtype=torch.float64))
+    torch.testing.assert_close(o, x.mean(1))
+    cn, cn_g = (x - o[:, None]) @ r, (gx - og[:, None]) @ rg
+    rel = (cn - cn_g).norm() / cn.norm()
+    assert rel < 1e-6
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_so2_group_is_yaw_only_and_yaw_equivariant(seed):
+    gen = torch.Generator().manual_seed(seed)
+    net = _net("so2", seed)
+    x = _cloud(3, 64, gen)
+    g, t = random_yaw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    r, _ = net(x)
+    rg, _ = net(x @ g.transpose(1, 2) + t[:, None])
+    torch.testing.assert_close(rg, g @ r)
+    torch.testing.assert_close(r[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(3, 3))
+
+
+def test_order_of_points_does_not_matter():
+    gen = torch.Generator().manual_seed(0)
+    net = _net()
+    x = _cloud(2, 50, gen)
+    r, o = net(x)
+    rp, op = net(x[:, torch.randperm(50, generator=gen)])
+    torch.testing.assert_close(rp, r)
+    torch.testing.assert_close(op, o)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_degenerate_clouds_give_rotations(dtype):
+    gen = torch.Generator().manual_seed(0)
+    net = _net().to(dtype)
+    line = torch.linspace(-1, 1, 32, dtype=dtype)[:, None] * torch.tensor([1.0, 2.0, -0.5], dtype=dtype)
+    plane = torch.cat([torch.rand(32, 2, generator=gen, dtype=dtype), torch.zeros(32, 1, dtype=dtype)], -1)
+    clouds = {
+        "all points equal": torch.full((32, 3), 0.7, dtype=dtype),
+        "collinear": line,
+        "planar": plane,
+        "fewer points than k": torch.randn(3, 3, generator=gen, dtype=dtype),
+        "one point": torch.ones(1, 3, dtype=dtype),
+        "duplicates": torch.randn(4, 3, generator=gen, dtype=dtype).repeat(8, 1),
+    }
+    for name, c in clouds.items():
+        x = c.unsqueeze(0).requires_grad_(True)
+        r, o = net(x)
+        assert torch.isfinite(r).all() and torch.isfinite(o).all(), name
+        eye = torch.eye(3, dtype=dtype)
+        assert torch.allclose(r[0].T @ r[0], eye, atol=1e-5), name
+        assert abs(float(torch.linalg.det(r[0].detach())) - 1.0) < 1e-5, name
+        r.sum().backward()
+        assert torch.isfinite(x.grad).all(), name
+
+
+def test_collinear_cloud_canonical_points_are_invariant():
+    """The frame of a line is ambiguous about the line, but its canonical points are not."""
+    net = _net()
+    d = torch.tensor([1.0, 2.0, -0.5], dtype=torch.float64)
+    x = (torch.linspace(-1, 1, 20, dtype=torch.float64)[:, None] * d).unsqueeze(0)
+    g = random_rotation(1, generator=torch.Generator().manual_seed(5))
+    r, o = net(x)
+    rg, og = net(x @ g.transpose(1, 2))
+    torch.testing.assert_close(
+        (x - o[:, None]) @ r, (x @ g.transpose(1, 2) - og[:, None]) @ rg, atol=1e-9, rtol=0
+    )
+
+
+def test_bad_input():
+    net = _net()
+    with pytest.raises(ValueError, match="empty"):
+        net(torch.zeros(1, 0, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
+        net(torch.zeros(1, 5, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="canonical_group"):
+        Canonicalizer(group="so3x")

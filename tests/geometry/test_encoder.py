@@ -1,0 +1,187 @@
+"""CurveFlowEncoder: invariance of cond, frame convention, ablations, layouts, bad and degenerate input."""
+
+import pytest
+import torch
+
+from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
+from lerobot_curveflow.geometry.layout import from_canonical, parse_layout, to_canonical
+from lerobot_curveflow.geometry.rotations import matrix_to_rotation6d, random_rotation, random_yaw
+
+FETCH = ["position:3", "position:3", "scalar:2"]
+KINOVA = ["position:3", "rotation6d:6", "vector:3", "scalar:1"]
+SMALL = dict(scalar_dim=8, vector_dim=4, num_layers=1, k_neighbors=6, k_temporal=3, canonical_channels=8)
+
+
+def _enc(layout, dim, seed=0, **kw):
+    torch.manual_seed(seed)
+    return CurveFlowEncoder(
+        n_obs_steps=2, state_dim=dim, state_layout=layout, position_scale=0.5, **{**SMALL, **kw}
+    ).double()
+
+
+def _inputs(b, n, layout, gen):
+    pts = torch.randn(b, 2, n, 3, generator=gen, dtype=torch.float64) * torch.tensor(
+        [0.5, 0.3, 0.1], dtype=torch.float64
+    )
+    pts = pts + torch.tensor([0.4, 0.0, 0.8], dtype=torch.float64)
+    parts = []
+    for sl in parse_layout(layout, size=sum(int(e.split(":")[1]) for e in layout), name="state_layout"):
+        if sl.kind == "rotation6d":
+            parts.append(matrix_to_rotation6d(random_rotation(b * 2, generator=gen).reshape(b, 2, 3, 3)))
+        else:
+            parts.append(torch.randn(b, 2, sl.size, generator=gen, dtype=torch.float64))
+    return pts, torch.cat(parts, -1)
+
+
+def _move(pts, state, layout, g, t):
+    """Apply the rigid motion (g, t) to the points and the geometric slices of the state."""
+    sl = parse_layout(layout, size=state.shape[-1], name="state_layout")
+    # from_canonical with the frame (g, t) maps data x to g x + t, slice by slice
+    return pts @ g.transpose(1, 2)[:, None] + t[:, None, None], from_canonical(
+        state, sl, rotation=g, origin=t
+    )
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("layout", [FETCH, KINOVA], ids=["fetch", "kinova"])
+@pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
+def test_cond_invariant_and_frame_equivariant(seed, layout, encoder_type):
+    gen = torch.Generator().manual_seed(seed)
+    dim = 8 if layout is FETCH else 13
+    enc = _enc(layout, dim, seed, encoder_type=encoder_type)
+    pts, state = _inputs(3, 48, layout, gen)
+    g, t = random_rotation(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    out = enc(pts, state)
+    gp, gs = _move(pts, state, layout, g, t)
+    out_g = enc(gp, gs)
+    assert out.cond.shape == (3, enc.out_dim)
+    rel = (out_g.cond - out.cond).norm() / out.cond.norm()
+    assert rel < 1e-6, rel
+    torch.testing.assert_close(out_g.rotation, g @ out.rotation)
+    torch.testing.assert_close(out.origin, pts[:, -1].mean(1))  # the LATEST frame defines the origin
+    torch.testing.assert_close(torch.linalg.det(out.rotation), torch.ones(3, dtype=torch.float64))
+
+
+def test_action_chunk_roundtrip_through_the_frame():
+    """Policy usage: canonicalise a chunk with the encoder's frame, map it back: identity, and invariant."""
+    gen = torch.Generator().manual_seed(0)
+    enc = _enc(FETCH, 8)
+    pts, state = _inputs(2, 40, FETCH, gen)
+    act_layout = parse_layout(["position:3", "rotation6d:6", "scalar:1"], size=10, name="action_layout")
+    acts = torch.cat(
+        [
+            torch.randn(2, 5, 3, generator=gen, dtype=torch.float64),
+            matrix_to_rotation6d(random_rotation(10, generator=gen).reshape(2, 5, 3, 3)),
+            torch.rand(2, 5, 1, generator=gen, dtype=torch.float64),
+        ],
+        -1,
+    )
+    out = enc(pts, state)
+    cn = to_canonical(acts, act_layout, rotation=out.rotation, origin=out.origin)
+    torch.testing.assert_close(from_canonical(cn, act_layout, rotation=out.rotation, origin=out.origin), acts)
+    g, t = random_rotation(2, generator=gen), torch.randn(2, 3, generator=gen, dtype=torch.float64)
+    gp, gs = _move(pts, state, FETCH, g, t)
+    out_g = enc(gp, gs)
+    g_acts = from_canonical(acts, act_layout, rotation=g, origin=t)
+    torch.testing.assert_close(
+        to_canonical(g_acts, act_layout, rotation=out_g.rotation, origin=out_g.origin), cn
+    )
+
+
+def test_so2_option_invariant_under_yaw():
+    gen = torch.Generator().manual_seed(1)
+    enc = _enc(FETCH, 8, canonical_group="so2")
+    pts, state = _inputs(2, 40, FETCH, gen)
+    g, t = random_yaw(2, generator=gen), torch.randn(2, 3, generator=gen, dtype=torch.float64)
+    out, out_g = enc(pts, state), enc(*_move(pts, state, FETCH, g, t))
+    assert (out_g.cond - out.cond).norm() / out.cond.norm() < 1e-6
+    torch.testing.assert_close(
+        out.rotation[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(2, 3)
+    )
+
+
+def test_canonical_off_gives_identity_frame_and_raw_state():
+    gen = torch.Generator().manual_seed(2)
+    enc = _enc(FETCH, 8, use_canonical=False)
+    pts, state = _inputs(2, 40, FETCH, gen)
+    out = enc(pts, state)
+    torch.testing.assert_close(out.rotation, torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
+    torch.testing.assert_close(out.origin, torch.zeros(2, 3, dtype=torch.float64))
+    scaled = state.clone()
+    scaled[..., :6] /= 0.5
+    torch.testing.assert_close(out.cond.view(2, 2, -1)[..., -8:], scaled)
+
+
+@pytest.mark.parametrize(
+    "kw", [{}, {"use_temporal": False}, {"encoder_type": "dp3"}, {"use_canonical": False}]
+)
+def test_point_order_does_not_matter(kw):
+    gen = torch.Generator().manual_seed(3)
+    enc = _enc(FETCH, 8, **kw)
+    pts, state = _inputs(2, 40, FETCH, gen)
+    perm = torch.randperm(40, generator=gen)
+    torch.testing.assert_close(enc(pts[:, :, perm], state).cond, enc(pts, state).cond)
+
+
+def test_float32_and_backward():
+    gen = torch.Generator().manual_seed(4)
+    enc = _enc(FETCH, 8).float()
+    pts, state = _inputs(2, 40, FETCH, gen)
+    pts, state = pts.float().requires_grad_(True), state.float()
+    out = enc(pts, state)
+    assert out.cond.dtype == torch.float32
+    out.cond.square().sum().backward()
+    assert torch.isfinite(pts.grad).all()
+    assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize(
+    "case", ["all points equal", "collinear", "planar", "fewer points than k", "duplicates"]
+)
+def test_degenerate_clouds_give_finite_output(case):
+    gen = torch.Generator().manual_seed(5)
+    enc = _enc(FETCH, 8)
+    n = 3 if case == "fewer points than k" else 32
+    base = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    if case == "all points equal":
+        base = torch.full((n, 3), 0.3, dtype=torch.float64)
+    elif case == "collinear":
+        base = torch.linspace(0, 1, n, dtype=torch.float64)[:, None] * torch.tensor(
+            [1.0, -1.0, 0.5], dtype=torch.float64
+        )
+    elif case == "planar":
+        base[:, 2] = 0.1
+    elif case == "duplicates":
+        base = base[:4].repeat(8, 1)
+    pts = base.expand(1, 2, n, 3).clone().requires_grad_(True)
+    out = enc(pts, torch.zeros(1, 2, 8, dtype=torch.float64))
+    assert torch.isfinite(out.cond).all() and torch.isfinite(out.rotation).all()
+    assert abs(float(torch.linalg.det(out.rotation.detach())) - 1) < 1e-9
+    out.cond.sum().backward()
+    assert torch.isfinite(pts.grad).all()
+
+
+def test_bad_input_raises_named_errors():
+    enc = _enc(FETCH, 8)
+    pts, state = _inputs(2, 20, FETCH, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"observation.points must be \(B, m, N, 3\)"):
+        enc(pts[..., :2], state)
+    with pytest.raises(ValueError, match="m=1 frames but n_obs_steps=2"):
+        enc(pts[:, :1], state[:, :1])
+    with pytest.raises(ValueError, match="empty"):
+        enc(pts[:, :, :0], state)
+    with pytest.raises(ValueError, match="observation.state must be"):
+        enc(pts, state[..., :7])
+    bad = pts.clone()
+    bad[0, 1, 3, 0] = float("nan")
+    bad[1, 0, 2, 1] = float("inf")
+    with pytest.raises(ValueError, match="observation.points contains 1 NaN and 1 inf"):
+        enc(bad, state)
+    bad_state = state.clone()
+    bad_state[0, 0, 0] = float("-inf")
+    with pytest.raises(ValueError, match="observation.state contains 0 NaN and 1 inf"):
+        enc(pts, bad_state)
+    with pytest.raises(ValueError, match=r"state_layout.*7 != 8"):
+        CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=["position:3", "scalar:4"])
+    with pytest.raises(ValueError, match="encoder_type"):
+        CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=FETCH, encoder_type="pointnet")
