@@ -1,0 +1,203 @@
+"""CurveFlowPolicy: loss, sampling, queues, save/load, bad input, and end-to-end SE(3) equivariance."""
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.geometry.rotations import random_rotation
+from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
+
+N, STATE, ACT = 64, 8, 4
+SMALL = dict(
+    down_dims=(16, 32),
+    horizon=8,
+    n_action_steps=4,
+    drop_n_last_frames=3,
+    encoder_scalar_dim=16,
+    encoder_vector_dim=4,
+    encoder_num_layers=1,
+    encoder_k_neighbors=8,
+    encoder_num_rbf=8,
+    time_embed_dim=16,
+    num_points=N,
+    num_inference_steps=3,
+    use_ema=False,
+)
+
+
+def make_config(**overrides) -> CurveFlowConfig:
+    kwargs = {**SMALL, **overrides}
+    return CurveFlowConfig(
+        device="cpu",
+        input_features={
+            "observation.points": PolicyFeature(type=FeatureType.STATE, shape=(N, 3)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACT,))},
+        **kwargs,
+    )
+
+
+def make_stats():
+    g = torch.Generator().manual_seed(7)
+    return {
+        "observation.state": {"mean": torch.randn(STATE, generator=g), "std": torch.rand(STATE, generator=g) + 0.5,
+                              "min": -torch.ones(STATE), "max": torch.ones(STATE)},
+        "action": {"mean": torch.zeros(ACT), "std": torch.full((ACT,), 0.5), "min": -torch.ones(ACT),
+                   "max": torch.ones(ACT)},
+    }  # fmt: skip
+
+
+def make_batch(b=3, *, m=2, horizon=8, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    # A scene with some structure: a box of points plus an off-centre blob.
+    points = torch.randn(b, m, N, 3, generator=g, dtype=dtype) * torch.tensor([0.3, 0.2, 0.1], dtype=dtype)
+    points[:, :, : N // 4] += torch.tensor([0.4, 0.1, 0.2], dtype=dtype)
+    state = torch.randn(b, m, STATE, generator=g, dtype=dtype) * 0.3
+    action = torch.randn(b, horizon, ACT, generator=g, dtype=dtype) * 0.3
+    return {"observation.points": points, "observation.state": state, "action": action}
+
+
+def test_forward_returns_loss_and_plain_floats():
+    policy = CurveFlowPolicy(make_config())
+    loss, info = policy.forward(make_batch())
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert set(info) >= {"flow_loss", "curvature_loss"} and all(isinstance(v, float) for v in info.values())
+    loss.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in policy.parameters())
+
+
+def test_a_few_training_steps_lower_the_loss():
+    torch.manual_seed(0)
+    policy = CurveFlowPolicy(make_config())
+    batch = make_batch(b=8)
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=3e-3)
+    losses = []
+    for _ in range(30):
+        torch.manual_seed(1)  # same noise and times each step: the loss must go down
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_predict_chunk_shape_and_generator_reproducibility():
+    policy = CurveFlowPolicy(make_config()).eval()
+    batch = make_batch()
+    a = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+    b = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+    c = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(4))
+    assert a.shape == (3, 8, ACT) and torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_select_action_uses_queues():
+    policy = CurveFlowPolicy(make_config()).eval()
+    calls = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda *a, **k: calls.append(1) or original(*a, **k)
+    obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
+    actions = [policy.select_action(obs) for _ in range(6)]
+    assert all(a.shape == (2, ACT) for a in actions)
+    assert len(calls) == 2  # one chunk per n_action_steps = 4 actions
+    policy.reset()
+    policy.select_action(obs)
+    assert len(calls) == 3
+
+
+def test_ema_follows_the_model():
+    policy = CurveFlowPolicy(make_config(use_ema=True, ema_warmup_steps=1, ema_decay=0.5))
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(1.0)
+    policy.update()
+    p_model = next(policy.model.parameters())
+    p_ema = next(policy.ema_model.parameters())
+    assert int(policy.ema_num_updates) == 1
+    assert not torch.equal(p_model, p_ema) and torch.allclose(p_ema, p_model - 0.5, atol=1e-6)
+
+
+def test_save_load_is_bit_exact(tmp_path):
+    policy = CurveFlowPolicy(make_config(use_ema=True)).eval()
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    assert (tmp_path / "README.md").is_file() and (tmp_path / "model.safetensors").is_file()
+    loaded = CurveFlowPolicy.from_pretrained(tmp_path)
+    sd, sd2 = policy.state_dict(), loaded.state_dict()
+    assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
+    batch = make_batch()
+    out = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    out2 = loaded.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out, out2)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda b: b.pop("observation.points"), "observation.points"),
+        (lambda b: b.pop("observation.state"), "observation.state"),
+        (
+            lambda b: b.__setitem__("observation.points", b["observation.points"][..., :2]),
+            "observation.points",
+        ),
+        (
+            lambda b: b["observation.points"].__setitem__((0, 0, 0, 0), float("nan")),
+            "observation.points.*NaN",
+        ),
+        (
+            lambda b: b["observation.state"].__setitem__((0, 0, 0), float("inf")),
+            "observation.state.*NaN or inf",
+        ),
+        (lambda b: b.__setitem__("action", b["action"][:, :5]), "'action' must have shape"),
+    ],
+)
+def test_bad_input_names_the_key(mutate, message):
+    policy = CurveFlowPolicy(make_config())
+    batch = make_batch()
+    mutate(batch)
+    with pytest.raises((KeyError, ValueError), match=message):
+        policy.forward(batch)
+
+
+def _transform(batch, rot, trans):
+    """Apply x -> R x + t to points and the two position slices of the Fetch state."""
+    out = dict(batch)
+    out["observation.points"] = batch["observation.points"] @ rot.T + trans
+    state = batch["observation.state"].clone()
+    state[..., 0:3] = state[..., 0:3] @ rot.T + trans
+    state[..., 3:6] = state[..., 3:6] @ rot.T + trans
+    out["observation.state"] = state
+    return out
+
+
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-5), (torch.float32, 1e-3)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_end_to_end_se3_equivariance_with_processors(dtype, tol, seed):
+    """pi(T . o) = T . pi(o) (eq. 5): same generator seed, random SE(3), processors included."""
+    torch.manual_seed(seed)
+    cfg = make_config()
+    policy = CurveFlowPolicy(cfg).eval().to(dtype)
+    pre, post = make_curveflow_pre_post_processors(cfg, dataset_stats=make_stats())
+    g = torch.Generator().manual_seed(100 + seed)
+    rot = random_rotation(1, generator=g, dtype=dtype)[0]
+    trans = torch.randn(3, generator=g, dtype=dtype)
+    batch = make_batch(b=2, seed=seed, dtype=dtype)
+    batch.pop("action")
+
+    def run(obs):
+        obs = pre(dict(obs))
+        chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(5))
+        return post(chunk)
+
+    base = run(batch)
+    moved = run(_transform(batch, rot, trans))
+    expected = base.clone()
+    expected[..., :3] = base[..., :3] @ rot.T
+    err = (moved - expected).norm() / expected.norm()
+    assert err < tol, f"relative error {err:.2e}"
+    # And the symmetry is not trivial: the chunk does depend on the observation.
+    other = run({**batch, "observation.points": batch["observation.points"].flip(-1)})
+    assert (other - base).norm() / base.norm() > 1e-3
