@@ -1,0 +1,278 @@
+"""Real Kinova Gen3 through Kinova's Kortex API (``kortex_api``), camera through LeRobot's RealSense.
+
+``kortex_api`` is not on PyPI and is imported only when this backend is built. Install (Python 3.12):
+
+    pip install kortex_api-2.6.0.post3-py3-none-any.whl --no-deps   # wheel from Kinova's GitHub releases
+    pip install "protobuf==3.20.3"
+
+(the wheel pins an old protobuf; 3.20.x works beside it when the wheel is installed with ``--no-deps``).
+
+Control: a TCP session (port 10000), single-level servoing, and a Cartesian servo at the adapter's rate:
+every command sets a pose target and each period (``tick``) a twist proportional to the pose error
+(``servo_gain``), saturated at the configured linear/angular speed, is sent in the base frame. The
+gripper goes through ``SendGripperCommand`` (position mode; Kortex: 0 = open, 1 = closed). Faults are
+read from the arm state each period; a fault or a failed RPC stops the arm and raises.
+
+NOT TESTED against a real arm or the real ``kortex_api`` package in this project (neither is available
+here); the twin covers the adapter and safety code paths that both backends share.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState
+from .config_kinova_gen3 import KinovaGen3Config
+from .safety import _log_so3
+
+KORTEX_INSTALL_HINT = (
+    "The kinova_gen3 'kortex' backend needs Kinova's kortex_api, which is not on PyPI. Download the "
+    "wheel (kortex_api-2.6.0.post3-py3-none-any.whl) from https://github.com/Kinovarobotics/kortex "
+    "releases, then: `pip install <wheel> --no-deps && pip install protobuf==3.20.3` "
+    "(or `uv pip install ...` in this project's venv). The twin needs none of this: --robot.backend=twin."
+)
+
+
+def import_kortex() -> dict[str, Any]:
+    """Import the kortex_api pieces this backend uses, or raise ImportError with install instructions."""
+    try:
+        from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
+        from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
+        from kortex_api.autogen.messages import Base_pb2, Session_pb2
+        from kortex_api.RouterClient import RouterClient
+        from kortex_api.SessionManager import SessionManager
+        from kortex_api.TCPTransport import TCPTransport
+    except ImportError as e:  # includes protobuf version clashes surfacing as ImportError
+        raise ImportError(f"{KORTEX_INSTALL_HINT} (import failed: {e})") from e
+    return {
+        "BaseClient": BaseClient,
+        "BaseCyclicClient": BaseCyclicClient,
+        "Base_pb2": Base_pb2,
+        "Session_pb2": Session_pb2,
+        "RouterClient": RouterClient,
+        "SessionManager": SessionManager,
+        "TCPTransport": TCPTransport,
+    }
+
+
+def euler_xyz_deg_to_matrix(theta_x: float, theta_y: float, theta_z: float) -> np.ndarray:
+    """Kortex tool orientation (extrinsic X-Y-Z Euler angles, degrees) -> rotation (3, 3) = Rz Ry Rx."""
+    ax, ay, az = (math.radians(v) for v in (theta_x, theta_y, theta_z))
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(ax),
+        math.sin(ax),
+        math.cos(ay),
+        math.sin(ay),
+        math.cos(az),
+        math.sin(az),
+    )
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def cartesian_servo_twist(
+    *,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    target_position: np.ndarray,
+    target_rotation: np.ndarray,
+    gain: float,
+    max_speed: float,
+    max_angular_speed: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame twist (linear m/s (3,), angular rad/s (3,)) = gain * pose error, saturated."""
+    v = gain * (np.asarray(target_position) - np.asarray(position))
+    w = gain * _log_so3(np.asarray(target_rotation) @ np.asarray(rotation).T)
+    nv, nw = float(np.linalg.norm(v)), float(np.linalg.norm(w))
+    if nv > max_speed:
+        v *= max_speed / nv
+    if nw > max_angular_speed:
+        w *= max_angular_speed / nw
+    return v, w
+
+
+class KortexBackend(ArmBackend):
+    """Kinova Gen3 over Kortex + RealSense camera (D4xx through LeRobot's ``intelrealsense`` camera)."""
+
+    def __init__(self, config: KinovaGen3Config):
+        self.config = config
+        self.k = import_kortex()
+        self.transport = self.router = self.session = self.base = self.cyclic = None
+        self.camera = None
+        self._target: tuple[np.ndarray, np.ndarray] | None = None
+        self._max_speed = config.max_ee_speed_m_s
+        self._max_ang = math.radians(config.max_ee_angular_speed_deg_s)
+        self._rpc_error: str | None = None
+
+    # --- session ---
+    def _on_router_error(self, err) -> None:
+        self._rpc_error = f"router error: {err}"
+
+    def connect(self) -> None:
+        k, c = self.k, self.config
+        try:
+            self.transport = k["TCPTransport"]()
+            self.router = k["RouterClient"](self.transport, self._on_router_error)
+            self.transport.connect(c.ip, c.port)
+            info = k["Session_pb2"].CreateSessionInfo()
+            info.username, info.password = c.username, c.password
+            info.session_inactivity_timeout = c.session_timeout_ms
+            info.connection_inactivity_timeout = c.connection_timeout_ms
+            self.session = k["SessionManager"](self.router)
+            self.session.CreateSession(info)
+            self.base = k["BaseClient"](self.router)
+            self.cyclic = k["BaseCyclicClient"](self.router)
+            mode = k["Base_pb2"].ServoingModeInformation()
+            mode.servoing_mode = k["Base_pb2"].SINGLE_LEVEL_SERVOING
+            self.base.SetServoingMode(mode)
+        except Exception as e:
+            self.close()
+            raise ArmConnectionError(f"could not open a Kortex session with {c.ip}:{c.port}: {e}") from e
+        self._check_fault()
+        self._connect_camera()
+
+    def _connect_camera(self) -> None:
+        cam = self.config.camera
+        if cam.realsense is None:
+            raise ArmConnectionError(
+                "kinova_gen3 kortex backend: set the camera, e.g. --robot.camera.realsense.type=intelrealsense "
+                "--robot.camera.realsense.serial_number_or_name=<serial> --robot.camera.realsense.use_depth=true "
+                f"--robot.camera.realsense.width={cam.width} --robot.camera.realsense.height={cam.height} "
+                "--robot.camera.realsense.fps=30"
+            )
+        from lerobot.cameras.utils import make_cameras_from_configs
+
+        rs = cam.realsense
+        if not getattr(rs, "use_depth", False):
+            raise ArmConnectionError("kinova_gen3: the RealSense camera needs use_depth=true")
+        if (rs.width, rs.height) != (cam.width, cam.height):
+            raise ArmConnectionError(
+                f"kinova_gen3: realsense stream {rs.width}x{rs.height} != camera.width/height "
+                f"{cam.width}x{cam.height} (the intrinsics belong to one stream size)"
+            )
+        self.camera = make_cameras_from_configs({cam.name: rs})[cam.name]
+        self.camera.connect()
+
+    def _rpc(self, what: str, fn, *args):
+        try:
+            return fn(*args)
+        except Exception as e:
+            raise ArmConnectionError(f"Kortex {what} failed: {e}") from e
+
+    def _check_fault(self) -> None:
+        if self._rpc_error is not None:
+            raise ArmConnectionError(self._rpc_error)
+        state = self._rpc("GetArmState", self.base.GetArmState)
+        if state.active_state == self.k["Base_pb2"].ARMSTATE_IN_FAULT:
+            raise ArmFaultError("arm state ARMSTATE_IN_FAULT (details in the Kortex web app, Notifications)")
+
+    # --- state and camera ---
+    def read_state(self) -> ArmState:
+        fb = self._rpc("RefreshFeedback", self.cyclic.RefreshFeedback)
+        b = fb.base
+        if b.fault_bank_a or b.fault_bank_b:
+            raise ArmFaultError(f"fault bank a=0x{b.fault_bank_a:x} b=0x{b.fault_bank_b:x}")
+        joints = np.radians([a.position for a in fb.actuators][:7])
+        joints = (joints + math.pi) % (2 * math.pi) - math.pi  # Kortex reports [0, 360) degrees
+        rot = euler_xyz_deg_to_matrix(b.tool_pose_theta_x, b.tool_pose_theta_y, b.tool_pose_theta_z)
+        motors = fb.interconnect.gripper_feedback.motor
+        closed = motors[0].position / 100.0 if len(motors) else 0.0
+        return ArmState(
+            joints=joints,
+            position=np.array([b.tool_pose_x, b.tool_pose_y, b.tool_pose_z]),
+            rotation=rot,
+            gripper=float(1.0 - closed),
+        )
+
+    def read_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        rgb = self.camera.async_read()
+        depth = self.camera.async_read_depth()
+        if depth.ndim == 2:
+            depth = depth[..., None]
+        return rgb, depth.astype(np.uint16)
+
+    # --- motion ---
+    def command_pose(
+        self,
+        *,
+        position: np.ndarray,
+        rotation: np.ndarray,
+        gripper: float,
+        max_speed: float,
+        max_angular_speed: float,
+    ) -> None:
+        self._target = (np.asarray(position, dtype=np.float64), np.asarray(rotation, dtype=np.float64))
+        self._max_speed, self._max_ang = max_speed, max_angular_speed
+        bp = self.k["Base_pb2"]
+        cmd = bp.GripperCommand()
+        cmd.mode = bp.GRIPPER_POSITION
+        finger = cmd.gripper.finger.add()
+        finger.finger_identifier = 1
+        finger.value = float(np.clip(1.0 - gripper, 0.0, 1.0))
+        self._rpc("SendGripperCommand", self.base.SendGripperCommand, cmd)
+        self.tick()
+
+    def tick(self) -> None:
+        """One servo period: twist towards the target (or nothing when stopped)."""
+        if self._target is None or self.base is None:
+            return
+        self._check_fault()
+        st = self.read_state()
+        v, w = cartesian_servo_twist(
+            position=st.position,
+            rotation=st.rotation,
+            target_position=self._target[0],
+            target_rotation=self._target[1],
+            gain=self.config.servo_gain,
+            max_speed=self._max_speed,
+            max_angular_speed=self._max_ang,
+        )
+        bp = self.k["Base_pb2"]
+        cmd = bp.TwistCommand()
+        cmd.reference_frame = bp.CARTESIAN_REFERENCE_FRAME_BASE
+        cmd.duration = 0
+        t = cmd.twist
+        t.linear_x, t.linear_y, t.linear_z = (float(x) for x in v)
+        t.angular_x, t.angular_y, t.angular_z = (float(math.degrees(x)) for x in w)  # Kortex: deg/s
+        self._rpc("SendTwistCommand", self.base.SendTwistCommand, cmd)
+
+    def move_joints(self, joints: np.ndarray) -> None:
+        bp = self.k["Base_pb2"]
+        action = bp.Action()
+        action.name = "kinova_gen3_home"
+        for i, q in enumerate(np.degrees(np.asarray(joints))):
+            ja = action.reach_joint_angles.joint_angles.joint_angles.add()
+            ja.joint_identifier = i
+            ja.value = float(q % 360.0)
+        self._target = None
+        self._rpc("ExecuteAction", self.base.ExecuteAction, action)
+
+    def stop(self) -> None:
+        self._target = None
+        try:
+            if self.base is not None:
+                self.base.Stop()
+        except Exception:  # best effort: a lost session is stopped by the arm's own timeout
+            pass
+
+    def clear_fault(self) -> None:
+        self._rpc("ClearFaults", self.base.ClearFaults)
+        self._rpc_error = None
+
+    def close(self) -> None:
+        self.stop()
+        for fn in (
+            lambda: self.camera.disconnect() if self.camera is not None else None,
+            lambda: self.session.CloseSession() if self.session is not None else None,
+            lambda: self.transport.disconnect() if self.transport is not None else None,
+        ):
+            try:
+                fn()
+            except Exception:
+                pass
+        self.camera = self.session = self.base = self.cyclic = self.router = self.transport = None
