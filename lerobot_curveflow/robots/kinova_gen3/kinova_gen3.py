@@ -69,6 +69,8 @@ class KinovaGen3(Robot):
         self.watchdog = Watchdog(periods=config.watchdog_periods, period_s=config.period_s)
         self.last_clamps: dict[str, str] = {}
         self.safety_events: list[str] = []
+        self.commands_sent = 0
+        self.commands_clamped = 0
         self._supervisor: threading.Thread | None = None
         self._stop_supervisor = threading.Event()
 
@@ -138,7 +140,13 @@ class KinovaGen3(Robot):
                 self.backend.stop()
                 self.backend.close()
             self._connected = False
-        logger.info("%s disconnected (arm stopped)", self)
+        logger.info(
+            "%s disconnected (arm stopped): %d commands sent, %d clamped, %d safety events",
+            self,
+            self.commands_sent,
+            self.commands_clamped,
+            len(self.safety_events),
+        )
 
     # --- supervision ---
     def _supervise(self) -> None:
@@ -294,6 +302,8 @@ class KinovaGen3(Robot):
             except KinovaGen3Error as e:
                 raise self._fail(e) from e
             self.watchdog.arm(self._clock())
+            self.commands_sent += 1
+            self.commands_clamped += bool(safe.clamps)
             new_kinds = set(safe.clamps) - set(self.last_clamps)
             self.last_clamps = safe.clamps
             if new_kinds:  # log when a kind of clamp starts, not on every command of a streak
