@@ -90,10 +90,18 @@ class CurveFlowModel(nn.Module):
             actions_cn * self.action_unit.to(actions_cn), self.action_slices, rotation=rotation, origin=origin
         )
 
-    def compute_loss(self, points: Tensor, state: Tensor, actions: Tensor, *, reduction: str = "mean"):
+    def compute_loss(
+        self,
+        points: Tensor,
+        state: Tensor,
+        actions: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        reduction: str = "mean",
+    ):
         enc = self.encoder(points, state)
         actions_cn = self._actions_to_canonical(actions, enc.rotation, enc.origin)
-        return self.head.compute_loss(actions_cn, enc.cond, reduction=reduction)
+        return self.head.compute_loss(actions_cn, enc.cond, generator=generator, reduction=reduction)
 
     @torch.no_grad()
     def generate_actions(
@@ -129,6 +137,11 @@ class CurveFlowPolicy(PreTrainedPolicy):
             self.register_buffer("ema_num_updates", torch.zeros((), dtype=torch.long))
         else:
             self.ema_model = None
+        # The training noise and times come from the policy's own generator, whose state is a buffer saved
+        # with every checkpoint: `lerobot-train --resume` then draws exactly what an uninterrupted run
+        # draws, whatever else consumes the global RNG around the restart (e.g. a new DataLoader iterator).
+        seed = int(torch.randint(0, 2**62, (1,)).item())
+        self.register_buffer("train_rng_state", torch.Generator().manual_seed(seed).get_state())
         self._dataset_info = _dataset_info(kwargs.get("dataset_meta"))
         self._queues: dict[str, deque] = {}
         self.reset()
@@ -184,7 +197,12 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 f"'{ACTION}' must have shape (B, horizon={self.config.horizon}, A); got {tuple(actions.shape)}."
             )
         _check_finite(actions, ACTION)
-        loss, parts = self.model.compute_loss(points, state, actions, reduction=reduction)
+        generator = torch.Generator()
+        generator.set_state(self.train_rng_state.cpu())
+        loss, parts = self.model.compute_loss(
+            points, state, actions, generator=generator, reduction=reduction
+        )
+        self.train_rng_state.copy_(generator.get_state())
         info = {k: float(v.detach().mean()) for k, v in parts.items()}
         return loss, info
 

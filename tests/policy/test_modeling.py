@@ -75,14 +75,29 @@ def test_a_few_training_steps_lower_the_loss():
     batch = make_batch(b=8)
     opt = torch.optim.Adam(policy.get_optim_params(), lr=3e-3)
     losses = []
+    rng0 = policy.train_rng_state.clone()
     for _ in range(30):
-        torch.manual_seed(1)  # same noise and times each step: the loss must go down
+        policy.train_rng_state.copy_(rng0)  # same noise and times each step: the loss must go down
         loss, _ = policy.forward(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
+
+
+def test_training_randomness_is_the_policys_own_and_advances():
+    policy = CurveFlowPolicy(make_config())
+    batch = make_batch()
+    rng0 = policy.train_rng_state.clone()
+    loss_a, _ = policy.forward(batch)
+    assert not torch.equal(policy.train_rng_state, rng0)
+    torch.manual_seed(123)  # the global RNG does not matter ...
+    loss_b, _ = policy.forward(batch)
+    policy.train_rng_state.copy_(rng0)  # ... the saved generator state does
+    torch.manual_seed(456)
+    loss_c, _ = policy.forward(batch)
+    assert torch.equal(loss_a, loss_c) and not torch.equal(loss_a, loss_b)
 
 
 def test_predict_chunk_shape_and_generator_reproducibility():
