@@ -69,3 +69,32 @@ def test_bad_settings_raise():
     cfg.camera.camera_to_base = [1.0] * 16
     with pytest.raises(ValueError, match="not a proper rotation"):
         cfg.camera.check_complete()
+
+
+def test_real_robot_command_line_of_the_example_parses():
+    """The flags of examples/kinova/README.md (kortex backend, calibration, RealSense camera) parse."""
+    import draccus
+    from lerobot.cameras.realsense import RealSenseCameraConfig
+
+    from lerobot_curveflow.pointcloud.depth import CameraSpec
+
+    args = [
+        "--backend=kortex",
+        "--camera.width=640",
+        "--camera.height=480",
+        "--camera.fx=385.2",
+        "--camera.fy=385.2",
+        "--camera.cx=320.1",
+        "--camera.cy=239.6",
+        "--camera.camera_to_base=[0,-0.5,0.8660254,0.0, -1,0,0,0.0, 0,-0.8660254,-0.5,0.8, 0,0,0,1]",
+        "--camera.realsense.type=intelrealsense",
+        "--camera.realsense.serial_number_or_name=123",
+        "--camera.realsense.use_depth=true",
+        "--camera.realsense.width=640",
+        "--camera.realsense.height=480",
+        "--camera.realsense.fps=30",
+    ]
+    cfg = draccus.parse(KinovaGen3Config, args=args)
+    assert isinstance(cfg.camera.realsense, RealSenseCameraConfig) and cfg.camera.realsense.use_depth
+    spec = CameraSpec.from_dict(cfg.camera.depth_to_points_spec())  # accepted by the depth step
+    assert spec.fx == 385.2 and spec.extrinsic[2][3] == 0.8
