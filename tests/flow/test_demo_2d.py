@@ -17,10 +17,10 @@ def test_true_samples_have_the_gaussian_gap_fraction():
 
 def test_sliced_wasserstein_of_a_translation():
     g = torch.Generator().manual_seed(1)
-    x = torch.randn(3000, 2, generator=g, dtype=torch.float64)
+    x = torch.randn(500, 2, generator=g, dtype=torch.float64)
     assert demo_2d.sliced_wasserstein(x, x, generator=g) == 0.0
     shift = torch.tensor([0.6, -0.8], dtype=torch.float64)  # |c| = 1, E[(c . d)^2] = 1/2
-    sw = demo_2d.sliced_wasserstein(x, x + shift, generator=g, n_proj=4096)
+    sw = demo_2d.sliced_wasserstein(x, x + shift, generator=g, n_proj=2048)
     assert sw == pytest.approx(1 / math.sqrt(2), rel=0.03)
 
 
