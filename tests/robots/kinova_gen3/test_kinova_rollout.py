@@ -80,10 +80,12 @@ def test_collect_train_rollout_on_the_twin(tmp_path):
             "--duration=4",
             "--fps=20",
             "--play_sounds=false",
+            # No return-to-initial-position moves at the end: every counted command is the policy's.
+            "--return_to_initial_position=false",
         ],
         tmp_path / "rollout.log",
     )
     assert "Rollout finished" in text
     m = re.search(r"disconnected \(arm stopped\): (\d+) commands sent", text)
     assert m is not None, text[-3000:]
-    assert int(m.group(1)) > 3
+    assert int(m.group(1)) >= 3  # a few policy actions reached the robot (CPU inference is slow)
