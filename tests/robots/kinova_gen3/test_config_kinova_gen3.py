@@ -23,9 +23,13 @@ def test_registered_and_factory_builds_robot(tmp_path):
 def test_lerobot_rollout_cli_accepts_robot_type():
     """The real CLI path: plugin discovery by distribution name, then draccus parsing of --robot.type."""
     code = (
-        "import sys; from lerobot.scripts.lerobot_rollout import main; "
+        "import sys; from lerobot.utils.import_utils import register_third_party_plugins; "
+        "register_third_party_plugins(); "  # what lerobot-rollout's main() does first
+        "assert 'lerobot_curveflow' in sys.modules, 'plugin distribution not discovered'; "
+        "assert not {'mujoco', 'mink'} & set(sys.modules), 'package import pulled MuJoCo/mink'; "
+        "from lerobot.scripts.lerobot_rollout import rollout; "
         "sys.argv = ['lerobot-rollout', '--robot.type=kinova_gen3', '--robot.twin_realtime=false', "
-        "'--robot.camera.width=64']; main()"
+        "'--robot.camera.width=64']; rollout()"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     text = out.stdout + out.stderr
