@@ -1,17 +1,24 @@
-"""Samples/s per DataLoader worker for each dataset layout, side by side in one run.
+"""Samples/s per DataLoader worker for each dataset layout, side by side in one run, and depth exactness.
 
-    uv run python benchmarks/bench_loading.py [--episodes 10] [--samples 400]
+    uv run python benchmarks/bench_loading.py [--episodes 10] [--samples 640] [--gops 1 2 4]
 
 Each layout is collected with the scripted Push expert (same seeds), then loaded through LeRobot's
 `LeRobotDataset` with the policy's windows (2 observation frames, 16 actions) and a DataLoader with
-num_workers=0 (the rate of one worker). For the depth layout the policy-side conversion
-(`curveflow_depth_to_points`, FPS to N) is also timed on the loaded batches, since it runs in the
-training process.
+num_workers=0 (the rate of one worker). Layouts (see lerobot_curveflow/data/collect.py): `points`
+(Array2D), `points_flat`, `depth` (depth image in the parquet files), `depth_video` (LeRobot depth video,
+HEVC lossless, 1 mm codes; one row per GOP size) and `state_only` (LeRobot's floor: only small vectors).
+
+For the depth layouts the policy-side conversion (`curveflow_depth_to_points`, FPS to N) is also timed
+on the loaded batches, since it runs in the training process. The depth_video datasets are then checked
+for exactness: episode 0 is replayed in the env, and every decoded pixel that survives the crop is
+back-projected and compared with the same pixel back-projected from the renderer's float depth (the
+truth, exact to < 0.001 mm); errors are reported for all cropped points and for the cube's points.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import tempfile
 import time
@@ -20,17 +27,21 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+DEPTH_KEY = "observation.images.external_camera_0_depth"
 KEYS = {
     "points": "observation.points",
     "points_flat": "observation.points_flat",
-    "depth": "observation.images.external_camera_0_depth",
+    "depth": DEPTH_KEY,
+    "depth_video": DEPTH_KEY,
     "state_only": None,
 }
 
 
 def measure(root: Path, layout: str, *, samples: int, batch_size: int, fps: int = 25) -> tuple[float, list]:
+    """Samples/s of one DataLoader worker (num_workers=0) over shuffled windowed samples."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     deltas = {"observation.state": [-1 / fps, 0.0], "action": [i / fps for i in range(16)]}
@@ -51,21 +62,76 @@ def measure(root: Path, layout: str, *, samples: int, batch_size: int, fps: int 
     return n / (time.perf_counter() - t0), batches
 
 
+def depth_errors(root: Path, *, episode_frames: int = 50) -> dict[str, float]:
+    """Back-projection error (mm) of the stored depth vs the renderer's float depth, episode 0 replayed."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
+    from lerobot_curveflow.pointcloud.depth import backproject, crop_mask
+    from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+
+    ds = LeRobotDataset("local/bench_exact", root=root, episodes=[0])
+    step = depth_to_points_step_from_dataset_meta(root)
+    spec = step._specs[0]
+    env = FetchPointCloudEnv(task="push", num_points=step.num_points)
+    all_err, cube_err, depth_err = [], [], []
+    try:
+        env.reset(seed=0)
+        spec_m = env.camera_spec(depth_scale=1.0)
+        for t in range(min(episode_frames, len(ds))):
+            true_d = torch.from_numpy(env.last_depth.astype(np.float64))[None]
+            true_p, true_v = backproject(depth=true_d, camera=spec_m)
+            keep = true_v & crop_mask(points=true_p, box_min=step.crop_min, box_max=step.crop_max)
+            stored = ds[t][DEPTH_KEY].to(torch.float64)  # (1, H, W) mm
+            p, v = backproject(depth=stored, camera=spec)
+            keep = keep & v
+            err = (p - true_p).norm(dim=-1)[keep] * 1e3
+            all_err.append(err)
+            cube = env.privileged_obs()["observation"][3:6]
+            near = ((true_p[keep] - torch.from_numpy(cube)).abs().max(dim=-1).values < 0.03).flatten()
+            cube_err.append(err[near])
+            depth_err.append((stored[0].flatten() - true_d[0].flatten() * 1e3).abs()[keep[0]])
+            env.step(ds.hf_dataset[t]["action"].numpy())
+    finally:
+        env.close()
+    all_e, cube_e, d_e = torch.cat(all_err), torch.cat(cube_err), torch.cat(depth_err)
+    return {
+        "points": float(all_e.numel()),
+        "max_mm": float(all_e.max()),
+        "mean_mm": float(all_e.mean()),
+        "cube_points": float(cube_e.numel()),
+        "cube_max_mm": float(cube_e.max()),
+        "depth_max_mm": float(d_e.max()),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--samples", type=int, default=400)
+    p.add_argument("--samples", type=int, default=640)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--gops", type=int, nargs="+", default=[2], help="GOP sizes of the depth_video rows")
+    p.add_argument(
+        "--layouts",
+        nargs="+",
+        default=["points", "points_flat", "depth", "depth_video", "state_only"],
+        choices=list(KEYS),
+    )
     a = p.parse_args()
     torch.set_num_threads(1)
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)  # torchcodec fallback notice
     from lerobot_curveflow.data.collect import collect
     from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
     work = Path(tempfile.mkdtemp(prefix="bench_loading_"))
-    rows = []
-    for layout in ("points", "points_flat", "depth", "state_only"):
-        root = work / layout
+    runs = []
+    for layout in a.layouts:
+        for gop in a.gops if layout == "depth_video" else [None]:
+            runs.append((layout, gop, f"{layout} (gop {gop})" if gop else layout))
+    rows, exact = [], []
+    for layout, gop, name in runs:
+        root = work / name.replace(" ", "_").replace("(", "").replace(")", "")
         t = time.perf_counter()
         collect(
             task="push",
@@ -75,29 +141,36 @@ def main() -> None:
             layout=layout,
             num_points=a.num_points,
             progress=False,
+            **({"depth_video_gop": gop} if gop else {}),
         )
         collect_s = time.perf_counter() - t
         rate, batches = measure(root, layout, samples=a.samples, batch_size=a.batch_size)
         size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
-        rows.append((layout, rate, size_mb, collect_s))
-        if layout == "depth":
+        rows.append((name, rate, size_mb, collect_s))
+        if layout in ("depth", "depth_video"):
             step = depth_to_points_step_from_dataset_meta(root, num_points=a.num_points)
-            key = KEYS["depth"]
-            t = time.perf_counter()
-            n = 0
+            t, n = time.perf_counter(), 0
             for b in batches:
-                step.observation({key: b[key]})
+                step.observation({DEPTH_KEY: b[DEPTH_KEY]})
                 n += len(b["action"])
             conv = n / (time.perf_counter() - t)
-            rows.append(("depth -> points (step only)", conv, float("nan"), float("nan")))
-            rows.append(
-                ("depth + step (serial)", 1.0 / (1.0 / rate + 1.0 / conv), float("nan"), float("nan"))
-            )
+            rows.append((f"  {name} -> points (step)", conv, float("nan"), float("nan")))
+            rows.append((f"  {name} + step (serial)", 1 / (1 / rate + 1 / conv), float("nan"), float("nan")))
+            exact.append((name, depth_errors(root)))
     base = rows[0][1]
     print(f"\n{a.episodes} episodes x 50 frames, windows: 2 obs + 16 actions, batch {a.batch_size}, 1 worker")
-    print(f"{'layout':30s} {'samples/s':>10s} {'x points':>9s} {'size MB':>8s} {'collect s':>9s}")
+    print(f"{'layout':36s} {'samples/s':>10s} {'x ' + rows[0][0]:>12s} {'size MB':>8s} {'collect s':>9s}")
     for name, rate, size, cs in rows:
-        print(f"{name:30s} {rate:10.1f} {rate / base:9.2f} {size:8.1f} {cs:9.1f}")
+        print(f"{name:36s} {rate:10.1f} {rate / base:12.2f} {size:8.1f} {cs:9.1f}")
+    print("\nback-projection error of stored depth vs renderer truth (episode 0, cropped pixels, mm):")
+    print(
+        f"{'layout':24s} {'points':>8s} {'max':>7s} {'mean':>7s} {'cube pts':>8s} {'cube max':>8s} {'depth max':>9s}"
+    )
+    for name, e in exact:
+        print(
+            f"{name:24s} {e['points']:8.0f} {e['max_mm']:7.3f} {e['mean_mm']:7.3f} "
+            f"{e['cube_points']:8.0f} {e['cube_max_mm']:8.3f} {e['depth_max_mm']:9.3f}"
+        )
     print(f"(datasets left in {work})")
 
 

@@ -3,15 +3,21 @@
     python -m lerobot_curveflow.data.collect --task push --episodes 100 --root <dir>
 
 Layouts (`--layout`):
-- `depth` (default): the camera's depth as a LeRobot depth-image feature
-  `observation.images.<camera>_depth` (float32 metres, lossless raw TIFF inside the parquet files,
-  `info.is_depth_map = true`); LeRobot returns it as (1, H, W) in millimetres. The step config that turns
-  it into points (intrinsics, extrinsic with depth_scale = 0.001 m/mm, crop, N) is written to
-  `<root>/meta/curveflow_pointcloud.json` (see `depth_to_points_step_from_dataset_meta`).
+- `depth_video` (default): the camera's depth as a LeRobot depth VIDEO feature
+  `observation.images.<camera>_depth` (`info.is_depth_map = true`; MP4, HEVC lossless, 12-bit `gray12le`,
+  all-intra), quantised linearly with exactly 1 mm per code over [0, 4.095] m. LeRobot's decoder returns
+  it as (1, H, W) float32 integer millimetres: |depth error| <= 0.5 mm (a uint16 mm depth camera's
+  precision), back-projected points within 0.6 mm of the truth at 128 px. Video keys skip LeRobot's
+  per-key windowed parquet query, which makes the image layout slow to load (benchmarks/bench_loading.py).
+  The decoded depth is clamped to the quantiser's range, so the stored camera spec masks both ends.
+- `depth`: the same key as a LeRobot depth-image feature (float32 metres, lossless raw TIFF inside the
+  parquet files); LeRobot returns it as (1, H, W) float32 millimetres, exact (the previous default).
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
 - `points_flat`: `observation.points_flat` (3N,) float32.
 - `state_only`: no observation of the scene (LeRobot's loading floor, for benchmarks).
-Every layout also stores `observation.state` (8,), `action` (4,) and the task string.
+Every layout also stores `observation.state` (8,), `action` (4,) and the task string. The config of the
+step that turns depth into points (intrinsics, extrinsic with depth_scale = 0.001 m/mm, crop, N) is written
+to `<root>/meta/curveflow_pointcloud.json` (see `depth_to_points_step_from_dataset_meta`).
 
 Episode i uses env seed `seed + i` (seeds of failed expert runs are skipped and listed in the meta JSON,
 so the dataset holds successful demonstrations only). lerobot-eval seeds from 1000 on: keep seeds apart.
@@ -28,8 +34,35 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-LAYOUTS = ("depth", "points", "points_flat", "state_only")
-DEFAULT_LAYOUT = "depth"
+LAYOUTS = ("depth", "depth_video", "points", "points_flat", "state_only")
+DEFAULT_LAYOUT = "depth_video"
+DEPTH_LAYOUTS = ("depth", "depth_video")
+# Depth video quantisation: 4095 12-bit codes of exactly 1 mm (LeRobot rounds decoded depth to mm).
+DEPTH_VIDEO_MIN_M = 0.0
+DEPTH_VIDEO_MAX_M = 4.095
+DEPTH_VIDEO_GOP = 1  # all-intra: 2 windowed frames decode 3 frames (measured fastest)
+
+
+def depth_video_encoder(*, gop: int = DEPTH_VIDEO_GOP):
+    """LeRobot `DepthEncoderConfig` of the `depth_video` layout: HEVC lossless, gray12le, 1 mm per code.
+
+    `gop` is the keyframe interval (LeRobot's pyav decoder seeks to the previous keyframe and decodes
+    forward, so a short GOP keeps random access cheap).
+    """
+    from lerobot.configs import DepthEncoderConfig
+
+    if gop < 1:
+        raise ValueError(f"gop must be >= 1, got {gop}")
+    return DepthEncoderConfig(
+        vcodec="hevc",
+        pix_fmt="gray12le",
+        g=int(gop),
+        # No B-frames: LeRobot's pyav decoder stops at the first frame whose pts reaches the last query.
+        extra_options={"x265-params": "lossless=1:bframes=0:log-level=error"},
+        depth_min=DEPTH_VIDEO_MIN_M,
+        depth_max=DEPTH_VIDEO_MAX_M,
+        use_log=False,
+    )
 
 
 def dataset_features(*, layout: str, camera_key: str, image_size: int, num_points: int) -> dict:
@@ -38,9 +71,9 @@ def dataset_features(*, layout: str, camera_key: str, image_size: int, num_point
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
     }
-    if layout == "depth":
+    if layout in DEPTH_LAYOUTS:
         features[camera_key] = {
-            "dtype": "image",
+            "dtype": "image" if layout == "depth" else "video",
             "shape": (image_size, image_size, 1),
             "names": ["height", "width", "channels"],
             "info": {"is_depth_map": True},
@@ -70,6 +103,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     max_failures: int | None = None,
+    depth_video_gop: int = DEPTH_VIDEO_GOP,
 ):
     """Run the scripted expert for `episodes` successful episodes and write a LeRobotDataset v3 at `root`.
 
@@ -109,7 +143,8 @@ def collect(
         features=features,
         root=root,
         robot_type="fetch",
-        use_videos=False,
+        use_videos=layout == "depth_video",
+        depth_encoder=depth_video_encoder(gop=depth_video_gop) if layout == "depth_video" else None,
     )
     max_failures = episodes if max_failures is None else max_failures
     kept, failed, s = [], [], seed
@@ -126,7 +161,7 @@ def collect(
                     "action": action,
                     "task": TASK_STRINGS[task],
                 }
-                if layout == "depth":
+                if layout in DEPTH_LAYOUTS:
                     frame[camera_key] = env.last_depth[..., None].astype(np.float32)
                 elif layout == "points":
                     frame["observation.points"] = obs["points"]
@@ -150,14 +185,32 @@ def collect(
         bar.close()
         env.close()
         ds.finalize()
+    cam = spec_mm.to_dict()
+    if layout == "depth_video":
+        # Decoded depth is clamped to the quantiser's range: mask the clamped ends (far plane, too near).
+        cam["min_depth"] = max(cam["min_depth"], DEPTH_VIDEO_MIN_M + 5e-4)
+        cam["max_depth"] = min(cam["max_depth"], DEPTH_VIDEO_MAX_M - 5e-4)
     step = DepthToPointsStep(
-        cameras=[spec_mm.to_dict()], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), num_points=num_points
+        cameras=[cam], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), num_points=num_points
     )
     meta_path = write_pointcloud_meta(root=root, step=step)
     payload = json.loads(meta_path.read_text())
     payload.update(
         {
             "layout": layout,
+            **(
+                {
+                    "depth_video": {
+                        "codec": "hevc (x265 lossless), gray12le",
+                        "gop": depth_video_gop,
+                        "code_step_mm": 1.0,
+                        "range_m": [DEPTH_VIDEO_MIN_M, DEPTH_VIDEO_MAX_M],
+                        "max_depth_error_mm": 0.5,
+                    }
+                }
+                if layout == "depth_video"
+                else {}
+            ),
             "task": task,
             "seeds": kept,
             "failed_seeds": failed,
@@ -208,6 +261,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--sector", default="all", choices=["all", "train", "test"])
     p.add_argument("--camera-orbit-deg", type=float, default=0.0)
+    p.add_argument("--depth-video-gop", type=int, default=DEPTH_VIDEO_GOP)
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
     ds = collect(
@@ -223,6 +277,7 @@ def main(argv: list[str] | None = None) -> None:
         sector=a.sector,
         camera_orbit_deg=a.camera_orbit_deg,
         overwrite=a.overwrite,
+        depth_video_gop=a.depth_video_gop,
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
 

@@ -1,13 +1,24 @@
-"""Dataset round trip: collect 2 short episodes, load with LeRobotDataset + windows, depth -> points."""
+"""Dataset round trip: collect short episodes, load with LeRobotDataset + windows, depth -> points.
+
+The default layout stores depth as a LeRobot depth video (1 mm codes); the image layout stores it exactly.
+Truth is the renderer's float depth, obtained by replaying the stored actions on the same seed.
+"""
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_curveflow.data.collect import make_tiny_dataset
+from lerobot_curveflow.data.collect import (
+    DEFAULT_LAYOUT,
+    DEPTH_VIDEO_MAX_M,
+    depth_video_encoder,
+    make_tiny_dataset,
+)
 from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
+from lerobot_curveflow.pointcloud.depth import backproject, crop_mask
 from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
 FPS = 25
@@ -21,6 +32,22 @@ def tiny(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="module")
+def truth(tiny):
+    """Renderer depth (10, H, W) float64 metres of episode 0 and the camera spec in metres."""
+    ds = LeRobotDataset("local/curveflow_fetch_push", root=tiny, episodes=[0])
+    env = FetchPointCloudEnv(task="push", num_points=512)
+    try:
+        env.reset(seed=0)
+        depths = []
+        for t in range(10):
+            depths.append(env.last_depth.astype(np.float64))
+            env.step(ds.hf_dataset[t]["action"].numpy())
+        return torch.from_numpy(np.stack(depths)), env.camera_spec(depth_scale=1.0)
+    finally:
+        env.close()
+
+
 def _windowed(root, key):
     deltas = {
         key: [-1 / FPS, 0.0],
@@ -30,41 +57,98 @@ def _windowed(root, key):
     return LeRobotDataset("local/curveflow_fetch_push", root=root, delta_timestamps=deltas)
 
 
+def test_default_layout_is_a_depth_video(tiny):
+    assert DEFAULT_LAYOUT == "depth_video"
+    ds = _windowed(tiny, DEPTH)
+    ft = ds.meta.features[DEPTH]
+    assert ft["dtype"] == "video" and ft["info"]["is_depth_map"] is True
+    assert DEPTH in ds.meta.video_keys and DEPTH in ds.meta.depth_keys
+    assert ft["info"]["video.codec"] == "hevc" and ft["info"]["video.pix_fmt"] == "gray12le"
+    assert ft["info"]["video.use_log"] is False
+    meta = json.loads((tiny / "meta/curveflow_pointcloud.json").read_text())
+    assert meta["layout"] == "depth_video" and meta["depth_video"]["code_step_mm"] == 1.0
+
+
 def test_round_trip_shapes_and_windows(tiny):
     ds = _windowed(tiny, DEPTH)
     assert ds.meta.total_episodes == 2 and ds.meta.total_frames == 20 and ds.fps == FPS
-    assert ds.meta.features[DEPTH]["info"]["is_depth_map"] is True
     first, later = ds[0], ds[5]
-    assert first[DEPTH].shape == (2, 1, 128, 128) and first["observation.state"].shape == (2, 8)
-    assert first["action"].shape == (16, 4)
+    assert first[DEPTH].shape == (2, 1, 128, 128) and first[DEPTH].dtype == torch.float32
+    assert first["observation.state"].shape == (2, 8) and first["action"].shape == (16, 4)
     assert first["observation.state_is_pad"].tolist() == [True, False]
+    assert first[f"{DEPTH}_is_pad"].tolist() == [True, False]
     assert later["observation.state_is_pad"].tolist() == [False, False]
     assert later["action_is_pad"].tolist() == [False] * 5 + [True] * 11  # episode ends at frame 9
     torch.testing.assert_close(later["observation.state"][0], ds[4]["observation.state"][1])
+    torch.testing.assert_close(later[DEPTH][0], ds[4][DEPTH][1])
     assert first["task"] == "Push the block to the goal."
+    # Second episode: its first window must not reach back into episode 0's video frames.
+    e1 = ds[10]
+    assert e1[f"{DEPTH}_is_pad"].tolist() == [True, False]
+    torch.testing.assert_close(e1[DEPTH][0], e1[DEPTH][1])
 
 
-def test_stored_depth_gives_the_env_cloud(tiny):
+def test_decoded_windows_match_the_renderer_to_half_a_millimetre(tiny, truth):
+    depths, _ = truth
+    ds = _windowed(tiny, DEPTH)
+    for t in range(1, 10):
+        got = ds[t][DEPTH][:, 0].to(torch.float64)  # (2, H, W) mm, frames t-1 and t
+        want = depths[t - 1 : t + 1] * 1e3
+        seen = want < DEPTH_VIDEO_MAX_M * 1e3  # pixels inside the quantiser's range
+        err = (got - want).abs()[seen]
+        assert err.max() <= 0.5 + 1e-3, f"frame {t}: max depth error {err.max():.4f} mm"
+        assert torch.equal(got, got.round())  # integer millimetres
+        # The wrong frame differs by far more: the window is aligned, not just close.
+        if t >= 2:
+            assert (got[1] - depths[t - 1] * 1e3).abs()[seen[1]].max() > 1.0
+
+
+def test_back_projected_points_within_a_millimetre(tiny, truth):
+    depths, spec_m = truth
+    step = depth_to_points_step_from_dataset_meta(tiny)
+    spec = step._specs[0]
+    ds = LeRobotDataset("local/curveflow_fetch_push", root=tiny, episodes=[0])
+    for t in (0, 4, 9):
+        true_p, true_v = backproject(depth=depths[t][None], camera=spec_m)
+        keep = true_v & crop_mask(points=true_p, box_min=step.crop_min, box_max=step.crop_max)
+        p, v = backproject(depth=ds[t][DEPTH].to(torch.float64), camera=spec)
+        assert keep.sum() > 500 and bool(v[keep].all())
+        err = (p - true_p).norm(dim=-1)[keep]
+        assert err.max() < 1e-3, f"frame {t}: max point error {err.max() * 1e3:.3f} mm"
+    # Pixels at the far plane decode to the quantiser's clamp value and must be masked, not kept.
+    far = depths[0][None] >= DEPTH_VIDEO_MAX_M
+    assert far.any()
+    _, v0 = backproject(depth=ds[0][DEPTH].to(torch.float64), camera=spec)
+    assert not v0.reshape(far.shape)[far].any()
+
+
+def test_stored_depth_gives_the_env_cloud(tiny, truth):
+    depths, spec_m = truth
     ds = _windowed(tiny, DEPTH)
     step = depth_to_points_step_from_dataset_meta(ds.meta)
     assert step is not None and step.num_points == 512
     item = ds[3]
     out = step.observation({DEPTH: item[DEPTH][None], "observation.state": item["observation.state"][None]})
     pts = out["observation.points"]
-    assert pts.shape == (1, 2, 512, 3) and DEPTH not in out
-    env = FetchPointCloudEnv(task="push", num_points=512)
-    try:
-        meta = json.loads((tiny / "meta/curveflow_pointcloud.json").read_text())
-        assert meta["seeds"] == [0, 1] and meta["layout"] == "depth"
-        # The env's own cloud at frame 3 of episode 0: replay the stored actions on seed 0.
-        env.reset(seed=0)
-        for t in range(3):
-            obs = env.step(ds.hf_dataset[t]["action"].numpy())[0]
-        ref = torch.from_numpy(obs["points"])
-        d = torch.cdist(pts[0, 1], ref)
-        assert d.min(1).values.max() < 1e-3 and d.min(0).values.max() < 1e-3
-    finally:
-        env.close()
+    assert pts.shape == (1, 2, 512, 3) and pts.dtype == torch.float32 and DEPTH not in out
+    # Every sampled point lies within 1 mm of the true cropped cloud of its frame.
+    for j, t in enumerate((2, 3)):
+        true_p, true_v = backproject(depth=depths[t][None], camera=spec_m)
+        keep = true_v & crop_mask(points=true_p, box_min=step.crop_min, box_max=step.crop_max)
+        ref = true_p[keep].to(torch.float32)
+        assert torch.cdist(pts[0, j], ref).min(1).values.max() < 1e-3
+
+
+def test_image_layout_still_exact(tmp_path, truth):
+    depths, _ = truth
+    root = tmp_path / "img"
+    make_tiny_dataset(root, task="push", episodes=1, max_steps=3, layout="depth")
+    ds = _windowed(root, DEPTH)
+    assert ds.meta.features[DEPTH]["dtype"] == "image"
+    got = ds[2][DEPTH][:, 0].to(torch.float64)
+    torch.testing.assert_close(got, depths[1:3] * 1e3, atol=1e-3, rtol=1e-6)  # float32 metres -> mm
+    step = depth_to_points_step_from_dataset_meta(root)
+    assert step.observation({DEPTH: ds[2][DEPTH][None]})["observation.points"].shape == (1, 2, 512, 3)
 
 
 def test_points_layout_round_trip(tmp_path):
@@ -77,6 +161,20 @@ def test_points_layout_round_trip(tmp_path):
     step = depth_to_points_step_from_dataset_meta(ds.meta)
     pts = torch.randn(1, 2, 128, 3)
     assert step.observation({"observation.points": pts})["observation.points"] is pts
+
+
+def test_depth_video_at_a_small_odd_size(tmp_path):
+    root = tmp_path / "small"
+    make_tiny_dataset(root, task="reach", episodes=1, max_steps=3, image_size=84, num_points=64)
+    ds = _windowed(root, DEPTH)
+    assert ds[2][DEPTH].shape == (2, 1, 84, 84)
+    step = depth_to_points_step_from_dataset_meta(root)
+    assert step.observation({DEPTH: ds[2][DEPTH][None]})["observation.points"].shape == (1, 2, 64, 3)
+
+
+def test_bad_gop_is_rejected():
+    with pytest.raises(ValueError, match="gop"):
+        depth_video_encoder(gop=0)
 
 
 def test_existing_root_is_not_overwritten_silently(tiny):
