@@ -172,7 +172,9 @@ def make_safe(
 
     Order: box and tilt on the raw target, then the step limits relative to the MEASURED pose (so a
     stalled arm never accumulates a distant target), then the tilt again (the geodesic step can leave
-    the cone slightly). A convex step between two points of the box stays in the box.
+    the cone slightly). A convex step between two points of the box stays in the box. When the arm
+    itself is outside the box or the cone (e.g. Kortex "Home" points the tool forward), the command
+    still moves at most one step towards the allowed region instead of jumping into it.
     """
     clamps: dict[str, str] = {}
     pos = np.asarray(position, dtype=np.float64)
@@ -187,9 +189,7 @@ def make_safe(
             f"tool tilt {math.degrees(tilt_angle(rotation)):.1f} deg clamped to "
             f"{math.degrees(limits.max_tilt):.1f} deg"
         )
-    cur_pos = np.clip(
-        np.asarray(current_position, dtype=np.float64), limits.workspace_min, limits.workspace_max
-    )
+    cur_pos = np.asarray(current_position, dtype=np.float64)
     step_pos, stepped = limit_position_step(box, cur_pos, max_step=limits.max_position_step)
     if stepped:
         clamps["position_step"] = (
@@ -201,7 +201,7 @@ def make_safe(
             f"rotation step {math.degrees(rotation_angle(rot, current_rotation)):.1f} deg limited to "
             f"{math.degrees(limits.max_rotation_step):.1f} deg"
         )
-        step_rot, _ = clamp_tilt(step_rot, max_tilt=limits.max_tilt)
+        step_rot, _ = clamp_tilt(step_rot, max_tilt=max(limits.max_tilt, tilt_angle(current_rotation)))
     g = float(np.clip(gripper, limits.gripper_min, limits.gripper_max))
     if g != gripper:
         clamps["gripper"] = f"gripper {gripper:.4f} clamped to [{limits.gripper_min}, {limits.gripper_max}]"

@@ -149,3 +149,26 @@ def test_watchdog_trips_once_after_timeout_and_rearms():
     assert wd.tripped and not wd.check(1.0)
     wd.arm(1.0)
     assert not wd.tripped and not wd.check(1.1)
+
+
+def test_arm_outside_limits_moves_back_one_step_at_a_time(limits):
+    """Starting outside the box and the cone (Kortex Home points the tool forward), no command jumps."""
+    home = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # tool z horizontal: 90 deg tilt
+    down = np.diag([1.0, -1.0, -1.0])
+    cur = np.array([0.576, 0.0, 0.6])  # above the 0.5 m ceiling
+    pos, rot = cur, home
+    for _ in range(30):
+        cmd = make_safe(
+            position=np.array([0.5, 0.0, 0.2]),
+            rotation=down,
+            gripper=0.5,
+            current_position=pos,
+            current_rotation=rot,
+            limits=limits,
+        )
+        assert np.linalg.norm(cmd.position - pos) <= limits.max_position_step + 1e-12
+        assert rotation_angle(cmd.rotation, rot) <= limits.max_rotation_step + 1e-9
+        assert tilt_angle(cmd.rotation) <= max(tilt_angle(rot), limits.max_tilt) + 1e-9
+        pos, rot = cmd.position, cmd.rotation  # a perfect tracker
+    np.testing.assert_allclose(pos, [0.5, 0.0, 0.2], atol=1e-9)
+    assert rotation_angle(rot, down) < 1e-6
