@@ -173,7 +173,9 @@ class KinovaGen3Config(RobotConfig):
     # No command for this many periods -> the arm stops.
     watchdog_periods: int = 5
     home_joints_deg: list[float] = field(default_factory=lambda: list(KORTEX_HOME_DEG))
-    # Move to home_joints_deg on connect (the twin always starts there).
+    # Move to home_joints_deg on connect (real arm: a Kortex joint-angle action, waited for; the twin
+    # starts at its own ready pose and would be teleported). Kortex "Home" points the tool forward,
+    # outside the default max_tilt_deg: the first commands then turn it down one rotation step at a time.
     home_on_connect: bool = False
 
     # --- twin ---

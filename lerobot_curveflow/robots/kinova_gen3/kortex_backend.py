@@ -20,6 +20,7 @@ here); the twin covers the adapter and safety code paths that both backends shar
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -241,7 +242,7 @@ class KortexBackend(ArmBackend):
         t.angular_x, t.angular_y, t.angular_z = (float(math.degrees(x)) for x in w)  # Kortex: deg/s
         self._rpc("SendTwistCommand", self.base.SendTwistCommand, cmd)
 
-    def move_joints(self, joints: np.ndarray) -> None:
+    def move_joints(self, joints: np.ndarray, *, timeout_s: float = 30.0) -> None:
         bp = self.k["Base_pb2"]
         action = bp.Action()
         action.name = "kinova_gen3_home"
@@ -251,6 +252,18 @@ class KortexBackend(ArmBackend):
             ja.value = float(q % 360.0)
         self._target = None
         self._rpc("ExecuteAction", self.base.ExecuteAction, action)
+        # ExecuteAction returns at once: wait until the joints are there (or fail loudly).
+        goal = (np.asarray(joints) + math.pi) % (2 * math.pi) - math.pi
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            err = (self.read_state().joints - goal + math.pi) % (2 * math.pi) - math.pi
+            if np.max(np.abs(err)) < math.radians(0.5):
+                return
+            time.sleep(0.1)
+        self.stop()
+        raise ArmFaultError(
+            f"move to joints {np.degrees(goal).round(1).tolist()} deg not done in {timeout_s} s"
+        )
 
     def stop(self) -> None:
         self._target = None

@@ -140,3 +140,16 @@ def test_call_flow_against_stand_in(tmp_path):
         be.tick()
     be.close()
     assert base.Stop.called
+
+
+def test_move_joints_waits_for_the_arm(tmp_path):
+    k, base, fb = fake_kortex()
+    with mock.patch("lerobot_curveflow.robots.kinova_gen3.kortex_backend.import_kortex", return_value=k):
+        be = KortexBackend(kortex_config(calibration_dir=tmp_path))
+    with mock.patch.object(KortexBackend, "_connect_camera"):
+        be.connect()
+    be.move_joints(np.radians(KORTEX_HOME_DEG))  # the stand-in already reports Home: returns at once
+    assert base.ExecuteAction.called
+    with pytest.raises(Exception, match="not done"):
+        be.move_joints(np.zeros(7), timeout_s=0.3)  # the stand-in never moves
+    assert base.Stop.called
