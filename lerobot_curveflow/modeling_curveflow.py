@@ -199,9 +199,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
         _check_finite(actions, ACTION)
         generator = torch.Generator()
         generator.set_state(self.train_rng_state.cpu())
-        loss, parts = self.model.compute_loss(
-            points, state, actions, generator=generator, reduction=reduction
-        )
+        draw = generator
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # DDP broadcasts buffers from rank 0, so every rank holds the same state: give each rank
+            # its own stream derived from it (still exact on resume).
+            base = int(torch.randint(0, 2**62, (1,), generator=generator).item())
+            draw = torch.Generator().manual_seed(base + torch.distributed.get_rank())
+        loss, parts = self.model.compute_loss(points, state, actions, generator=draw, reduction=reduction)
         self.train_rng_state.copy_(generator.get_state())
         info = {k: float(v.detach().mean()) for k, v in parts.items()}
         return loss, info

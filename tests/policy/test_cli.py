@@ -130,3 +130,16 @@ def test_lerobot_eval_two_episodes(trained, tmp_path):
     info = json.loads((tmp_path / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["pc_success"] <= 100.0
     assert list(tmp_path.rglob("*.mp4")), "lerobot-eval wrote no video"
+
+
+def test_two_cpu_processes_with_accelerate(tiny_dataset, tmp_path):
+    """Multi-process training as LeRobot documents it (accelerate launch ... lerobot-train), on 2 CPU ranks."""
+    cmd = [
+        str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
+        "--mixed_precision=no", "--dynamo_backend=no", str(BIN / "lerobot-train"),
+        *_train_cmd(tiny_dataset, tmp_path / "ddp", "--steps=2", "--batch_size=2", "--policy.push_to_hub=false")[1:],
+    ]  # fmt: skip
+    _, log = _run(cmd)
+    assert "Effective batch size: 2 x 2 = 4" in log
+    assert set(_losses(log)) == {1, 2}
+    assert (tmp_path / "ddp" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
