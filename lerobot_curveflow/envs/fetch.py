@@ -93,6 +93,11 @@ class FetchPointCloudEnv(gym.Env):
 
         self._mj = mujoco
         self.model, self.data = self._env.model, self._env.data
+        # Fetch's mocap body carries crosshair boxes (2 m long, contype 0), a viewer aid that would show in
+        # the depth image (and the clouds) as lines through the commanded position. Geom group 5 is not
+        # drawn by MuJoCo's default render options, so they leave every render of this env.
+        mocap_bodies = np.flatnonzero(self.model.body_mocapid >= 0)
+        self.model.geom_group[np.isin(self.model.geom_bodyid, mocap_bodies)] = 5
         self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if self._cam_id < 0:
             raise ValueError(f"Camera '{camera}' not in the Fetch model")

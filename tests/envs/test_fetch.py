@@ -158,3 +158,22 @@ def test_env_config_for_lerobot_eval():
         vec.close()
     with pytest.raises(ValueError, match="task"):
         EnvConfig.get_choice_class("curveflow_fetch")(task="slide")
+
+
+def test_mocap_crosshair_is_not_in_the_depth(env):
+    """Fetch's mocap body carries 2 m long crosshair boxes (a viewer aid): they must not become points."""
+    from lerobot_curveflow.pointcloud.depth import backproject, crop_mask
+
+    env.reset(seed=1)
+    for _ in range(3):
+        env.step(np.array([0.3, -0.2, -0.5, 0.0], dtype=np.float32))
+    pts, valid = backproject(depth=torch.from_numpy(env.last_depth)[None].double(), camera=env.camera_spec())
+    valid &= crop_mask(points=pts, box_min=list(CROP_MIN), box_max=list(CROP_MAX))
+    p = pts[0][valid[0]].numpy()
+    mocap = env.data.mocap_pos[0]
+    rel = p - mocap
+    far = np.linalg.norm(rel, axis=1) > 0.12  # away from the gripper itself
+    # The horizontal x and y lines through the mocap point (the vertical one would run into the arm).
+    on_line = [np.linalg.norm(np.delete(rel, k, axis=1), axis=1) < 0.006 for k in (0, 1)]
+    assert far.sum() > 100
+    assert not np.any(far & np.any(on_line, axis=0))
