@@ -33,8 +33,6 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 REDUCED_POLICY = [
     "--policy.down_dims=[64,128,256]",
-    "--policy.encoder_scalar_dim=32",
-    "--policy.encoder_vector_dim=8",
     "--policy.encoder_num_layers=1",
     "--policy.num_points=256",
     "--policy.time_embed_dim=64",

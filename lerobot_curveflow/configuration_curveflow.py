@@ -70,14 +70,23 @@ class CurveFlowConfig(PreTrainedConfig):
     canonical_group: str = "se3"  # "se3" | "so2" (yaw about gravity only)
     position_scale: float = 0.1
 
-    # Spatio-temporal encoder (eqs. 14-19).
+    # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
     encoder_type: str = "equivariant"  # "equivariant" | "dp3"
     use_temporal: bool = True
-    encoder_scalar_dim: int = 64
-    encoder_vector_dim: int = 16
+    encoder_scalar_dim: int = 32
+    encoder_vector_dim: int = 8
     encoder_num_layers: int = 2
+    encoder_num_heads: int = 2
     encoder_k_neighbors: int = 16
-    encoder_num_rbf: int = 16
+    encoder_k_temporal: int = 4
+    encoder_num_rbf: int = 8
+    encoder_rbf_cutoff: float = 1.0  # in canonical units (metres / position_scale)
+    encoder_feature_attention: bool = True
+    encoder_temporal_consensus: bool = True
+    canonical_channels: int = 16
+    canonical_layers: int = 2
+    dp3_channels: tuple[int, ...] = (64, 128, 256)
+    dp3_out_channels: int = 64
 
     # Curvature-guided flow matching head (eqs. 20-25).
     flow_schedule: str = "curved"  # "curved" | "linear"

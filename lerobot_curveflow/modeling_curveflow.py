@@ -54,8 +54,17 @@ class CurveFlowModel(nn.Module):
             scalar_dim=config.encoder_scalar_dim,
             vector_dim=config.encoder_vector_dim,
             num_layers=config.encoder_num_layers,
+            num_heads=config.encoder_num_heads,
             k_neighbors=config.encoder_k_neighbors,
+            k_temporal=config.encoder_k_temporal,
             num_rbf=config.encoder_num_rbf,
+            rbf_cutoff=config.encoder_rbf_cutoff,
+            feature_attention=config.encoder_feature_attention,
+            temporal_consensus=config.encoder_temporal_consensus,
+            canonical_channels=config.canonical_channels,
+            canonical_layers=config.canonical_layers,
+            dp3_channels=tuple(config.dp3_channels),
+            dp3_out_channels=config.dp3_out_channels,
         )
         self.head = CurveFlowHead(
             action_dim=action_dim,
