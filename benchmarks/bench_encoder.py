@@ -1,12 +1,17 @@
 """Encoder cost on this CPU and the one-frame robustness table, measured side by side in one run.
 
     uv run python benchmarks/bench_encoder.py            # forward ms + peak RSS, B=1, m=2, N in {256,512,1024}
-    uv run python benchmarks/bench_encoder.py --train    # also B=64, m=2, N=512 forward+backward
+    uv run python benchmarks/bench_encoder.py --train    # also train steps B=32, N=256 and B=64, N=512 (fwd+bwd)
     uv run python benchmarks/bench_encoder.py --robust   # also the sensitivity table (temporal on/off)
+    uv run python benchmarks/bench_encoder.py --train --threads 2 1 --baseline 8be9104   # before/after
 
-Each timing runs in a fresh subprocess (so its peak RSS is its own) with torch.set_num_threads(2); the
-other engineers' jobs share the 2 cores, so the load average is printed with the numbers. A 256x256
-matmul is timed in the same subprocess as a speed reference for comparing runs.
+Each timing runs in a fresh subprocess (so its peak RSS is its own) with torch.set_num_threads(T) for
+each T of ``--threads``; the other engineers' jobs share the 2 cores, so the load average is printed with
+the numbers. A 256x256 matmul is timed in the same subprocess as a speed reference for comparing runs.
+``--baseline REV`` also runs every row of the default variant on the package as of git revision REV
+(extracted with ``git archive`` to a temporary folder put first on PYTHONPATH), right before the current
+code, and prints the speed-up and the largest |cond difference| of the two on the same seeded weights
+and inputs (same maths: it should be at rounding level).
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 VARIANTS = {
     "equivariant (default)": {},
@@ -49,8 +56,11 @@ def _one(spec: dict) -> dict:
             with torch.no_grad():
                 enc(pts, state)
 
+    if spec.get("cond_out"):  # same seeded weights and inputs in both codes: save c for the comparison
+        with torch.no_grad():
+            torch.save(enc(pts, state).cond, spec["cond_out"])
     reps = spec["reps"]
-    for _ in range(2):
+    for _ in range(1 if spec["train"] else 2):
         step()
     t0 = time.perf_counter()
     for _ in range(reps):
@@ -66,14 +76,31 @@ def _one(spec: dict) -> dict:
         "ref_ms": ref_ms,
         "peak_mib": peak / 1024,
         "params": sum(p.numel() for p in enc.parameters()),
+        "src": sys.modules[CurveFlowEncoder.__module__].__file__,
     }
 
 
-def _run(spec: dict) -> dict:
+def _run(spec: dict, *, pythonpath: str | None = None) -> dict:
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run(
-        [sys.executable, __file__, "--one", json.dumps(spec)], check=True, capture_output=True, text=True
+        [sys.executable, __file__, "--one", json.dumps(spec)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _extract(rev: str, dest: Path) -> None:
+    """The package ``lerobot_curveflow`` as of git revision ``rev`` -> ``dest/lerobot_curveflow``."""
+    root = Path(__file__).resolve().parents[1]
+    tar = subprocess.run(
+        ["git", "-C", str(root), "archive", rev, "lerobot_curveflow"], check=True, capture_output=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
 
 
 def _robust_table() -> None:
@@ -118,20 +145,38 @@ def _robust_table() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--one", help=argparse.SUPPRESS)
-    ap.add_argument("--train", action="store_true", help="also time B=64 forward+backward")
+    ap.add_argument(
+        "--train", action="store_true", help="also time train steps (fwd+bwd) B=32, N=256 and B=64, N=512"
+    )
     ap.add_argument("--robust", action="store_true", help="also print the robustness table")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, nargs="+", default=[2], help="torch threads, one table each")
+    ap.add_argument("--baseline", metavar="REV", help="also time the package at git revision REV")
+    ap.add_argument("--only-default", action="store_true", help="only the default variant's rows")
     args = ap.parse_args()
     if args.one:
         print(json.dumps(_one(json.loads(args.one))))
         return
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, torch threads {args.threads}")
-    print(
+    names = ["equivariant (default)"] if args.only_default else list(VARIANTS)
+    rows = [(v, 1, n, False, 20) for v in names for n in (256, 512, 1024)]
+    if args.train:
+        rows += [(v, b, n, True, 2) for v in names for b, n in ((32, 256), (64, 512))]
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.baseline:
+            _extract(args.baseline, Path(tmp))
+        for threads in args.threads:
+            _table(rows, threads=threads, baseline=args.baseline, tmp=tmp)
+    if args.robust:
+        _robust_table()
+
+
+def _table(rows: list, *, threads: int, baseline: str | None, tmp: str) -> None:
+    print(f"\nload average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, torch threads {threads}")
+    head = (
         f"{'variant':<24}{'B':>4}{'N':>6}{'mode':>10}{'ms':>10}{'peak MiB':>10}{'ref mm ms':>11}{'params':>9}"
     )
-    rows = [(v, 1, n, False, 20) for v in VARIANTS for n in (256, 512, 1024)]
-    if args.train:
-        rows += [(v, 64, 512, True, 2) for v in VARIANTS]
+    if baseline:
+        head += f"{'base ms':>10}{'base MiB':>10}{'speed-up':>10}{'max|dc|':>10}"
+    print(head)
     for name, b, n, train, reps in rows:
         spec = {
             "kw": VARIANTS[name],
@@ -139,16 +184,24 @@ def main() -> None:
             "points": n,
             "train": train,
             "reps": reps,
-            "threads": args.threads,
+            "threads": threads,
         }
+        with_base = baseline is not None and name == "equivariant (default)"
+        if with_base:
+            r0 = _run({**spec, "cond_out": f"{tmp}/c0.pt"}, pythonpath=tmp)
+            if not r0["src"].startswith(tmp):
+                raise RuntimeError(f"the baseline run imported {r0['src']}, not the copy in {tmp}")
+            spec["cond_out"] = f"{tmp}/c1.pt"
         r = _run(spec)
         mode = "fwd+bwd" if train else "forward"
-        print(
-            f"{name:<24}{b:>4}{n:>6}{mode:>10}{r['ms']:>10.1f}{r['peak_mib']:>10.1f}{r['ref_ms']:>11.2f}{r['params']:>9}"
-        )
+        line = f"{name:<24}{b:>4}{n:>6}{mode:>10}{r['ms']:>10.1f}{r['peak_mib']:>10.1f}{r['ref_ms']:>11.2f}{r['params']:>9}"
+        if with_base:
+            import torch
+
+            diff = (torch.load(f"{tmp}/c0.pt") - torch.load(f"{tmp}/c1.pt")).abs().max().item()
+            line += f"{r0['ms']:>10.1f}{r0['peak_mib']:>10.1f}{r0['ms'] / r['ms']:>10.2f}{diff:>10.1e}"
+        print(line, flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
-    if args.robust:
-        _robust_table()
 
 
 if __name__ == "__main__":
