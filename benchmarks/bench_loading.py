@@ -1,15 +1,17 @@
 """Samples/s per DataLoader worker for each dataset layout, side by side in one run, and depth exactness.
 
-    uv run python benchmarks/bench_loading.py [--episodes 10] [--samples 640] [--gops 1 2 4]
+    uv run python benchmarks/bench_loading.py [--episodes 10] [--samples 320] [--rounds 3] [--gops 1 2]
 
 Each layout is collected with the scripted Push expert (same seeds), then loaded through LeRobot's
 `LeRobotDataset` with the policy's windows (2 observation frames, 16 actions) and a DataLoader with
-num_workers=0 (the rate of one worker). Layouts (see lerobot_curveflow/data/collect.py): `points`
+num_workers=0 (the rate of one worker). The machine is shared, so all datasets are collected first and
+then measured in interleaved rounds; the median over rounds is printed with the range. Layouts (see lerobot_curveflow/data/collect.py): `points`
 (Array2D), `points_flat`, `depth` (depth image in the parquet files), `depth_video` (LeRobot depth video,
 HEVC lossless, 1 mm codes; one row per GOP size) and `state_only` (LeRobot's floor: only small vectors).
 
 For the depth layouts the policy-side conversion (`curveflow_depth_to_points`, FPS to N) is also timed
-on the loaded batches, since it runs in the training process. The depth_video datasets are then checked
+on the loaded batches, since it runs in the training process, and LeRobot's video query alone (pyav open,
+seek, decode, dequantise of a 2-frame window) is timed per sample. The depth datasets are then checked
 for exactness: episode 0 is replayed in the env, and every decoded pixel that survives the crop is
 back-projected and compared with the same pixel back-projected from the renderer's float depth (the
 truth, exact to < 0.001 mm); errors are reported for all cropped points and for the cube's points.
@@ -40,16 +42,20 @@ KEYS = {
 }
 
 
-def measure(root: Path, layout: str, *, samples: int, batch_size: int, fps: int = 25) -> tuple[float, list]:
-    """Samples/s of one DataLoader worker (num_workers=0) over shuffled windowed samples."""
+def make_dataset(root: Path, layout: str, *, fps: int = 25):
+    """The dataset with the policy's windows (2 observation frames, 16 actions) on `layout`'s keys."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     deltas = {"observation.state": [-1 / fps, 0.0], "action": [i / fps for i in range(16)]}
     if KEYS[layout]:
         deltas[KEYS[layout]] = [-1 / fps, 0.0]
-    ds = LeRobotDataset(f"local/bench_{layout}", root=root, delta_timestamps=deltas)
+    return LeRobotDataset(f"local/bench_{layout}", root=root, delta_timestamps=deltas)
+
+
+def measure(ds, *, samples: int, batch_size: int, seed: int = 0) -> tuple[float, list]:
+    """Samples/s of one DataLoader worker (num_workers=0) over shuffled windowed samples."""
     loader = torch.utils.data.DataLoader(
-        ds, batch_size=batch_size, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(0)
+        ds, batch_size=batch_size, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(seed)
     )
     next(iter(loader))  # warm-up (file open, first decode)
     batches, n, t0 = [], 0, time.perf_counter()
@@ -60,6 +66,22 @@ def measure(root: Path, layout: str, *, samples: int, batch_size: int, fps: int 
             if n >= samples:
                 break
     return n / (time.perf_counter() - t0), batches
+
+
+def video_decode_ms(ds, *, key: str = DEPTH_KEY, count: int = 200, seed: int = 0) -> float:
+    """Median ms of LeRobot's video query alone (pyav: open, seek, decode, dequantise) per 2-frame window."""
+    reader = ds.reader
+    rng = np.random.default_rng(seed)
+    times = []
+    for i in rng.integers(0, len(ds), size=count):
+        item = reader.hf_dataset[int(i)]
+        ep = item["episode_index"].item()
+        q_idx, _ = reader._get_query_indices(item["index"].item(), ep)
+        q_ts = reader._get_query_timestamps(item["timestamp"].item(), q_idx)
+        t = time.perf_counter()
+        reader._query_videos({key: q_ts[key]}, ep)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
 
 
 def depth_errors(root: Path, *, episode_frames: int = 50) -> dict[str, float]:
@@ -108,10 +130,11 @@ def depth_errors(root: Path, *, episode_frames: int = 50) -> dict[str, float]:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--samples", type=int, default=640)
+    p.add_argument("--samples", type=int, default=320, help="samples per layout per round")
+    p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--num-points", type=int, default=512)
-    p.add_argument("--gops", type=int, nargs="+", default=[2], help="GOP sizes of the depth_video rows")
+    p.add_argument("--gops", type=int, nargs="+", default=[1, 2], help="GOP sizes of the depth_video rows")
     p.add_argument(
         "--layouts",
         nargs="+",
@@ -129,7 +152,7 @@ def main() -> None:
     for layout in a.layouts:
         for gop in a.gops if layout == "depth_video" else [None]:
             runs.append((layout, gop, f"{layout} (gop {gop})" if gop else layout))
-    rows, exact = [], []
+    datasets, rows, exact, collect_s, size_mb, decode = {}, [], [], {}, {}, {}
     for layout, gop, name in runs:
         root = work / name.replace(" ", "_").replace("(", "").replace(")", "")
         t = time.perf_counter()
@@ -143,25 +166,47 @@ def main() -> None:
             progress=False,
             **({"depth_video_gop": gop} if gop else {}),
         )
-        collect_s = time.perf_counter() - t
-        rate, batches = measure(root, layout, samples=a.samples, batch_size=a.batch_size)
-        size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
-        rows.append((name, rate, size_mb, collect_s))
+        collect_s[name] = time.perf_counter() - t
+        size_mb[name] = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
+        datasets[name] = (layout, root, make_dataset(root, layout))
+    # Interleaved rounds: the machine is shared, so each layout is measured once per round and the
+    # median over rounds is reported (contention then hits all layouts alike).
+    rates = {name: [] for name in datasets}
+    last_batches = {}
+    for r in range(a.rounds):
+        for name, (_, _, ds) in datasets.items():
+            rate, last_batches[name] = measure(ds, samples=a.samples, batch_size=a.batch_size, seed=r)
+            rates[name].append(rate)
+    for name, (layout, root, ds) in datasets.items():
+        rate = float(np.median(rates[name]))
+        spread = f"{min(rates[name]):.0f}-{max(rates[name]):.0f}"
+        rows.append((name, rate, spread, size_mb[name], collect_s[name]))
         if layout in ("depth", "depth_video"):
             step = depth_to_points_step_from_dataset_meta(root, num_points=a.num_points)
             t, n = time.perf_counter(), 0
-            for b in batches:
+            for b in last_batches[name]:
                 step.observation({DEPTH_KEY: b[DEPTH_KEY]})
                 n += len(b["action"])
             conv = n / (time.perf_counter() - t)
-            rows.append((f"  {name} -> points (step)", conv, float("nan"), float("nan")))
-            rows.append((f"  {name} + step (serial)", 1 / (1 / rate + 1 / conv), float("nan"), float("nan")))
+            nan = float("nan")
+            rows.append((f"  {name} -> points (step)", conv, "", nan, nan))
+            rows.append((f"  {name} + step (serial)", 1 / (1 / rate + 1 / conv), "", nan, nan))
             exact.append((name, depth_errors(root)))
+        if layout == "depth_video":
+            decode[name] = video_decode_ms(ds)
     base = rows[0][1]
     print(f"\n{a.episodes} episodes x 50 frames, windows: 2 obs + 16 actions, batch {a.batch_size}, 1 worker")
-    print(f"{'layout':36s} {'samples/s':>10s} {'x ' + rows[0][0]:>12s} {'size MB':>8s} {'collect s':>9s}")
-    for name, rate, size, cs in rows:
-        print(f"{name:36s} {rate:10.1f} {rate / base:12.2f} {size:8.1f} {cs:9.1f}")
+    print(f"(median of {a.rounds} interleaved rounds of {a.samples} samples; range over rounds)")
+    print(
+        f"{'layout':38s} {'samples/s':>10s} {'range':>9s} {'ms/sample':>9s} {'x ' + rows[0][0]:>12s} "
+        f"{'size MB':>8s} {'collect s':>9s}"
+    )
+    for name, rate, spread, size, cs in rows:
+        print(
+            f"{name:38s} {rate:10.1f} {spread:>9s} {1e3 / rate:9.2f} {rate / base:12.2f} {size:8.1f} {cs:9.1f}"
+        )
+    for name, ms in decode.items():
+        print(f"LeRobot video query alone, {name}: median {ms:.2f} ms per 2-frame window")
     print("\nback-projection error of stored depth vs renderer truth (episode 0, cropped pixels, mm):")
     print(
         f"{'layout':24s} {'points':>8s} {'max':>7s} {'mean':>7s} {'cube pts':>8s} {'cube max':>8s} {'depth max':>9s}"
