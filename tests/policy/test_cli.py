@@ -7,6 +7,8 @@ import json
 import os
 import re
 import shutil
+import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -30,9 +32,17 @@ TINY_POLICY = [
 
 
 def _run(args, *, check=True, timeout=600):
+    """Run a CLI in its own process group (so a timeout also ends any child ranks)."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout)
-    out = proc.stdout + proc.stderr
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
+    )
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        pytest.fail(f"{args[0]} timed out after {timeout} s:\n{out[-4000:]}")
     if check and proc.returncode != 0:
         pytest.fail(f"{args[0]} exited {proc.returncode}:\n{out[-4000:]}")
     return proc.returncode, out
@@ -132,14 +142,22 @@ def test_lerobot_eval_two_episodes(trained, tmp_path):
     assert list(tmp_path.rglob("*.mp4")), "lerobot-eval wrote no video"
 
 
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.slow
 def test_two_cpu_processes_with_accelerate(tiny_dataset, tmp_path):
     """Multi-process training as LeRobot documents it (accelerate launch ... lerobot-train), on 2 CPU ranks."""
     cmd = [
         str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
+        f"--main_process_port={_free_port()}",
         "--mixed_precision=no", "--dynamo_backend=no", str(BIN / "lerobot-train"),
         *_train_cmd(tiny_dataset, tmp_path / "ddp", "--steps=2", "--batch_size=2", "--policy.push_to_hub=false")[1:],
     ]  # fmt: skip
-    _, log = _run(cmd)
+    _, log = _run(cmd, timeout=300)
     assert "Effective batch size: 2 x 2 = 4" in log
     assert set(_losses(log)) == {1, 2}
     assert (tmp_path / "ddp" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

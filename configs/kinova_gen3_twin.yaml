@@ -1,0 +1,26 @@
+# lerobot-train --config_path=configs/kinova_gen3_twin.yaml --dataset.root=<twin dataset dir>
+# CurveFlow for the Kinova Gen3 (absolute end-effector pose + gripper), reduced for a CPU; see
+# examples/kinova/README.md for collecting the twin dataset and running lerobot-rollout.
+dataset:
+  repo_id: local/curveflow_kinova_sorting
+policy:
+  type: curveflow
+  device: cpu
+  push_to_hub: false
+  # observation.state: ee position, 6-D rotation, gripper, 7 joints; action: ee pose target + gripper.
+  state_layout: ["position:3", "rotation6d:6", "scalar:1", "scalar:7"]
+  action_layout: ["position:3", "rotation6d:6", "scalar:1"]
+  num_points: 256
+  down_dims: [64, 128, 256]
+  encoder_num_layers: 1
+  time_embed_dim: 64
+  optimizer_lr: 0.001
+  scheduler_warmup_steps: 50
+steps: 3000
+batch_size: 32
+num_workers: 1
+save_freq: 1000
+log_freq: 100
+seed: 0
+wandb:
+  enable: false
