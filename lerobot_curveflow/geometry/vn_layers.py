@@ -145,9 +145,16 @@ def gather_neighbors(feat: Tensor, idx: Tensor) -> Tensor:
 class VNEdgeConv(nn.Module):
     """VN-DGCNN edge convolution: ``mean_j sigma(W [v_j - v_i, v_i])`` over the kNN graph ``idx``.
 
-    v: (B, N, C_in, 3), idx: (B, N, k) -> (B, N, C_out, 3). The linear map is applied per point before the
-    gather (``W [v_j - v_i, v_i] = W_1 v_j + (W_2 - W_1) v_i``), so the cost is O(N C^2 + N k C). The VN
-    nonlinearity uses one learned direction per edge (``share_direction``) or one per channel.
+    v: (B, N, C_in, 3), idx: (B, N, k) -> (B, N, C_out, 3). With ``W = [W_1, W_2]``, the edge feature is
+    ``W_1 v_j + (W_2 - W_1) v_i``. The VN nonlinearity uses one learned direction per edge
+    (``share_direction``) or one per channel.
+
+    Shared direction (the default): the output is computed without any (B, N, k, C_out, 3) tensor. With
+    ``q_ij = Q v_j + c_i`` (``Q`` = rows of ``W_1``), ``d_ij`` the edge's direction (3,) and the VN leaky ReLU
+    ``q - (1 - slope) min(<q, d>, 0) / |d|^2 d``:
+    ``mean_j sigma(q_ij) = Q mean_j v_j + c_i - (1 - slope) / k sum_j coef_ijc d_ij`` with
+    ``<q_ij, d_ij> = Q <v_j, d_ij> + <c_i, d_ij>``, so only the C_in input channels of each neighbour are
+    gathered, (B, N, k, C_in, 3); the rest is per-edge scalars and small batched matrix products.
     """
 
     def __init__(
@@ -163,13 +170,32 @@ class VNEdgeConv(nn.Module):
         self.linear = VNLinear(2 * in_channels, out_channels + n_dir)  # rows: [feature; direction]
         self.in_channels = in_channels
         self.out_channels = out_channels
+        self.share_direction = share_direction
         self.negative_slope = negative_slope
 
     def forward(self, v: Tensor, idx: Tensor) -> Tensor:
         w = self.linear.weight
-        c = self.in_channels
-        nb = torch.einsum("oc,bncd->bnod", w[:, :c], v)
-        ctr = torch.einsum("oc,bncd->bnod", w[:, c:] - w[:, :c], v)
-        edge = gather_neighbors(nb, idx) + ctr.unsqueeze(2)  # (B, N, k, C_out + n_dir, 3)
-        q, kdir = edge[..., : self.out_channels, :], edge[..., self.out_channels :, :]
-        return vn_leaky_relu(q, kdir, negative_slope=self.negative_slope).mean(dim=2)
+        c, co = self.in_channels, self.out_channels
+        if not self.share_direction:
+            nb = torch.einsum("oc,bncd->bnod", w[:, :c], v)
+            ctr = torch.einsum("oc,bncd->bnod", w[:, c:] - w[:, :c], v)
+            edge = gather_neighbors(nb, idx) + ctr.unsqueeze(2)  # (B, N, k, 2 C_out, 3)
+            q, kdir = edge[..., :co, :], edge[..., co:, :]
+            return vn_leaky_relu(q, kdir, negative_slope=self.negative_slope).mean(dim=2)
+        b, n, k = idx.shape
+        w_nb, w_ctr = w[:, :c], w[:, c:] - w[:, :c]  # (C_out + 1, C_in) each
+        ctr = torch.einsum("oc,bncd->bnod", w_ctr, v).reshape(b * n, co + 1, 3)
+        ctr_q, ctr_d = ctr[:, :co], ctr[:, co:]  # (BN, C_out, 3), (BN, 1, 3)
+        nb_d = torch.einsum("c,bncd->bnd", w_nb[co], v)  # (B, N, 3) neighbour part of the direction
+        vv = (v * nb_d.unsqueeze(-2)).sum(-1)  # (B, N, C_in) <v_j, nb_d_j>
+        vj = gather_neighbors(v, idx).reshape(b * n, k * c, 3)  # neighbours' input features
+        per_j = gather_neighbors(torch.cat([nb_d, vv], dim=-1), idx).reshape(b * n, k, 3 + c)
+        d = per_j[..., :3] + ctr_d  # (BN, k, 3) edge directions
+        d_sq = (d * d).sum(-1).clamp_min(torch.finfo(v.dtype).tiny ** 0.5)  # (BN, k)
+        vd = per_j[..., 3:] + torch.bmm(vj, ctr_d.transpose(1, 2)).view(b * n, k, c)  # <v_j, d_ij>
+        dot = vd @ w_nb[:co].t() + torch.bmm(d, ctr_q.transpose(1, 2))  # (BN, k, C_out) = <q_ij, d_ij>
+        coef = dot.clamp(max=0.0) * ((1.0 - self.negative_slope) / k / d_sq).unsqueeze(-1)
+        v_mean = vj.view(b * n, k, c * 3).mean(dim=1).view(b * n, c, 3)
+        out = torch.einsum("oc,ncd->nod", w_nb[:co], v_mean) + ctr_q
+        out = out - torch.bmm(coef.transpose(1, 2), d)  # (BN, C_out, 3)
+        return out.view(b, n, co, 3)

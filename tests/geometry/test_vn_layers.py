@@ -77,6 +77,30 @@ def test_edge_conv_matches_naive_edge_features():
     torch.testing.assert_close(conv(x.unsqueeze(-2), idx), want)
 
 
+@pytest.mark.parametrize("in_channels", [1, 3])
+def test_shared_direction_edge_conv_matches_naive_edge_features(in_channels):
+    """The fused shared-direction path equals the per-edge definition, values and gradients (float64)."""
+    torch.manual_seed(in_channels)
+    v = torch.randn(2, 24, in_channels, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(2, 24, 3, dtype=torch.float64)
+    conv = VNEdgeConv(in_channels, 5, negative_slope=0.3).double()
+    idx = knn(x, x, 6)
+
+    def naive(v):
+        vj = gather_neighbors(v, idx)  # (2, 24, 6, C_in, 3)
+        edge = torch.cat([vj - v.unsqueeze(2), v.unsqueeze(2).expand_as(vj)], dim=-2)
+        lin = torch.einsum("oc,bnkcd->bnkod", conv.linear.weight, edge)
+        return vn_leaky_relu(lin[..., :5, :], lin[..., 5:, :], negative_slope=0.3).mean(2)
+
+    want, got = naive(v), conv(v, idx)
+    torch.testing.assert_close(got, want)
+    g = torch.randn_like(want)
+    gw_want = torch.autograd.grad((naive(v) * g).sum(), [v, conv.linear.weight])
+    gw_got = torch.autograd.grad((conv(v, idx) * g).sum(), [v, conv.linear.weight])
+    for a, b in zip(gw_got, gw_want):
+        torch.testing.assert_close(a, b)
+
+
 def test_vn_leaky_relu_definition():
     q = torch.tensor([[1.0, 0, 0], [-1.0, 1, 0]], dtype=torch.float64)
     k = torch.tensor([[1.0, 0, 0], [1.0, 0, 0]], dtype=torch.float64)
