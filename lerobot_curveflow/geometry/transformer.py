@@ -105,30 +105,48 @@ class EquivariantAttention(nn.Module):
         p, k = idx.shape
         h, cs, cv, dk = self.h, self.cs, self.cv, self.n_key // self.h
         flat_idx = idx.reshape(-1)
-        # per point, per head: [key (dk) | scalar value (C_s/H) | vector value (C_v/H x 3)], gathered once
-        if self.consensus:
-            s_val = s if s_raw is None else s_raw
-            v_val = v if v_raw is None else v_raw
-            parts = [s_val.view(p, h, cs // h), v_val.reshape(p, h, cv // h * 3)]
-            if self.kv is not None:
-                parts.insert(0, self.kv(s).view(p, h, dk))
-        else:
-            parts = [self.kv(s).view(p, h, -1), self.wv(v).reshape(p, h, cv // h * 3)]
-        per_point = torch.cat(parts, dim=-1)  # (P, H, F)
-        nb = per_point.index_select(0, flat_idx).view(p, k, h, -1)
+        # The linear key/value maps commute with the attention sum (sum_j alpha_ij = 1), so only the raw
+        # per-point features are gathered, (P, K, C_s) and (P, K, 3 C_v), and mixed after aggregation.
         rel = x.index_select(0, flat_idx).view(p, k, 3) - x.unsqueeze(1)  # (P, K, 3)
         rbf = self.rbf(safe_norm(rel))  # (P, K, R)
         logits = self.phi(rbf)  # (P, K, H) eq. 16
+        s_j = (
+            s.index_select(0, flat_idx).view(p, k, cs)
+            if self.feature_attention or not self.consensus
+            else None
+        )
         if self.feature_attention:
-            q = self.q(s).view(p, 1, h, dk)
-            logits = logits + (q * nb[..., :dk]).sum(-1) * (1.0 / math.sqrt(dk))
+            q = self.q(s).view(p, h, dk)
+            w_kv, b_kv = self.kv.weight, self.kv.bias
+            if not self.consensus:  # kv rows per head: [key (dk) | scalar value (C_s / H)]
+                w_kv, b_kv = w_kv.view(h, -1, cs)[:, :dk], b_kv.view(h, -1)[:, :dk]
+            w_key, b_key = w_kv.reshape(h, dk, cs), b_kv.reshape(h, dk)
+            q_w = torch.einsum(
+                "phd,hdc->pch", q, w_key
+            )  # q_i . (W_k s_j + b_k) = (W_k^T q_i) . s_j + q_i . b_k
+            feat = torch.bmm(s_j, q_w) + (q * b_key).sum(-1).unsqueeze(1)  # (P, K, H)
+            logits = logits + feat * (1.0 / math.sqrt(dk))
         if self.psi is not None and offset is not None:
             logits = logits + self.psi(offset)  # eq. 18
         alpha = torch.softmax(logits.transpose(1, 2), dim=-1)  # (P, H, K): over neighbours (and frames)
-        agg = (alpha.transpose(1, 2).unsqueeze(-1) * nb[..., dk:]).sum(1)  # (P, H, F - dk)
-        ds = agg[..., : cs // h].reshape(p, cs)
+        if self.consensus:  # values: the features themselves, head h aggregates its own channel slice
+            s_val = s_j if s_raw is None else s_raw.index_select(0, flat_idx).view(p, k, cs)
+            v_val = (v if v_raw is None else v_raw).reshape(-1, cv * 3).index_select(0, flat_idx)
+            agg_s = torch.bmm(alpha, s_val).view(p, h, h, cs // h).diagonal(dim1=1, dim2=2)
+            ds = agg_s.transpose(1, 2).reshape(p, cs)
+            agg_v = torch.bmm(alpha, v_val.view(p, k, cv * 3)).view(p, h, h, cv // h * 3)
+            dv = agg_v.diagonal(dim1=1, dim2=2).transpose(1, 2).reshape(p, cv, 3)
+        else:
+            f0 = dk + cs // h
+            w_val = self.kv.weight.view(h, f0, cs)[:, dk:]  # (H, C_s / H, C_s)
+            b_val = self.kv.bias.view(h, f0)[:, dk:]
+            agg_s = torch.bmm(alpha, s_j)  # (P, H, C_s)
+            ds = torch.einsum("phc,hfc->phf", agg_s, w_val) + b_val * alpha.sum(-1, keepdim=True)
+            ds = ds.reshape(p, cs)
+            v_j = v.reshape(-1, cv * 3).index_select(0, flat_idx).view(p, k, cv * 3)
+            agg_v = torch.bmm(alpha, v_j).view(p, h, cv, 3)
+            dv = torch.einsum("hoc,phcd->phod", self.wv.weight.view(h, cv // h, cv), agg_v).reshape(p, cv, 3)
         ds = ds + self.rbf_out(torch.bmm(alpha, rbf).view(p, -1))
-        dv = agg[..., cs // h :].reshape(p, cv, 3)
         coef = alpha.repeat_interleave(cv // h, dim=1) * self.bv(rbf).transpose(1, 2)  # (P, C_v, K)
         dv = dv + torch.bmm(coef, rel)  # eq. 17: sum_j alpha_ij b(rbf_ij) (x_j - x_i)
         if self.consensus:
