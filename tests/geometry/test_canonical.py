@@ -84,10 +84,15 @@ def test_degenerate_clouds_give_rotations(dtype):
 
 
 def test_collinear_cloud_canonical_points_are_invariant():
-    """The frame of a line is ambiguous about the line, but its canonical points are not."""
+    """The frame of a line is ambiguous about the line, but its canonical points are not.
+
+    The points are spaced unevenly: a line symmetric about its centroid is mapped onto itself by a half turn
+    that flips it, so an equivariant network must output r1 = 0 there and the frame is rounding noise.
+    """
     net = _net()
     d = torch.tensor([1.0, 2.0, -0.5], dtype=torch.float64)
-    x = (torch.linspace(-1, 1, 20, dtype=torch.float64)[:, None] * d).unsqueeze(0)
+    t = torch.linspace(0, 1, 20, dtype=torch.float64) ** 2 * 2 - 1
+    x = (t[:, None] * d).unsqueeze(0)
     g = random_rotation(1, generator=torch.Generator().manual_seed(5))
     r, o = net(x)
     rg, og = net(x @ g.transpose(1, 2))
