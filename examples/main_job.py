@@ -65,13 +65,13 @@ def _run(cmd: list[str], *, log: Path) -> float:
     return time.perf_counter() - start
 
 
-def zero_action_success(*, task: str, seeds: list[int], num_points: int) -> float:
+def zero_action_success(*, task: str, seeds: list[int], num_points: int, sector: str = "all") -> float:
     """Fraction of episodes already successful when the arm does nothing (the floor to compare against)."""
     import numpy as np
 
     from lerobot_curveflow.envs.fetch import make_fetch_env
 
-    env = make_fetch_env(task=task, num_points=num_points, render_mode=None)
+    env = make_fetch_env(task=task, num_points=num_points, sector=sector, render_mode=None)
     wins = 0
     try:
         for seed in seeds:
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="push", choices=["push", "pick_and_place", "reach"])
     p.add_argument("--episodes", type=int, default=30, help="demonstrations to collect (paper: 100)")
-    p.add_argument("--steps", type=int, default=1500, help="training steps")
+    p.add_argument("--steps", type=int, default=800, help="training steps")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=1000, help="first evaluation seed (demos use 0..episodes-1)")
