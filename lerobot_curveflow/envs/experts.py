@@ -17,7 +17,12 @@ def _move(*, grip: np.ndarray, target: np.ndarray, gripper: float, gain: float =
 
 
 class PushExpert:
-    """Lift, approach 6 cm behind the block on the block->goal line, descend, push; re-approach if off-line."""
+    """Lift, approach 6 cm behind the block on the block->goal line, descend, push; re-approach if off-line.
+
+    Once the block is within ``hold`` of the goal (Fetch counts success within 5 cm) the arm holds still:
+    pushing on would only chase millimetre offsets (the push direction flips with them), which the policy
+    cannot see in a point cloud and which would fill most of each demonstration with unpredictable moves.
+    """
 
     def __init__(
         self,
@@ -27,9 +32,10 @@ class PushExpert:
         off_line: float = 0.02,
         contact: float = 0.045,
         step: float = 0.025,
+        hold: float = 0.03,
     ):
         self.behind, self.lift, self.off_line = behind, lift, off_line
-        self.contact, self.step = contact, step
+        self.contact, self.step, self.hold = contact, step, hold
         self.pushing = False
 
     def reset(self) -> None:
@@ -40,7 +46,8 @@ class PushExpert:
         grip, obj, goal = o[0:3], o[3:6], raw["desired_goal"]
         to_goal = goal[:2] - obj[:2]
         dist = float(np.linalg.norm(to_goal))
-        if dist < 1e-3:
+        if dist < self.hold:
+            self.pushing = False
             return _move(grip=grip, target=grip, gripper=-1.0)
         u = to_goal / dist
         rel = grip[:2] - obj[:2]

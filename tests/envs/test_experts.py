@@ -39,6 +39,40 @@ def test_expert_success_over_200_seeds(task):
     assert success_rate(task, range(200)) >= 0.98
 
 
+@pytest.mark.parametrize(("hold", "fidgets"), [(0.03, False), (1e-3, True)])
+def test_push_expert_holds_still_once_the_block_is_at_the_goal(hold, fidgets):
+    """No fidgeting after success: demos must not chase mm offsets that a point cloud cannot show.
+
+    Measured over seeds 0-9: the fraction of post-success frames that still move the arm (|a| > 0.05).
+    ``hold=1e-3`` (the old expert) shows that the measure catches the fidgeting.
+    """
+    import numpy as np
+
+    from lerobot_curveflow.envs.experts import PushExpert
+
+    env = FetchPointCloudEnv(task="push", num_points=64)
+    env._observe = lambda: env._last_raw.update(env._env._get_obs()) or {}
+    expert = PushExpert(hold=hold)
+    moving, after = 0, 0
+    try:
+        for s in range(10):
+            env.reset(seed=s)
+            expert.reset()
+            solved = False
+            for _ in range(50):
+                action = expert(env.privileged_obs())
+                if solved:
+                    after += 1
+                    moving += bool(np.abs(action[:3]).max() > 0.05)
+                info = env.step(action)[4]
+                solved |= bool(info["is_success"])
+            assert info["is_success"], f"seed {s}"
+    finally:
+        env.close()
+    assert after > 100
+    assert (moving / after > 0.3) == fidgets, f"{moving} of {after} post-success frames move (hold={hold})"
+
+
 def test_unknown_task_raises():
     with pytest.raises(ValueError, match="slide"):
         make_expert("slide")
