@@ -155,6 +155,8 @@ def main(argv: list[str] | None = None) -> None:
         f"--seed={args.seed}",
         f"--output_dir={eval_dir}",
         "--policy.device=cpu",
+        # The env samples its clouds to the policy's N (the preprocessor would resample them anyway).
+        f"--env.num_points={256 if not args.paper_size else 512}",
     ]
     print(f"[3/3] evaluating on {args.eval_episodes} episodes (seeds {args.seed}..)", flush=True)
     timings["eval_s"] = _run(eval_cmd, log=out / "eval.log")

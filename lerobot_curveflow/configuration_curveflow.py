@@ -101,7 +101,9 @@ class CurveFlowConfig(PreTrainedConfig):
     time_embed_dim: int = 128
 
     # Normalisation statistics (used only by the processor factory).
-    scalar_norm_eps: float = 1e-4
+    # Smallest half-range of a scalar slice's min-max map. A scalar that moves less (Fetch Push's blocked
+    # fingers jitter by < 1.2 mm) is then treated as nearly constant instead of stretched to [-1, 1].
+    scalar_norm_eps: float = 1e-2
 
     # Training presets: AdamW + warmup/cosine (Diffusion Policy / DP3 values), EMA of the weights.
     optimizer_lr: float = 1e-4

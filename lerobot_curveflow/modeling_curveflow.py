@@ -186,6 +186,12 @@ class CurveFlowPolicy(PreTrainedPolicy):
             )
         if points.shape[2] == 0:
             raise ValueError(f"'{OBS_POINTS}' is an empty point cloud (shape {tuple(points.shape)}).")
+        if points.shape[2] != self.config.num_points:
+            raise ValueError(
+                f"'{OBS_POINTS}' has {points.shape[2]} points but the policy was built for "
+                f"num_points={self.config.num_points}: run the batch through the policy's preprocessor "
+                f"(it resamples), or set --policy.num_points / --env.num_points to match."
+            )
         if state.ndim != 3 or state.shape[:2] != points.shape[:2]:
             raise ValueError(
                 f"'{OBS_STATE}' must have shape (B, {m}, S) matching '{OBS_POINTS}' {tuple(points.shape)}; "

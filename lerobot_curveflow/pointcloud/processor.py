@@ -105,7 +105,7 @@ class DepthToPointsStep(ObservationProcessorStep):
         present = [k for k in self.camera_keys if k in observation]
         if not present:
             if self.points_key in observation:
-                return observation
+                return self._resample_points(observation)
             raise KeyError(
                 f"{STEP_NAME}: observation has neither depth keys {self.camera_keys} nor '{self.points_key}' "
                 f"(keys: {sorted(observation)})"
@@ -119,6 +119,30 @@ class DepthToPointsStep(ObservationProcessorStep):
         if self.drop_depth:
             for k in present:
                 observation.pop(k)
+        return observation
+
+    def _resample_points(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """A cloud given directly (e.g. by the env) with another N is brought to ``num_points``.
+
+        More points: farthest point sampling, which keeps a prefix of the same greedy order, so a cloud the
+        env already sampled to a larger N gives the same points as sampling to ``num_points`` directly.
+        Fewer: cyclic padding (see ``sampling.py``). Same N: untouched.
+        """
+        pts = torch.as_tensor(observation[self.points_key])
+        if pts.ndim < 2 or pts.shape[-1] != 3:
+            raise ValueError(f"'{self.points_key}': expected (..., N, 3) points, got {tuple(pts.shape)}")
+        if pts.shape[-2] == self.num_points:
+            return observation
+        lead, n = tuple(pts.shape[:-2]), pts.shape[-2]
+        flat = pts.reshape(-1, n, 3)
+        if not torch.isfinite(flat).all():
+            raise ValueError(f"'{self.points_key}': the point cloud contains NaN or inf values")
+        valid = torch.ones(flat.shape[:2], dtype=torch.bool)
+        out = sample_fixed(
+            points=flat.cpu(), valid=valid.cpu(), num_points=self.num_points, key=self.points_key
+        )
+        observation = dict(observation)
+        observation[self.points_key] = out.to(pts.dtype).reshape(*lead, self.num_points, 3).to(pts.device)
         return observation
 
     def get_config(self) -> dict[str, Any]:

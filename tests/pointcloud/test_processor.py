@@ -81,9 +81,30 @@ def test_crop_and_plane_remove_points():
 
 
 def test_points_pass_through_unchanged_without_depth():
-    pts = torch.randn(2, 512, 3)
+    pts = torch.randn(2, 32, 3)
     out = _step().observation({"observation.points": pts, "observation.state": torch.zeros(2, 8)})
     assert out["observation.points"] is pts
+
+
+def test_given_points_of_another_size_are_resampled_as_if_sampled_directly():
+    """An env cloud of 512 points fed to a 32-point policy: the same points as FPS to 32 directly."""
+    from lerobot_curveflow.pointcloud.sampling import fps_numpy
+
+    gen = np.random.default_rng(0)
+    clouds = gen.normal(size=(3, 2000, 3)).astype(np.float32)
+    big = np.stack([c[fps_numpy(points=c, num_points=512)] for c in clouds])
+    direct = np.stack([c[fps_numpy(points=c, num_points=32)] for c in clouds])
+    out = _step().observation({"observation.points": torch.from_numpy(big).reshape(3, 1, 512, 3)})
+    assert out["observation.points"].shape == (3, 1, 32, 3)
+    np.testing.assert_array_equal(out["observation.points"].reshape(3, 32, 3).numpy(), direct)
+    few = torch.randn(2, 20, 3)
+    padded = _step().observation({"observation.points": few})["observation.points"]
+    assert padded.shape == (2, 32, 3)
+    torch.testing.assert_close(padded[:, 20:], few[:, :12])
+    bad = torch.randn(1, 40, 3)
+    bad[0, 3, 1] = float("nan")
+    with pytest.raises(ValueError, match="observation.points.*NaN"):
+        _step().observation({"observation.points": bad})
 
 
 def test_missing_keys_raise_naming_them():

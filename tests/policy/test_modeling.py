@@ -167,6 +167,10 @@ def test_save_load_is_bit_exact(tmp_path):
             "observation.state.*NaN or inf",
         ),
         (lambda b: b.__setitem__("action", b["action"][:, :5]), "'action' must have shape"),
+        (
+            lambda b: b.__setitem__("observation.points", b["observation.points"][:, :, :7]),
+            "observation.points' has 7 points.*num_points",
+        ),
     ],
 )
 def test_bad_input_names_the_key(mutate, message):
