@@ -31,10 +31,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+REDUCED_NUM_POINTS = 256
 REDUCED_POLICY = [
     "--policy.down_dims=[64,128,256]",
     "--policy.encoder_num_layers=1",
-    "--policy.num_points=256",
+    f"--policy.num_points={REDUCED_NUM_POINTS}",
     "--policy.time_embed_dim=64",
     "--policy.optimizer_lr=1e-3",
     "--policy.scheduler_warmup_steps=50",
@@ -120,6 +121,9 @@ def main(argv: list[str] | None = None) -> None:
     # 2. Training through lerobot-train.
     shutil.rmtree(train_dir, ignore_errors=True)
     policy_flags = [] if args.paper_size else list(REDUCED_POLICY)
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+    num_points = CurveFlowConfig().num_points if args.paper_size else REDUCED_NUM_POINTS
     train_cmd = [
         _bin("lerobot-train"),
         "--policy.type=curveflow",
@@ -156,14 +160,14 @@ def main(argv: list[str] | None = None) -> None:
         f"--output_dir={eval_dir}",
         "--policy.device=cpu",
         # The env samples its clouds to the policy's N (the preprocessor would resample them anyway).
-        f"--env.num_points={256 if not args.paper_size else 512}",
+        f"--env.num_points={num_points}",
     ]
     print(f"[3/3] evaluating on {args.eval_episodes} episodes (seeds {args.seed}..)", flush=True)
     timings["eval_s"] = _run(eval_cmd, log=out / "eval.log")
     info = json.loads((eval_dir / "eval_info.json").read_text())
     success = float(info["overall"]["pc_success"])
     seeds = list(range(args.seed, args.seed + args.eval_episodes))
-    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=256)
+    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=num_points)
 
     from lerobot_curveflow import hub
 

@@ -138,9 +138,7 @@ class DepthToPointsStep(ObservationProcessorStep):
         if not torch.isfinite(flat).all():
             raise ValueError(f"'{self.points_key}': the point cloud contains NaN or inf values")
         valid = torch.ones(flat.shape[:2], dtype=torch.bool)
-        out = sample_fixed(
-            points=flat.cpu(), valid=valid.cpu(), num_points=self.num_points, key=self.points_key
-        )
+        out = sample_fixed(points=flat.cpu(), valid=valid, num_points=self.num_points, key=self.points_key)
         observation = dict(observation)
         observation[self.points_key] = out.to(pts.dtype).reshape(*lead, self.num_points, 3).to(pts.device)
         return observation

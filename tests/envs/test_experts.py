@@ -6,9 +6,14 @@ from lerobot_curveflow.envs.experts import make_expert
 from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
 
 
-def success_rate(task: str, seeds: range, **env_kw) -> float:
+def _privileged_env(task: str, **env_kw) -> FetchPointCloudEnv:
     env = FetchPointCloudEnv(task=task, num_points=64, **env_kw)
     env._observe = lambda: env._last_raw.update(env._env._get_obs()) or {}  # skip rendering: experts only
+    return env
+
+
+def success_rate(task: str, seeds: range, **env_kw) -> float:
+    env = _privileged_env(task, **env_kw)
     expert = make_expert(task)
     wins = 0
     try:
@@ -50,8 +55,7 @@ def test_push_expert_holds_still_once_the_block_is_at_the_goal(hold, fidgets):
 
     from lerobot_curveflow.envs.experts import PushExpert
 
-    env = FetchPointCloudEnv(task="push", num_points=64)
-    env._observe = lambda: env._last_raw.update(env._env._get_obs()) or {}
+    env = _privileged_env("push")
     expert = PushExpert(hold=hold)
     moving, after = 0, 0
     try:
