@@ -8,6 +8,8 @@ num_workers=0 (the rate of one worker). The machine is shared, so all datasets a
 then measured in interleaved rounds; the median over rounds is printed with the range. Layouts (see lerobot_curveflow/data/collect.py): `points`
 (Array2D), `points_flat`, `depth` (depth image in the parquet files), `depth_video` (LeRobot depth video,
 HEVC lossless, 1 mm codes; one row per GOP size) and `state_only` (LeRobot's floor: only small vectors).
+The depth layouts store the pixels outside the workspace as 0 (the collector's default); `--full-image`
+(on by default) adds rows of the same layouts with the full depth image, to show what the mask buys.
 
 For the depth layouts the policy-side conversion (`curveflow_depth_to_points`, FPS to N) is also timed
 on the loaded batches, since it runs in the training process, and LeRobot's video query alone (pyav open,
@@ -84,6 +86,68 @@ def video_decode_ms(ds, *, key: str = DEPTH_KEY, count: int = 200, seed: int = 0
     return float(np.median(times) * 1e3)
 
 
+def pyav_variants_ms(video_path: Path, *, fps: int = 25, count: int = 300, seed: int = 0) -> dict[str, float]:
+    """Median ms per 2-frame depth window: LeRobot's pyav decoder vs two decoder changes LeRobot could make.
+
+    `lerobot`: `decode_video_frames_pyav` as LeRobot calls it (opens the file, FFmpeg's automatic thread
+    count, seeks to the keyframe before the window, decodes forward). `one thread`: the same open/seek/decode
+    with the decoder limited to one thread. `kept open`: one container and decoder reused across queries
+    (seek + decode only), as LeRobot already does for torchcodec with its decoder cache.
+    Every variant's frames are checked against LeRobot's.
+    """
+    import av
+    from lerobot.datasets.video_utils import decode_video_frames_pyav
+
+    rng = np.random.default_rng(seed)
+    with av.open(str(video_path)) as c:
+        n_frames = c.streams.video[0].frames
+    windows = [(int(k) - 1, int(k)) for k in rng.integers(1, n_frames, size=count)]
+
+    def own(container, first: int, last: int) -> list[np.ndarray]:
+        stream = container.streams.video[0]
+        container.seek(
+            round(first / fps / stream.time_base) - 1, backward=True, any_frame=False, stream=stream
+        )
+        got = {}
+        for frame in container.decode(stream):
+            i = round(float(frame.pts * stream.time_base) * fps)
+            got[i] = frame.to_ndarray(format="gray12le")
+            if i >= last:
+                break
+        return [got[first], got[last]]
+
+    def one_thread(first: int, last: int) -> list[np.ndarray]:
+        with av.open(str(video_path)) as container:
+            container.streams.video[0].codec_context.thread_count = 1
+            return own(container, first, last)
+
+    kept = av.open(str(video_path))
+    try:
+        variants = {
+            "lerobot": lambda first, last: list(
+                decode_video_frames_pyav(video_path, [first / fps, last / fps], 1 / (2 * fps), is_depth=True)[
+                    :, 0
+                ].numpy()
+            ),
+            "one thread": one_thread,
+            "kept open": lambda first, last: own(kept, first, last),
+        }
+        times = {name: [] for name in variants}
+        for first, last in windows:
+            ref = None
+            for name, fn in variants.items():
+                t = time.perf_counter()
+                frames = fn(first, last)
+                times[name].append(time.perf_counter() - t)
+                if ref is None:
+                    ref = frames
+                elif not all(np.array_equal(a, b) for a, b in zip(frames, ref, strict=True)):
+                    raise AssertionError(f"{name}: frames differ from LeRobot's at window {first, last}")
+    finally:
+        kept.close()
+    return {name: float(np.median(v) * 1e3) for name, v in times.items()}
+
+
 def depth_errors(root: Path, *, episode_frames: int = 50) -> dict[str, float]:
     """Back-projection error (mm) of the stored depth vs the renderer's float depth, episode 0 replayed."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -136,6 +200,12 @@ def main() -> None:
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--gops", type=int, nargs="+", default=[1, 2], help="GOP sizes of the depth_video rows")
     p.add_argument(
+        "--full-image",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also measure the depth layouts without masking the pixels outside the workspace",
+    )
+    p.add_argument(
         "--layouts",
         nargs="+",
         default=["points", "points_flat", "depth", "depth_video", "state_only"],
@@ -148,13 +218,21 @@ def main() -> None:
     from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
     work = Path(tempfile.mkdtemp(prefix="bench_loading_"))
-    runs = []
+    runs = []  # (layout, gop, mask_depth, name)
     for layout in a.layouts:
-        for gop in a.gops if layout == "depth_video" else [None]:
-            runs.append((layout, gop, f"{layout} (gop {gop})" if gop else layout))
-    datasets, rows, exact, collect_s, size_mb, decode = {}, [], [], {}, {}, {}
-    for layout, gop, name in runs:
-        root = work / name.replace(" ", "_").replace("(", "").replace(")", "")
+        if layout == "depth_video":
+            runs += [(layout, gop, True, f"{layout} (gop {gop})") for gop in a.gops]
+            if a.full_image:
+                runs.append((layout, a.gops[0], False, f"{layout} (gop {a.gops[0]}, full image)"))
+        elif layout == "depth":
+            runs.append((layout, None, True, layout))
+            if a.full_image:
+                runs.append((layout, None, False, f"{layout} (full image)"))
+        else:
+            runs.append((layout, None, True, layout))
+    datasets, rows, exact, collect_s, size_mb, decode, variants = {}, [], [], {}, {}, {}, {}
+    for layout, gop, mask, name in runs:
+        root = work / name.replace(" ", "_").replace("(", "").replace(")", "").replace(",", "")
         t = time.perf_counter()
         collect(
             task="push",
@@ -164,6 +242,7 @@ def main() -> None:
             layout=layout,
             num_points=a.num_points,
             progress=False,
+            mask_depth=mask,
             **({"depth_video_gop": gop} if gop else {}),
         )
         collect_s[name] = time.perf_counter() - t
@@ -194,6 +273,8 @@ def main() -> None:
             exact.append((name, depth_errors(root)))
         if layout == "depth_video":
             decode[name] = video_decode_ms(ds)
+            video = next((root / "videos").rglob("*.mp4"))
+            variants[name] = pyav_variants_ms(video)
     base = rows[0][1]
     print(f"\n{a.episodes} episodes x 50 frames, windows: 2 obs + 16 actions, batch {a.batch_size}, 1 worker")
     print(f"(median of {a.rounds} interleaved rounds of {a.samples} samples; range over rounds)")
@@ -207,6 +288,13 @@ def main() -> None:
         )
     for name, ms in decode.items():
         print(f"LeRobot video query alone, {name}: median {ms:.2f} ms per 2-frame window")
+    if variants:
+        print(
+            "\npyav decode of one 2-frame depth window (ms, median): LeRobot's vs decoder changes it could make"
+        )
+        print(f"{'layout':38s} {'lerobot':>8s} {'one thread':>10s} {'kept open':>9s}")
+        for name, v in variants.items():
+            print(f"{name:38s} {v['lerobot']:8.2f} {v['one thread']:10.2f} {v['kept open']:9.2f}")
     print("\nback-projection error of stored depth vs renderer truth (episode 0, cropped pixels, mm):")
     print(
         f"{'layout':24s} {'points':>8s} {'max':>7s} {'mean':>7s} {'cube pts':>8s} {'cube max':>8s} {'depth max':>9s}"

@@ -10,6 +10,9 @@ Layouts (`--layout`):
   precision), back-projected points within 0.6 mm of the truth at 128 px. Video keys skip LeRobot's
   per-key windowed parquet query, which makes the image layout slow to load (benchmarks/bench_loading.py).
   The decoded depth is clamped to the quantiser's range, so the stored camera spec masks both ends.
+  Pixels that fall outside the workspace crop box (grown by 1 mm) are stored as 0 = invalid (`--mask-depth`,
+  on by default): the step's crop drops them anyway, so the points are the same as from the full image,
+  and the lossless video of the masked depth decodes ~25% faster (`--no-mask-depth` keeps the full image).
 - `depth`: the same key as a LeRobot depth-image feature (float32 metres, lossless raw TIFF inside the
   parquet files); LeRobot returns it as (1, H, W) float32 millimetres, exact (the previous default).
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
@@ -32,6 +35,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 LAYOUTS = ("depth", "depth_video", "points", "points_flat", "state_only")
@@ -40,6 +44,8 @@ DEPTH_LAYOUTS = ("depth", "depth_video")
 # Depth video quantisation: 4095 12-bit codes of exactly 1 mm (LeRobot rounds decoded depth to mm).
 DEPTH_VIDEO_MIN_M = 0.0
 DEPTH_VIDEO_MAX_M = 4.095
+# Depth outside the crop box grown by this margin is stored as 0 (1 mm depth codes move a point < 1 mm).
+DEPTH_MASK_MARGIN_M = 1e-3
 DEPTH_VIDEO_GOP = 1  # all-intra: 2 windowed frames decode 3 frames (measured fastest)
 
 
@@ -104,9 +110,12 @@ def collect(
     progress: bool = True,
     max_failures: int | None = None,
     depth_video_gop: int = DEPTH_VIDEO_GOP,
+    mask_depth: bool = True,
 ):
     """Run the scripted expert for `episodes` successful episodes and write a LeRobotDataset v3 at `root`.
 
+    `mask_depth` (depth layouts): store 0 (invalid) for the pixels outside the workspace crop box grown by
+    `DEPTH_MASK_MARGIN_M`; the step's exact crop then gives the same points as from the full image.
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -114,6 +123,7 @@ def collect(
 
     from lerobot_curveflow.envs.experts import make_expert
     from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, TASK_STRINGS, FetchPointCloudEnv
+    from lerobot_curveflow.pointcloud.depth import mask_outside_workspace
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 
     root = Path(root)
@@ -133,6 +143,7 @@ def collect(
     expert = make_expert(task)
     # The dataset is read back in millimetres (LeRobot's default depth_output_unit).
     spec_mm = env.camera_spec(depth_scale=1e-3)
+    spec_m = env.camera_spec(depth_scale=1.0)  # the renderer's depth is in metres
     camera_key = spec_mm.key
     features = dataset_features(
         layout=layout, camera_key=camera_key, image_size=image_size, num_points=num_points
@@ -162,7 +173,16 @@ def collect(
                     "task": TASK_STRINGS[task],
                 }
                 if layout in DEPTH_LAYOUTS:
-                    frame[camera_key] = env.last_depth[..., None].astype(np.float32)
+                    depth = env.last_depth.astype(np.float32)
+                    if mask_depth:
+                        depth = mask_outside_workspace(
+                            depth=torch.from_numpy(depth)[None],
+                            camera=spec_m,
+                            box_min=list(CROP_MIN),
+                            box_max=list(CROP_MAX),
+                            margin=DEPTH_MASK_MARGIN_M,
+                        )[0].numpy()
+                    frame[camera_key] = depth[..., None]
                 elif layout == "points":
                     frame["observation.points"] = obs["points"]
                 elif layout == "points_flat":
@@ -209,6 +229,11 @@ def collect(
                     }
                 }
                 if layout == "depth_video"
+                else {}
+            ),
+            **(
+                {"depth_masked_outside_workspace": {"margin_m": DEPTH_MASK_MARGIN_M} if mask_depth else None}
+                if layout in DEPTH_LAYOUTS
                 else {}
             ),
             "task": task,
@@ -262,6 +287,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--sector", default="all", choices=["all", "train", "test"])
     p.add_argument("--camera-orbit-deg", type=float, default=0.0)
     p.add_argument("--depth-video-gop", type=int, default=DEPTH_VIDEO_GOP)
+    p.add_argument(
+        "--mask-depth",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store depth outside the workspace crop box as 0 (same points, faster video decoding)",
+    )
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
     ds = collect(
@@ -278,6 +309,7 @@ def main(argv: list[str] | None = None) -> None:
         camera_orbit_deg=a.camera_orbit_deg,
         overwrite=a.overwrite,
         depth_video_gop=a.depth_video_gop,
+        mask_depth=a.mask_depth,
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
 

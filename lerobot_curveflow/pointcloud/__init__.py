@@ -1,6 +1,13 @@
 """Depth -> point cloud: back-projection, crop, FPS, padding and the LeRobot processor step."""
 
-from .depth import CameraSpec, backproject, crop_mask, mujoco_camera_to_base, mujoco_intrinsics
+from .depth import (
+    CameraSpec,
+    backproject,
+    crop_mask,
+    mask_outside_workspace,
+    mujoco_camera_to_base,
+    mujoco_intrinsics,
+)
 from .sampling import fps_numpy, fps_torch, sample_fixed
 
 __all__ = [
@@ -8,6 +15,7 @@ __all__ = [
     "backproject",
     "crop_mask",
     "fps_numpy",
+    "mask_outside_workspace",
     "fps_torch",
     "mujoco_camera_to_base",
     "mujoco_intrinsics",

@@ -139,3 +139,31 @@ def crop_mask(
     if plane_z is not None:
         mask &= points[..., 2] > plane_z
     return mask
+
+
+def mask_outside_workspace(
+    *,
+    depth: torch.Tensor,
+    camera: CameraSpec,
+    box_min: list[float] | None,
+    box_max: list[float] | None,
+    plane_z: float | None = None,
+    margin: float = 1e-3,
+) -> torch.Tensor:
+    """Depth (B, H, W) with every pixel that back-projects outside the workspace set to 0 (invalid).
+
+    The workspace is the crop box grown by `margin` metres on every side (and the plane lowered by it), so
+    a pixel the crop keeps still lands inside after the depth is rounded by a lossy-in-depth store (1 mm
+    codes move a point by < 1 mm); the exact crop is applied later by `curveflow_depth_to_points`, which
+    therefore gives the same points from the masked depth as from the full image. Storing masked depth
+    makes the lossless depth video cheaper to decode (the background costs nothing).
+    """
+    points, valid = backproject(depth=depth, camera=camera)
+    grow = float(margin)
+    keep = valid & crop_mask(
+        points=points,
+        box_min=None if box_min is None else [float(x) - grow for x in box_min],
+        box_max=None if box_max is None else [float(x) + grow for x in box_max],
+        plane_z=None if plane_z is None else float(plane_z) - grow,
+    )
+    return torch.where(keep.reshape(depth.shape), depth, torch.zeros((), dtype=depth.dtype))

@@ -17,8 +17,8 @@ from lerobot_curveflow.data.collect import (
     depth_video_encoder,
     make_tiny_dataset,
 )
-from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
-from lerobot_curveflow.pointcloud.depth import backproject, crop_mask
+from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, FetchPointCloudEnv
+from lerobot_curveflow.pointcloud.depth import backproject, crop_mask, mask_outside_workspace
 from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
 FPS = 25
@@ -46,6 +46,14 @@ def truth(tiny):
         return torch.from_numpy(np.stack(depths)), env.camera_spec(depth_scale=1.0)
     finally:
         env.close()
+
+
+def _workspace(depths, spec_m, *, margin):
+    """Pixels (T, H, W) of the true depth that back-project into the crop box grown by `margin` metres."""
+    masked = mask_outside_workspace(
+        depth=depths, camera=spec_m, box_min=list(CROP_MIN), box_max=list(CROP_MAX), margin=margin
+    )
+    return masked != 0
 
 
 def _windowed(root, key):
@@ -89,15 +97,20 @@ def test_round_trip_shapes_and_windows(tiny):
 
 
 def test_decoded_windows_match_the_renderer_to_half_a_millimetre(tiny, truth):
-    depths, _ = truth
+    depths, spec_m = truth
+    inside = _workspace(depths, spec_m, margin=0.0)  # what the crop keeps
+    outside = ~_workspace(depths, spec_m, margin=2e-3)  # beyond the 1 mm mask margin
+    assert inside.sum() > 10 * 500 and outside.sum() > 10 * 10_000
     ds = _windowed(tiny, DEPTH)
     for t in range(1, 10):
         got = ds[t][DEPTH][:, 0].to(torch.float64)  # (2, H, W) mm, frames t-1 and t
         want = depths[t - 1 : t + 1] * 1e3
-        seen = want < DEPTH_VIDEO_MAX_M * 1e3  # pixels inside the quantiser's range
+        seen = inside[t - 1 : t + 1]
         err = (got - want).abs()[seen]
         assert err.max() <= 0.5 + 1e-3, f"frame {t}: max depth error {err.max():.4f} mm"
         assert torch.equal(got, got.round())  # integer millimetres
+        # Masked depth: everything outside the workspace is stored as 0 (invalid).
+        assert not got[outside[t - 1 : t + 1]].any()
         # The wrong frame differs by far more: the window is aligned, not just close.
         if t >= 2:
             assert (got[1] - depths[t - 1] * 1e3).abs()[seen[1]].max() > 1.0
@@ -140,15 +153,49 @@ def test_stored_depth_gives_the_env_cloud(tiny, truth):
 
 
 def test_image_layout_still_exact(tmp_path, truth):
-    depths, _ = truth
+    depths, spec_m = truth
     root = tmp_path / "img"
     make_tiny_dataset(root, task="push", episodes=1, max_steps=3, layout="depth")
     ds = _windowed(root, DEPTH)
     assert ds.meta.features[DEPTH]["dtype"] == "image"
     got = ds[2][DEPTH][:, 0].to(torch.float64)
-    torch.testing.assert_close(got, depths[1:3] * 1e3, atol=1e-3, rtol=1e-6)  # float32 metres -> mm
+    inside = _workspace(depths[1:3], spec_m, margin=0.0)
+    outside = ~_workspace(depths[1:3], spec_m, margin=2e-3)
+    torch.testing.assert_close(
+        got[inside], depths[1:3][inside] * 1e3, atol=1e-3, rtol=1e-6
+    )  # float32 m -> mm
+    assert not got[outside].any()
     step = depth_to_points_step_from_dataset_meta(root)
     assert step.observation({DEPTH: ds[2][DEPTH][None]})["observation.points"].shape == (1, 2, 512, 3)
+
+
+@pytest.mark.parametrize("layout", ["depth_video", "depth"])
+def test_masked_depth_gives_the_same_points_as_the_full_image(tmp_path, layout):
+    from lerobot_curveflow.data.collect import collect
+
+    roots = {}
+    for mask in (True, False):
+        roots[mask] = tmp_path / f"{layout}_{mask}"
+        collect(
+            task="push",
+            episodes=1,
+            root=roots[mask],
+            layout=layout,
+            max_steps=4,
+            progress=False,
+            mask_depth=mask,
+        )
+    masked, full = (_windowed(roots[m], DEPTH) for m in (True, False))
+    step = depth_to_points_step_from_dataset_meta(roots[True])
+    meta = json.loads((roots[True] / "meta/curveflow_pointcloud.json").read_text())
+    assert meta["depth_masked_outside_workspace"] == {"margin_m": 1e-3}
+    for t in range(4):
+        d_masked, d_full = masked[t][DEPTH], full[t][DEPTH]
+        # The full image has depth outside the workspace (table, floor); the masked one stores 0 there.
+        assert (d_full != 0).sum() > 2 * 10_000 and (d_masked != 0).sum() < (d_full != 0).sum() / 3
+        p_masked = step.observation({DEPTH: d_masked[None]})["observation.points"]
+        p_full = step.observation({DEPTH: d_full[None]})["observation.points"]
+        assert torch.equal(p_masked, p_full), f"frame {t}: masking changed the points"
 
 
 def test_points_layout_round_trip(tmp_path):
