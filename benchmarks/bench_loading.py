@@ -9,7 +9,9 @@ then measured in interleaved rounds; the median over rounds is printed with the 
 (Array2D), `points_flat`, `depth` (depth image in the parquet files), `depth_video` (LeRobot depth video,
 HEVC lossless, 1 mm codes; one row per GOP size) and `state_only` (LeRobot's floor: only small vectors).
 The depth layouts store the pixels outside the workspace as 0 (the collector's default); `--full-image`
-(on by default) adds rows of the same layouts with the full depth image, to show what the mask buys.
+(on by default) adds rows of the same layouts with the full depth image, to show what the mask buys, and
+`--cached` (on by default) a row that reads the first depth_video dataset with the opt-in cached depth
+decoder (`CURVEFLOW_CACHED_DEPTH_DECODER=1`, lerobot_curveflow/data/depth_decoding.py).
 
 For the depth layouts the policy-side conversion (`curveflow_depth_to_points`, FPS to N) is also timed
 on the loaded batches, since it runs in the training process, and LeRobot's video query alone (pyav open,
@@ -200,6 +202,12 @@ def main() -> None:
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--gops", type=int, nargs="+", default=[1, 2], help="GOP sizes of the depth_video rows")
     p.add_argument(
+        "--cached",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also read the first depth_video dataset with the opt-in cached depth decoder",
+    )
+    p.add_argument(
         "--full-image",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -214,6 +222,7 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)  # torchcodec fallback notice
+    from lerobot_curveflow.data import depth_decoding
     from lerobot_curveflow.data.collect import collect
     from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
@@ -248,13 +257,22 @@ def main() -> None:
         collect_s[name] = time.perf_counter() - t
         size_mb[name] = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
         datasets[name] = (layout, root, make_dataset(root, layout))
+        if layout == "depth_video" and a.cached and not any(v[0] == "cached" for v in datasets.values()):
+            # The same dataset read with the opt-in cached depth decoder (lerobot_curveflow.data.depth_decoding).
+            datasets[f"{name} + cached decoder"] = ("cached", root, datasets[name][2])
+            size_mb[f"{name} + cached decoder"], collect_s[f"{name} + cached decoder"] = size_mb[name], 0.0
     # Interleaved rounds: the machine is shared, so each layout is measured once per round and the
     # median over rounds is reported (contention then hits all layouts alike).
     rates = {name: [] for name in datasets}
     last_batches = {}
     for r in range(a.rounds):
-        for name, (_, _, ds) in datasets.items():
-            rate, last_batches[name] = measure(ds, samples=a.samples, batch_size=a.batch_size, seed=r)
+        for name, (layout, _, ds) in datasets.items():
+            if layout == "cached":
+                depth_decoding.install()
+            try:
+                rate, last_batches[name] = measure(ds, samples=a.samples, batch_size=a.batch_size, seed=r)
+            finally:
+                depth_decoding.uninstall()
             rates[name].append(rate)
     for name, (layout, root, ds) in datasets.items():
         rate = float(np.median(rates[name]))

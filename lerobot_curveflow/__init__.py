@@ -14,3 +14,8 @@ from lerobot_curveflow.pointcloud import processor as _pc_processor  # noqa: F40
 from lerobot_curveflow.envs import configs as _env_configs  # noqa: F401,E402  env type 'curveflow_fetch'
 from lerobot_curveflow.robots import kinova_gen3 as _kinova_gen3  # noqa: F401,E402  robot type 'kinova_gen3'
 # --- end registrations ---
+
+# Opt-in (CURVEFLOW_CACHED_DEPTH_DECODER=1): LeRobot's depth-video queries reuse open containers.
+from lerobot_curveflow.data.depth_decoding import install_from_env as _install_from_env  # noqa: E402
+
+_install_from_env()

@@ -89,11 +89,8 @@ def mujoco_camera_to_base(*, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.n
     return T
 
 
-def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
-    """Back-project depth (B, H, W) in stored units to base-frame points (B, H*W, 3) and a validity mask (B, H*W).
-
-    Raises on NaN/inf depth (naming the camera key); invalid pixels (holes, far plane) are masked out.
-    """
+def _check_depth(depth: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
+    """Depth (B, H, W) in metres as float32/float64, after the shape and finiteness checks."""
     if depth.ndim != 3 or tuple(depth.shape[-2:]) != (camera.height, camera.width):
         raise ValueError(
             f"'{camera.key}': expected depth of shape (B, {camera.height}, {camera.width}), "
@@ -102,21 +99,55 @@ def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tenso
     if not torch.isfinite(depth).all():
         raise ValueError(f"'{camera.key}': depth contains NaN or inf values")
     dtype = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
-    d = depth.to(dtype) * camera.depth_scale
+    return depth.to(dtype) * camera.depth_scale
+
+
+def _pixels_to_base(*, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
+    """Pinhole back-projection of pixel (u, v) at planar depth z (metres), then camera -> base: (..., 3).
+
+    Written element-wise (no matmul), so any subset of pixels gives bit-identical points.
+    """
+    x = (u - camera.cx) / camera.fx * z
+    y = (v - camera.cy) / camera.fy * z
+    T = torch.as_tensor(camera.extrinsic, dtype=z.dtype, device=z.device)
+    return torch.stack(
+        [T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)],
+        dim=-1,
+    )
+
+
+def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+    """Back-project depth (B, H, W) in stored units to base-frame points (B, H*W, 3) and a validity mask (B, H*W).
+
+    Raises on NaN/inf depth (naming the camera key); invalid pixels (holes, far plane) are masked out.
+    """
+    d = _check_depth(depth, camera)
     B, H, W = d.shape
     v, u = torch.meshgrid(
-        torch.arange(H, device=d.device, dtype=dtype),
-        torch.arange(W, device=d.device, dtype=dtype),
+        torch.arange(H, device=d.device, dtype=d.dtype),
+        torch.arange(W, device=d.device, dtype=d.dtype),
         indexing="ij",
     )
-    x = (u - camera.cx) / camera.fx * d
-    y = (v - camera.cy) / camera.fy * d
-    p_cam = torch.stack([x, y, d], dim=-1).reshape(B, H * W, 3)
-    T = torch.as_tensor(camera.extrinsic, dtype=dtype, device=d.device)
-    points = p_cam @ T[:3, :3].T + T[:3, 3]
+    points = _pixels_to_base(u=u, v=v, z=d, camera=camera).reshape(B, H * W, 3)
     flat = d.reshape(B, H * W)
     valid = (flat > camera.min_depth) & (flat < camera.max_depth)
     return points, valid
+
+
+def backproject_valid(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+    """Base-frame points (M, 3) of only the valid pixels of depth (B, H, W), and each one's image index (M,).
+
+    The same points as `backproject(...)[0][valid]`, bit for bit, in the same order (image, then row-major
+    pixel), without computing the invalid pixels: cheaper when most of an image is masked or far.
+    """
+    d = _check_depth(depth, camera)
+    B, H, W = d.shape
+    flat = d.reshape(B, H * W)
+    image, pixel = torch.nonzero((flat > camera.min_depth) & (flat < camera.max_depth), as_tuple=True)
+    z = flat[image, pixel]
+    u = (pixel % W).to(d.dtype)
+    v = torch.div(pixel, W, rounding_mode="floor").to(d.dtype)
+    return _pixels_to_base(u=u, v=v, z=z, camera=camera), image
 
 
 def crop_mask(

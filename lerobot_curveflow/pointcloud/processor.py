@@ -13,6 +13,7 @@ step from a `LeRobotDatasetMetadata`, so camera parameters travel with the datas
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,8 +22,8 @@ import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRegistry
 
-from .depth import CameraSpec, backproject, crop_mask
-from .sampling import sample_fixed
+from .depth import CameraSpec, backproject, backproject_valid, crop_mask
+from .sampling import sample_fixed, sample_fixed_ragged
 
 POINTS_KEY = "observation.points"
 DATASET_POINTCLOUD_META = "meta/curveflow_pointcloud.json"
@@ -90,15 +91,35 @@ class DepthToPointsStep(ObservationProcessorStep):
                 raise ValueError(
                     f"'{spec.key}': batch/window dims {this_lead} differ from other cameras' {lead}"
                 )
-            pts, valid = backproject(depth=d.reshape(-1, spec.height, spec.width), camera=spec)
-            valid &= crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
-            all_pts.append(pts)
-            all_valid.append(valid)
-        pts = torch.cat(all_pts, dim=1)
-        valid = torch.cat(all_valid, dim=1)
-        out = sample_fixed(
-            points=pts, valid=valid, num_points=self.num_points, key=",".join(self.camera_keys)
-        )
+            d = d.reshape(-1, spec.height, spec.width)
+            if d.device.type == "cpu":
+                # Only the valid pixels are back-projected and cropped (most of an image is masked or far).
+                pts, cloud = backproject_valid(depth=d, camera=spec)
+                keep = crop_mask(
+                    points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
+                )
+                all_pts.append(pts[keep])
+                all_valid.append(cloud[keep])
+            else:
+                pts, valid = backproject(depth=d, camera=spec)
+                valid &= crop_mask(
+                    points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
+                )
+                all_pts.append(pts)
+                all_valid.append(valid)
+        key = ",".join(self.camera_keys)
+        num_clouds = math.prod(lead)
+        if all_pts[0].ndim == 2:  # CPU: ragged valid points with their cloud index
+            pts, cloud = torch.cat(all_pts), torch.cat(all_valid)
+            if len(all_pts) > 1:  # cameras' points of one cloud together, each camera in its order
+                order = torch.sort(cloud, stable=True).indices
+                pts, cloud = pts[order], cloud[order]
+            out = sample_fixed_ragged(
+                points=pts, cloud=cloud, num_clouds=num_clouds, num_points=self.num_points, key=key
+            )
+        else:
+            pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_valid, dim=1)
+            out = sample_fixed(points=pts, valid=valid, num_points=self.num_points, key=key)
         return out.to(torch.float32).reshape(*lead, self.num_points, 3)
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:

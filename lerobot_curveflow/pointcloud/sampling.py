@@ -91,3 +91,33 @@ def sample_fixed(
         return out
     idx = fps_torch(points=points, valid=valid, num_points=num_points)
     return torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
+
+
+def sample_fixed_ragged(
+    *, points: torch.Tensor, cloud: torch.Tensor, num_clouds: int, num_points: int, key: str = "points"
+) -> torch.Tensor:
+    """Fixed-size clouds (num_clouds, num_points, 3) from the valid points only (M, 3) of several clouds.
+
+    `cloud` (M,) gives each point's cloud index, non-decreasing (points of cloud 0 first); within a cloud
+    the order is that of the dense mask, so the result equals `sample_fixed` on the dense (B, P, 3) points
+    and mask. CPU only (fpsample per cloud). Raises, naming `key`, when a cloud has no point.
+    """
+    if points.ndim != 2 or points.shape[-1] != 3 or cloud.shape != points.shape[:1]:
+        raise ValueError(
+            f"'{key}': expected points (M, 3) and cloud indices (M,), got {tuple(points.shape)}, "
+            f"{tuple(cloud.shape)}"
+        )
+    counts = torch.bincount(cloud, minlength=num_clouds)
+    empty = torch.nonzero(counts == 0).flatten().tolist()
+    if empty:
+        raise ValueError(
+            f"'{key}': no valid point after depth range and crop in cloud(s) {empty} of the batch"
+        )
+    pts_np = points.detach().numpy()
+    out = torch.empty(num_clouds, num_points, 3, dtype=points.dtype)
+    start = 0
+    for b, n in enumerate(counts.tolist()):
+        cloud_np = pts_np[start : start + n]
+        out[b] = torch.from_numpy(cloud_np[fps_numpy(points=cloud_np, num_points=num_points)])
+        start += n
+    return out

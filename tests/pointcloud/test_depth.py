@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_curveflow.pointcloud.depth import CameraSpec, backproject, crop_mask
+from lerobot_curveflow.pointcloud.depth import (
+    CameraSpec,
+    backproject,
+    backproject_valid,
+    crop_mask,
+    mask_outside_workspace,
+)
 
 
 def _random_se3(rng: np.random.Generator) -> np.ndarray:
@@ -103,3 +109,30 @@ def test_missing_intrinsics_and_bad_extrinsic_raise():
         CameraSpec(**{**d, "cy": math.nan})
     with pytest.raises(ValueError, match="not a proper rotation"):
         CameraSpec(**{**d, "extrinsic": (2 * np.eye(4)).tolist()})
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_valid_only_backprojection_equals_the_dense_one_bit_for_bit(dtype):
+    rng = np.random.default_rng(3)
+    cam = _camera(rng, extrinsic=_random_se3(rng), scale=1e-3)
+    depth = torch.from_numpy(rng.uniform(300, 2500, size=(3, cam.height, cam.width))).to(dtype)
+    depth[depth > 2000] = 0  # holes
+    depth[1, :5] = 1e6  # far plane
+    dense, valid = backproject(depth=depth, camera=cam)
+    pts, image = backproject_valid(depth=depth, camera=cam)
+    assert 0 < valid.sum() < valid.numel() and pts.dtype == dtype
+    assert torch.equal(pts, dense[valid])
+    assert torch.equal(image, torch.nonzero(valid)[:, 0])  # image index, in row-major pixel order
+
+
+def test_masking_outside_the_workspace_keeps_exactly_the_grown_box():
+    rng = np.random.default_rng(4)
+    cam = _camera(rng, extrinsic=_random_se3(rng))
+    depth = torch.from_numpy(rng.uniform(0.3, 2.0, size=(2, cam.height, cam.width)))
+    pts, valid = backproject(depth=depth, camera=cam)
+    lo, hi = pts[valid].quantile(0.2, dim=0).tolist(), pts[valid].quantile(0.8, dim=0).tolist()
+    masked = mask_outside_workspace(depth=depth, camera=cam, box_min=lo, box_max=hi, margin=0.01)
+    grown = valid & crop_mask(points=pts, box_min=[x - 0.01 for x in lo], box_max=[x + 0.01 for x in hi])
+    grown = grown.reshape(depth.shape)
+    assert 0 < grown.sum() < grown.numel()
+    assert torch.equal(masked[grown], depth[grown]) and not masked[~grown].any()

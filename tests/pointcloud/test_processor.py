@@ -73,6 +73,31 @@ def test_fuses_cameras_in_the_base_frame():
     assert ((pts[:, 2] > 5.4).sum(), (pts[:, 2] < 1.6).sum()) == (H * W, H * W)
 
 
+def test_cpu_path_equals_the_dense_path_with_fused_cameras_holes_and_crop():
+    """The CPU step back-projects only valid pixels; the result equals the dense (GPU-style) computation."""
+    from lerobot_curveflow.pointcloud.depth import backproject, crop_mask
+    from lerobot_curveflow.pointcloud.sampling import sample_fixed
+
+    step = DepthToPointsStep(
+        **{**_step(num_points=48).get_config(), "crop_max": [10, 10, 6.0], "plane_z": 0.9}
+    )
+    torch.manual_seed(0)
+    obs = {"observation.images.a_depth": _depth(3, 2), "observation.images.b_depth": _depth(3, 2)}
+    obs["observation.images.a_depth"][0, 1, 0, :8] = 0  # holes
+    got = step.observation(dict(obs))["observation.points"]
+    dense = []
+    for spec in step._specs:
+        d = obs[spec.key].reshape(-1, H, W)
+        pts, valid = backproject(depth=d, camera=spec)
+        valid &= crop_mask(points=pts, box_min=step.crop_min, box_max=step.crop_max, plane_z=step.plane_z)
+        dense.append((pts, valid))
+    want = sample_fixed(
+        points=torch.cat([p for p, _ in dense], 1), valid=torch.cat([v for _, v in dense], 1), num_points=48
+    ).reshape(3, 2, 48, 3)
+    assert torch.equal(got, want.to(torch.float32))
+    assert (got[..., 2] > 0.9).all() and (got[..., 2] <= 6.0).all() and (got[..., 2] > 5.4).any()
+
+
 def test_crop_and_plane_remove_points():
     step = _step(num_points=8)
     step_cropped = DepthToPointsStep(**{**step.get_config(), "plane_z": 5.0})

@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_curveflow.pointcloud.sampling import cyclic_pad_indices, fps_numpy, fps_torch, sample_fixed
+from lerobot_curveflow.pointcloud.sampling import (
+    cyclic_pad_indices,
+    fps_numpy,
+    fps_torch,
+    sample_fixed,
+    sample_fixed_ragged,
+)
 
 
 def _naive_fps(points: np.ndarray, n: int) -> list[int]:
@@ -85,3 +91,23 @@ def test_sample_fixed_shapes_membership_and_error_names_key():
     valid[2] = False
     with pytest.raises(ValueError, match=r"'cam_key': no valid point.*\[2\]"):
         sample_fixed(points=pts, valid=valid, num_points=8, key="cam_key")
+
+
+def test_ragged_sampling_equals_dense_sampling_and_names_empty_clouds():
+    rng = np.random.default_rng(5)
+    points = torch.from_numpy(rng.normal(size=(4, 300, 3)))
+    valid = torch.from_numpy(rng.random((4, 300)) < 0.4)
+    valid[2, 10:] = False  # 10 points: padded cyclically
+    dense = sample_fixed(points=points, valid=valid, num_points=64)
+    cloud = torch.nonzero(valid)[:, 0]
+    ragged = sample_fixed_ragged(points=points[valid], cloud=cloud, num_clouds=4, num_points=64)
+    assert torch.equal(ragged, dense)
+    with pytest.raises(ValueError, match=r"'cam_key'.*cloud\(s\) \[1\]"):
+        keep = cloud != 1
+        sample_fixed_ragged(
+            points=points[valid][keep], cloud=cloud[keep], num_clouds=4, num_points=8, key="cam_key"
+        )
+    with pytest.raises(ValueError, match="cloud indices"):
+        sample_fixed_ragged(
+            points=points[0], cloud=torch.zeros(5, dtype=torch.long), num_clouds=1, num_points=8
+        )
