@@ -5,8 +5,8 @@ FFmpeg's automatic thread count) and seeks on every query. For the small depth f
 that set-up is most of the cost of a 2-frame window (`benchmarks/bench_loading.py` prints the split).
 `install()` wraps the `decode_video_frames` that LeRobot's dataset reader calls so that depth queries
 reuse one open container per (process, file); every other query goes to LeRobot's function unchanged.
-The frames are the same as LeRobot's (same seek to the keyframe before the window, same nearest-frame
-choice within the tolerance; `tests/data/test_depth_decoding.py` compares them bit for bit), and the
+The frames are the same as LeRobot's (decoded forward from the keyframe at or before the window, the
+same nearest-frame choice within the tolerance; `tests/data/test_depth_decoding.py` compares them bit for bit), and the
 files stay plain LeRobot v3 datasets.
 
 It is off by default (it replaces a LeRobot function at run time). Turn it on for the LeRobot CLIs with
@@ -16,12 +16,22 @@ was written against (`SUPPORTED_LEROBOT`) and otherwise logs a warning and leave
 
 Containers are keyed by process id, so DataLoader workers (forked after the parent may have opened a
 file) each open their own; at most `max_open` files stay open per process (least recently used closed).
+
+DataLoader workers: `lerobot-train` starts them with "spawn" by default, and a spawned worker imports
+neither LeRobot's plugins nor this module, so it would decode as LeRobot does. Use forked workers
+(``--dataloader_multiprocessing_context=fork``; they inherit the installed decoder) or ``--num_workers=0``:
+
+    CURVEFLOW_CACHED_DEPTH_DECODER=1 lerobot-train ... --dataloader_multiprocessing_context=fork
+
+Each process logs "curveflow: depth-video queries use the cached depth decoder (pid N)" on its first
+depth query, so the training log shows which workers use it.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 from collections import OrderedDict
 from importlib.metadata import version
@@ -37,6 +47,7 @@ SUPPORTED_LEROBOT = "0.6.1"
 
 _lock = threading.Lock()
 _original = None  # LeRobot's decode_video_frames, once install() has replaced it
+_announced: set[int] = set()  # processes that have logged their first cached query
 
 
 class _Containers:
@@ -95,8 +106,9 @@ def decode_depth_frames(video_path: str | Path, timestamps: list[float], toleran
     with lock:
         try:
             stream = container.streams.video[0]
-            # Keyframe at or before one tick before the first timestamp, then decode forward (as LeRobot).
-            container.seek(round(first / stream.time_base) - 1, backward=True, any_frame=False, stream=stream)
+            # Keyframe at or before the first timestamp, then decode forward. (LeRobot seeks one tick earlier,
+            # which in an all-intra video decodes one more frame; the frames chosen below are the same.)
+            container.seek(round(first / stream.time_base), backward=True, any_frame=False, stream=stream)
             frames, ts = [], []
             for frame in container.decode(stream):
                 if frame.pts is None:
@@ -126,6 +138,9 @@ def _decode_video_frames(
     video_path, timestamps, tolerance_s, backend=None, return_uint8=False, is_depth=False
 ):
     if is_depth:
+        if os.getpid() not in _announced:
+            _announced.add(os.getpid())
+            logger.info("curveflow: depth-video queries use the cached depth decoder (pid %d)", os.getpid())
         return decode_depth_frames(video_path, timestamps, tolerance_s)
     return _original(
         video_path, timestamps, tolerance_s, backend, return_uint8=return_uint8, is_depth=is_depth
@@ -173,6 +188,17 @@ def uninstall() -> None:
 
 def install_from_env() -> bool:
     """`install()` when the environment variable CURVEFLOW_CACHED_DEPTH_DECODER is 1/true/yes/on."""
-    if os.environ.get(ENV_VAR, "").strip().lower() in ("1", "true", "yes", "on"):
-        return install()
-    return False
+    if os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes", "on"):
+        return False
+    argv = " ".join(sys.argv)
+    if (
+        "lerobot-train" in argv
+        and "--num_workers=0" not in argv
+        and "multiprocessing_context=fork" not in argv
+    ):
+        logger.warning(
+            "curveflow: %s=1, but lerobot-train's DataLoader workers are spawned by default and a spawned "
+            "worker does not load the cached depth decoder; add --dataloader_multiprocessing_context=fork",
+            ENV_VAR,
+        )
+    return install()

@@ -31,9 +31,9 @@ TINY_POLICY = [
 ]
 
 
-def _run(args, *, check=True, timeout=600):
+def _run(args, *, check=True, timeout=600, env=None):
     """Run a CLI in its own process group (so a timeout also ends any child ranks)."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", **(env or {})}
     proc = subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
     )
@@ -114,6 +114,22 @@ def test_resume_matches_an_uninterrupted_run(trained, tmp_path):
     a = (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").read_bytes()
     b = (resumed / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").read_bytes()
     assert a == b
+
+
+def test_cached_depth_decoder_in_forked_workers_trains_identically(trained, tiny_dataset, tmp_path):
+    """CURVEFLOW_CACHED_DEPTH_DECODER=1 with forked DataLoader workers: both workers use it, same losses."""
+    _, log = trained
+    cmd = [
+        a
+        for a in _train_cmd(tiny_dataset, tmp_path / "cached", "--policy.push_to_hub=false")
+        if a != "--num_workers=0"
+    ]
+    _, log2 = _run(
+        [*cmd, "--num_workers=2", "--dataloader_multiprocessing_context=fork"],
+        env={"CURVEFLOW_CACHED_DEPTH_DECODER": "1"},
+    )
+    assert len(set(re.findall(r"cached depth decoder \(pid (\d+)\)", log2))) == 2, log2[-2000:]
+    assert _losses(log2) == _losses(log)
 
 
 def test_offline_push_fails_clearly_and_keeps_the_checkpoint(tiny_dataset, tmp_path):
