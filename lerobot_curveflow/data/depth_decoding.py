@@ -6,8 +6,8 @@ that set-up is most of the cost of a 2-frame window (`benchmarks/bench_loading.p
 `install()` wraps the `decode_video_frames` that LeRobot's dataset reader calls so that depth queries
 reuse one open container per (process, file); every other query goes to LeRobot's function unchanged.
 The frames are the same as LeRobot's (decoded forward from the keyframe at or before the window, the
-same nearest-frame choice within the tolerance; `tests/data/test_depth_decoding.py` compares them bit for bit), and the
-files stay plain LeRobot v3 datasets.
+same nearest-frame choice within the tolerance; `tests/data/test_depth_decoding.py` compares them bit
+for bit), and the files stay plain LeRobot v3 datasets.
 
 It is off by default (it replaces a LeRobot function at run time). Turn it on for the LeRobot CLIs with
 the environment variable ``CURVEFLOW_CACHED_DEPTH_DECODER=1`` (read when the plugin is imported, e.g. by

@@ -3,21 +3,24 @@
 from .depth import (
     CameraSpec,
     backproject,
+    backproject_valid,
     crop_mask,
     mask_outside_workspace,
     mujoco_camera_to_base,
     mujoco_intrinsics,
 )
-from .sampling import fps_numpy, fps_torch, sample_fixed
+from .sampling import fps_numpy, fps_torch, sample_fixed, sample_fixed_ragged
 
 __all__ = [
     "CameraSpec",
     "backproject",
+    "backproject_valid",
     "crop_mask",
     "fps_numpy",
-    "mask_outside_workspace",
     "fps_torch",
+    "mask_outside_workspace",
     "mujoco_camera_to_base",
     "mujoco_intrinsics",
     "sample_fixed",
+    "sample_fixed_ragged",
 ]

@@ -70,9 +70,18 @@ class DepthToPointsStep(ObservationProcessorStep):
         return [s.key for s in self._specs]
 
     def points_from_depth(self, depths: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Fuse cameras' depth (*lead, 1, H, W) or (*lead, H, W) into points (*lead, N, 3) float32."""
+        """Fuse cameras' depth (*lead, 1, H, W) or (*lead, H, W) into points (*lead, N, 3) float32.
+
+        On the CPU only the valid pixels are back-projected and cropped (ragged, with each point's cloud
+        index); on a GPU the dense images go to the vectorised FPS. Both crop the same points; the FPS start
+        differs (see `sampling.fps_numpy`), so the two paths sample different, equally valid subsets.
+        """
         lead: tuple[int, ...] | None = None
-        all_pts, all_valid = [], []
+        device: torch.device | None = None
+        all_pts, all_index = (
+            [],
+            [],
+        )  # CPU: (M, 3) points and (M,) cloud indices; GPU: (B, P, 3) and (B, P) masks
         for spec in self._specs:
             if spec.key not in depths:
                 raise KeyError(f"{STEP_NAME}: depth key '{spec.key}' missing from the observation")
@@ -86,39 +95,39 @@ class DepthToPointsStep(ObservationProcessorStep):
                 )
             this_lead = tuple(d.shape[:-2])
             if lead is None:
-                lead = this_lead
+                lead, device = this_lead, d.device
             elif this_lead != lead:
                 raise ValueError(
                     f"'{spec.key}': batch/window dims {this_lead} differ from other cameras' {lead}"
                 )
+            elif d.device != device:
+                raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
-            if d.device.type == "cpu":
-                # Only the valid pixels are back-projected and cropped (most of an image is masked or far).
+            if device.type == "cpu":
                 pts, cloud = backproject_valid(depth=d, camera=spec)
                 keep = crop_mask(
                     points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
                 )
                 all_pts.append(pts[keep])
-                all_valid.append(cloud[keep])
+                all_index.append(cloud[keep])
             else:
                 pts, valid = backproject(depth=d, camera=spec)
                 valid &= crop_mask(
                     points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
                 )
                 all_pts.append(pts)
-                all_valid.append(valid)
+                all_index.append(valid)
         key = ",".join(self.camera_keys)
-        num_clouds = math.prod(lead)
-        if all_pts[0].ndim == 2:  # CPU: ragged valid points with their cloud index
-            pts, cloud = torch.cat(all_pts), torch.cat(all_valid)
-            if len(all_pts) > 1:  # cameras' points of one cloud together, each camera in its order
+        if device.type == "cpu":
+            pts, cloud = torch.cat(all_pts), torch.cat(all_index)
+            if len(all_pts) > 1:  # one cloud's points together, each camera's in its own order (stable)
                 order = torch.sort(cloud, stable=True).indices
                 pts, cloud = pts[order], cloud[order]
             out = sample_fixed_ragged(
-                points=pts, cloud=cloud, num_clouds=num_clouds, num_points=self.num_points, key=key
+                points=pts, cloud=cloud, num_clouds=math.prod(lead), num_points=self.num_points, key=key
             )
         else:
-            pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_valid, dim=1)
+            pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_index, dim=1)
             out = sample_fixed(points=pts, valid=valid, num_points=self.num_points, key=key)
         return out.to(torch.float32).reshape(*lead, self.num_points, 3)
 

@@ -22,7 +22,11 @@ def cyclic_pad_indices(*, num_valid: int, num_points: int) -> np.ndarray:
 
 
 def fps_numpy(*, points: np.ndarray, num_points: int, start_idx: int = 0) -> np.ndarray:
-    """FPS indices (num_points,) into points (P, 3) via fpsample; cyclic padding when P < num_points."""
+    """FPS indices (num_points,) into points (P, 3) via fpsample; cyclic padding when P < num_points.
+
+    fpsample 1.0.2's kdline sampler is exact FPS (in greedy order, so a shorter sample is a prefix of a
+    longer one) but does not begin at `start_idx`: it begins at another, deterministic point.
+    """
     P = points.shape[0]
     if P == 0:
         raise ValueError("cannot sample from an empty point cloud")

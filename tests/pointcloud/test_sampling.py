@@ -13,9 +13,9 @@ from lerobot_curveflow.pointcloud.sampling import (
 )
 
 
-def _naive_fps(points: np.ndarray, n: int) -> list[int]:
-    sel = [0]
-    d = np.linalg.norm(points - points[0], axis=1)
+def _naive_fps(points: np.ndarray, n: int, start: int = 0) -> list[int]:
+    sel = [start]
+    d = np.linalg.norm(points - points[start], axis=1)
     for _ in range(n - 1):
         i = int(np.argmax(d))
         sel.append(i)
@@ -111,3 +111,13 @@ def test_ragged_sampling_equals_dense_sampling_and_names_empty_clouds():
         sample_fixed_ragged(
             points=points[0], cloud=torch.zeros(5, dtype=torch.long), num_clouds=1, num_points=8
         )
+
+
+def test_fps_numpy_is_exact_greedy_fps_from_its_first_index():
+    """fpsample's kdline sampler is exact FPS in greedy order (its first index need not be start_idx)."""
+    rng = np.random.default_rng(6)
+    pts = rng.normal(size=(700, 3)).astype(np.float32)
+    idx = fps_numpy(points=pts, num_points=40)
+    assert idx.tolist() == _naive_fps(pts, 40, start=int(idx[0]))
+    assert fps_numpy(points=pts, num_points=16).tolist() == idx[:16].tolist()
+
