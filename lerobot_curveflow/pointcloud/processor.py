@@ -103,20 +103,14 @@ class DepthToPointsStep(ObservationProcessorStep):
             elif d.device != device:
                 raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
+            pts, index = (backproject_valid if device.type == "cpu" else backproject)(depth=d, camera=spec)
+            keep = crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
             if device.type == "cpu":
-                pts, cloud = backproject_valid(depth=d, camera=spec)
-                keep = crop_mask(
-                    points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
-                )
-                all_pts.append(pts[keep])
-                all_index.append(cloud[keep])
+                pts, index = pts[keep], index[keep]
             else:
-                pts, valid = backproject(depth=d, camera=spec)
-                valid &= crop_mask(
-                    points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
-                )
-                all_pts.append(pts)
-                all_index.append(valid)
+                index = index & keep
+            all_pts.append(pts)
+            all_index.append(index)
         key = ",".join(self.camera_keys)
         if device.type == "cpu":
             pts, cloud = torch.cat(all_pts), torch.cat(all_index)

@@ -26,13 +26,6 @@ DEPTH = "observation.images.external_camera_0_depth"
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny") / "push"
-    make_tiny_dataset(root, task="push", episodes=2, max_steps=10)
-    return root
-
-
-@pytest.fixture(scope="module")
 def truth(tiny):
     """Renderer depth (10, H, W) float64 metres of episode 0 and the camera spec in metres."""
     ds = LeRobotDataset("local/curveflow_fetch_push", root=tiny, episodes=[0])

@@ -8,17 +8,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames_pyav
 
 from lerobot_curveflow.data import depth_decoding
-from lerobot_curveflow.data.collect import make_tiny_dataset
 
 FPS = 25
 DEPTH = "observation.images.external_camera_0_depth"
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dec") / "push"
-    make_tiny_dataset(root, task="push", episodes=2, max_steps=10)
-    return root
 
 
 @pytest.fixture
