@@ -10,7 +10,8 @@ Everything runs locally and offline through LeRobot's own tools:
    (demos use seeds 0.., evaluation 1000..), next to the success rate of doing nothing on the same seeds
    (some Fetch starts are already solved), and the result is written into the checkpoint's model card.
 
-The defaults are sized to finish in about 20 minutes on a 2-core CPU; the paper-sized run is
+The defaults (100 demos, 4000 steps at batch 32, 50 evaluation episodes) are sized to finish in under
+20 minutes on a 2-core CPU; the paper-sized run is
 ``--episodes 100 --steps 50000 --paper-size`` (a GPU is advised for that).
 """
 
@@ -34,12 +35,13 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 REDUCED_NUM_POINTS = 256
 REDUCED_POLICY = [
     "--policy.down_dims=[64,128,256]",
+    "--policy.encoder_type=dp3",
+    "--policy.dp3_channels=[32,64,128]",
     "--policy.encoder_num_layers=1",
     f"--policy.num_points={REDUCED_NUM_POINTS}",
     "--policy.time_embed_dim=64",
     "--policy.optimizer_lr=1e-3",
-    "--policy.scheduler_warmup_steps=50",
-    "--policy.ema_decay=0.99",
+    "--policy.scheduler_warmup_steps=200",
 ]
 
 
@@ -48,12 +50,14 @@ def _bin(name: str) -> str:
     return str(here) if here.exists() else name
 
 
-def _run(cmd: list[str], *, log: Path) -> float:
+def _run(cmd: list[str], *, log: Path, env: dict[str, str] | None = None) -> float:
     """Run a CLI, teeing its output to ``log``; returns the wall time. Raises with the log's tail on failure."""
-    print("$ " + " ".join(cmd), flush=True)
+    print("$ " + "".join(f"{k}={v} " for k, v in (env or {}).items()) + " ".join(cmd), flush=True)
     start = time.perf_counter()
     with log.open("w") as fh:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, **(env or {})}
+        )
         assert proc.stdout is not None
         for line in proc.stdout:
             fh.write(line)
@@ -91,10 +95,13 @@ def zero_action_success(*, task: str, seeds: list[int], num_points: int, sector:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="push", choices=["push", "pick_and_place", "reach"])
-    p.add_argument("--episodes", type=int, default=30, help="demonstrations to collect (paper: 100)")
-    p.add_argument("--steps", type=int, default=800, help="training steps")
+    p.add_argument("--episodes", type=int, default=100, help="demonstrations to collect (paper: 100)")
+    p.add_argument("--steps", type=int, default=4000, help="training steps")
     p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument(
+        "--save-every", type=int, default=None, help="also keep checkpoints every N steps (learning curves)"
+    )
     p.add_argument("--seed", type=int, default=1000, help="first evaluation seed (demos use 0..episodes-1)")
     p.add_argument("--output", type=Path, default=Path("outputs/main_job"))
     p.add_argument("--paper-size", action="store_true", help="the config's full-size defaults")
@@ -109,21 +116,31 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
 
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+    num_points = CurveFlowConfig().num_points if args.paper_size else REDUCED_NUM_POINTS
+
     # 1. Demonstrations.
     start = time.perf_counter()
     if not (args.keep and (data_root / "meta" / "info.json").exists()):
         from lerobot_curveflow.data.collect import collect
 
         print(f"[1/3] collecting {args.episodes} {args.task} demonstrations into {data_root}", flush=True)
-        collect(task=args.task, episodes=args.episodes, root=data_root, overwrite=True, progress=True)
+        # Clouds of the policy's size in the dataset's step: the fast reader's cached clouds are then exactly
+        # the points the policy's preprocessor would compute from the depth at every step.
+        collect(
+            task=args.task,
+            episodes=args.episodes,
+            root=data_root,
+            overwrite=True,
+            progress=True,
+            num_points=num_points,
+        )
     timings["collect_s"] = time.perf_counter() - start
 
     # 2. Training through lerobot-train.
     shutil.rmtree(train_dir, ignore_errors=True)
     policy_flags = [] if args.paper_size else list(REDUCED_POLICY)
-    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
-
-    num_points = CurveFlowConfig().num_points if args.paper_size else REDUCED_NUM_POINTS
     train_cmd = [
         _bin("lerobot-train"),
         "--policy.type=curveflow",
@@ -132,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
         f"--output_dir={train_dir}",
         f"--steps={args.steps}",
         f"--batch_size={args.batch_size}",
-        f"--save_freq={args.steps}",
+        f"--save_freq={args.save_every or args.steps}",
         f"--log_freq={max(1, args.steps // 15)}",
         "--env_eval_freq=0",
         "--num_workers=0",
@@ -144,7 +161,8 @@ def main(argv: list[str] | None = None) -> None:
         *args.extra,
     ]
     print(f"[2/3] training for {args.steps} steps", flush=True)
-    timings["train_s"] = _run(train_cmd, log=out / "train.log")
+    # Dataset items from memory, each frame's cloud computed once (lerobot_curveflow/data/fast_reader.py).
+    timings["train_s"] = _run(train_cmd, log=out / "train.log", env={"CURVEFLOW_FAST_READER": "1"})
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
 
     # 3. Evaluation through lerobot-eval, and the do-nothing floor on the same seeds.

@@ -18,4 +18,8 @@ from lerobot_curveflow.robots import kinova_gen3 as _kinova_gen3  # noqa: F401,E
 # Opt-in (CURVEFLOW_CACHED_DEPTH_DECODER=1): LeRobot's depth-video queries reuse open containers.
 from lerobot_curveflow.data.depth_decoding import install_from_env as _install_from_env  # noqa: E402
 
+# Opt-in (CURVEFLOW_FAST_READER=1): dataset items from memory, clouds computed once per frame.
+from lerobot_curveflow.data.fast_reader import install_from_env as _install_fast_reader  # noqa: E402
+
 _install_from_env()
+_install_fast_reader()

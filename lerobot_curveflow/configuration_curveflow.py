@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+
+from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS, CANONICAL_NETWORKS
+from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES
 
 OBS_POINTS = "observation.points"
 OBS_STATE = "observation.state"
@@ -67,7 +70,11 @@ class CurveFlowConfig(PreTrainedConfig):
     state_layout: list[str] = field(default_factory=lambda: list(FETCH_STATE_LAYOUT))
     action_layout: list[str] = field(default_factory=lambda: list(FETCH_ACTION_LAYOUT))
     use_canonical: bool = True
-    canonical_group: str = "se3"  # "se3" | "so2" (yaw about gravity only)
+    canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
+    canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
+    canonical_network: str = "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs)
+    canonical_window: bool = True  # every frame of the window defines the rotation (else the latest)
+    canonical_num_points: int | None = 64  # FPS prefix of each cloud seen by the canonicaliser (None: all)
     position_scale: float = 0.1
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
@@ -83,6 +90,7 @@ class CurveFlowConfig(PreTrainedConfig):
     encoder_rbf_cutoff: float = 1.0  # in canonical units (metres / position_scale)
     encoder_feature_attention: bool = True
     encoder_temporal_consensus: bool = True
+    encoder_point_coords: bool = True  # canonical coordinates also enter the transformer's scalars
     canonical_channels: int = 16
     canonical_layers: int = 2
     dp3_channels: tuple[int, ...] = (64, 128, 256)
@@ -112,17 +120,17 @@ class CurveFlowConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-6
     optimizer_grad_clip_norm: float = 10.0
     scheduler_warmup_steps: int = 500
-    scheduler_decay_steps: int = 100_000
-    scheduler_decay_lr: float = 0.0
     use_ema: bool = True
     ema_decay: float = 0.995
-    ema_warmup_steps: int = 100
+    ema_warmup_steps: int = 500  # the decay ramps linearly from 0 to ema_decay over these steps
 
     def __post_init__(self) -> None:
         super().__post_init__()
         choices = {
-            "canonical_group": ("se3", "so2"),
-            "encoder_type": ("equivariant", "dp3"),
+            "canonical_group": CANONICAL_GROUPS,
+            "canonical_origin": CANONICAL_ORIGINS,
+            "canonical_network": CANONICAL_NETWORKS,
+            "encoder_type": ENCODER_TYPES,
             "flow_schedule": ("curved", "linear"),
             "solver": ("euler", "midpoint", "heun", "rk4"),
         }
@@ -169,13 +177,14 @@ class CurveFlowConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.scheduler_warmup_steps,
-            num_decay_steps=self.scheduler_decay_steps,
-            peak_lr=self.optimizer_lr,
-            decay_lr=self.scheduler_decay_lr,
-        )
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+        """Linear warmup over ``scheduler_warmup_steps`` steps (as given, whatever ``--steps`` is), then
+        cosine annealing to 0 over the rest of the run (LeRobot's ``cosine_annealing_with_warmup``).
+
+        Not LeRobot's ``cosine_decay_with_warmup``: it rescales warmup by ``steps / num_decay_steps``, so a
+        run shorter than its decay horizon gets a fraction of the warmup asked for (none for 800 of 100k).
+        """
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     @property
     def depth_features(self) -> dict:

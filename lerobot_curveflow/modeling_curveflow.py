@@ -3,12 +3,12 @@
 Data flow for one observation window (paper Fig. 1):
 
 1. ``CurveFlowEncoder`` (``geometry/encoder.py``): points (B, m, N, 3) and state (B, m, S) in the base
-   frame -> canonical frame (R, o) of the latest frame (eqs. 11-12) and an invariant condition c (B, C)
-   from the spatio-temporal equivariant transformer (eqs. 14-19) and the canonical state (eq. 13).
-2. Actions (B, H, A) are mapped into that frame with ``to_canonical`` (eq. 13; position slices then divided
-   by ``position_scale``), where ``CurveFlowHead`` (``flow/head.py``) learns them (eqs. 20-25).
-3. At inference the head samples a canonical chunk from noise (t = 1 -> 0) and ``from_canonical`` maps it
-   back to the base frame, which makes the whole policy SE(3)-equivariant (eq. 5).
+   frame -> the window's canonical frame ``T_t`` (a ``CanonicalFrame``, eqs. 11-12) and an invariant
+   condition c (B, C) from the point backbone and the canonical state (eq. 13).
+2. Actions (B, H, A) are mapped into that frame by ``frame.to_canonical`` (eq. 13; position slices then
+   divided by ``position_scale``), where ``CurveFlowHead`` (``flow/head.py``) learns them (eqs. 20-25).
+3. At inference the head samples a canonical chunk from noise (t = 1 -> 0) and ``frame.from_canonical``
+   maps it back to the base frame, which makes the whole policy equivariant under the frame's group (eq. 5).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from lerobot_curveflow import hub
 from lerobot_curveflow.configuration_curveflow import ACTION, OBS_POINTS, OBS_STATE, CurveFlowConfig
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
-from lerobot_curveflow.geometry.layout import from_canonical, parse_layout, to_canonical
+from lerobot_curveflow.geometry.layout import parse_layout
 
 
 def _check_finite(x: Tensor, key: str) -> None:
@@ -50,6 +50,10 @@ class CurveFlowModel(nn.Module):
             use_temporal=config.use_temporal,
             use_canonical=config.use_canonical,
             canonical_group=config.canonical_group,
+            canonical_origin=config.canonical_origin,
+            canonical_network=config.canonical_network,
+            canonical_window=config.canonical_window,
+            canonical_num_points=config.canonical_num_points,
             position_scale=config.position_scale,
             scalar_dim=config.encoder_scalar_dim,
             vector_dim=config.encoder_vector_dim,
@@ -61,6 +65,7 @@ class CurveFlowModel(nn.Module):
             rbf_cutoff=config.encoder_rbf_cutoff,
             feature_attention=config.encoder_feature_attention,
             temporal_consensus=config.encoder_temporal_consensus,
+            point_coords=config.encoder_point_coords,
             canonical_channels=config.canonical_channels,
             canonical_layers=config.canonical_layers,
             dp3_channels=tuple(config.dp3_channels),
@@ -81,24 +86,6 @@ class CurveFlowModel(nn.Module):
             n_groups=config.n_groups,
             time_embed_dim=config.time_embed_dim,
         )
-        position_mask = torch.zeros(action_dim)
-        for part in self.action_slices:
-            if part.kind == "position":
-                position_mask[part.start : part.start + part.size] = 1.0
-        # Canonical position slices are divided by position_scale (a scalar: commutes with rotations).
-        self.register_buffer(
-            "action_unit", 1.0 + position_mask * (config.position_scale - 1.0), persistent=False
-        )
-
-    def _actions_to_canonical(self, actions: Tensor, rotation: Tensor, origin: Tensor) -> Tensor:
-        cn = to_canonical(actions, self.action_slices, rotation=rotation, origin=origin)
-        return cn / self.action_unit.to(cn)
-
-    def _actions_from_canonical(self, actions_cn: Tensor, rotation: Tensor, origin: Tensor) -> Tensor:
-        return from_canonical(
-            actions_cn * self.action_unit.to(actions_cn), self.action_slices, rotation=rotation, origin=origin
-        )
-
     def compute_loss(
         self,
         points: Tensor,
@@ -109,7 +96,7 @@ class CurveFlowModel(nn.Module):
         reduction: str = "mean",
     ):
         enc = self.encoder(points, state)
-        actions_cn = self._actions_to_canonical(actions, enc.rotation, enc.origin)
+        actions_cn = enc.frame.to_canonical(actions, self.action_slices)
         return self.head.compute_loss(actions_cn, enc.cond, generator=generator, reduction=reduction)
 
     @torch.no_grad()
@@ -123,7 +110,7 @@ class CurveFlowModel(nn.Module):
     ) -> Tensor:
         enc = self.encoder(points, state)
         actions_cn = self.head.sample(enc.cond, generator=generator, noise=noise)
-        return self._actions_from_canonical(actions_cn, enc.rotation, enc.origin)
+        return enc.frame.from_canonical(actions_cn, self.action_slices)
 
 
 class CurveFlowPolicy(PreTrainedPolicy):
@@ -272,12 +259,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
     def update(self) -> None:
         """EMA of the weights, called by lerobot-train after every optimiser step.
 
-        decay_n = min(ema_decay, (1 + n) / (ema_warmup_steps + n)), so early averages follow the model.
+        decay_n = ema_decay * min(1, n / ema_warmup_steps): the average follows the model at first and reaches
+        the configured decay after ``ema_warmup_steps`` updates, whatever the run's length.
         """
         if self.ema_model is None:
             return
         n = int(self.ema_num_updates.item())
-        decay = min(self.config.ema_decay, (1 + n) / (self.config.ema_warmup_steps + n))
+        decay = self.config.ema_decay * min(1.0, n / max(1, self.config.ema_warmup_steps))
         for ema_p, p in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
             ema_p.lerp_(p.detach(), 1.0 - decay)
         for ema_b, b in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):

@@ -19,9 +19,17 @@ Layouts (`--layout`):
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
 - `points_flat`: `observation.points_flat` (3N,) float32.
 - `state_only`: no observation of the scene (LeRobot's loading floor, for benchmarks).
-Every layout also stores `observation.state` (8,), `action` (4,) and the task string. The config of the
+Every layout also stores `observation.state` (8,), `action` (4,), the task string and, for tasks with a
+block, `observation.environment_state` (6,): the block's privileged pose (position, Euler angles), LeRobot's
+key for environment state, so that a state-based reference policy can be trained on the same demos
+(CurveFlow does not read it). The config of the
 step that turns depth into points (intrinsics, extrinsic with depth_scale = 0.001 m/mm, crop, N) is written
 to `<root>/meta/curveflow_pointcloud.json` (see `depth_to_points_step_from_dataset_meta`).
+
+Episodes end `end_after_success` frames after the first frame at which the task is solved (default 10;
+`None` keeps the env's full 50 steps). Without this, half of the Push frames are the expert holding still
+after success, and a policy that cannot yet locate the block learns "do nothing" from them. Evaluation still
+runs the env's 50 steps, so the policy sees those hold frames (zero motion) and must learn to stop.
 
 Episode i uses env seed `seed + i` (seeds of failed expert runs are skipped and listed in the meta JSON,
 so the dataset holds successful demonstrations only). lerobot-eval seeds from 1000 on: keep seeds apart.
@@ -48,6 +56,7 @@ DEPTH_VIDEO_MAX_M = 4.095
 # Depth outside the crop box grown by this margin is stored as 0 (1 mm depth codes move a point < 1 mm).
 DEPTH_MASK_MARGIN_M = 1e-3
 DEPTH_VIDEO_GOP = 1  # all-intra: 2 windowed frames decode 3 frames (measured fastest)
+END_AFTER_SUCCESS = 10  # frames kept after the first solved frame (0.4 s at 25 Hz)
 
 
 def depth_video_encoder(*, gop: int = DEPTH_VIDEO_GOP):
@@ -72,12 +81,23 @@ def depth_video_encoder(*, gop: int = DEPTH_VIDEO_GOP):
     )
 
 
-def dataset_features(*, layout: str, camera_key: str, image_size: int, num_points: int) -> dict:
-    """LeRobot feature dict for a layout (state, action, and the layout's observation key)."""
+def dataset_features(
+    *, layout: str, camera_key: str, image_size: int, num_points: int, env_state: bool = False
+) -> dict:
+    """LeRobot feature dict for a layout (state, action, the layout's observation key, and with
+    ``env_state`` the block's pose as ``observation.environment_state``)."""
+    from lerobot_curveflow.envs.fetch import ENV_STATE_NAMES
+
     features = {
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
     }
+    if env_state:
+        features["observation.environment_state"] = {
+            "dtype": "float32",
+            "shape": (len(ENV_STATE_NAMES),),
+            "names": list(ENV_STATE_NAMES),
+        }
     if layout in DEPTH_LAYOUTS:
         features[camera_key] = {
             "dtype": "image" if layout == "depth" else "video",
@@ -112,13 +132,18 @@ def collect(
     max_failures: int | None = None,
     depth_video_gop: int = DEPTH_VIDEO_GOP,
     mask_depth: bool = True,
+    end_after_success: int | None = END_AFTER_SUCCESS,
 ):
     """Run the scripted expert for `episodes` successful episodes and write a LeRobotDataset v3 at `root`.
 
     `mask_depth` (depth layouts): store 0 (invalid) for the pixels outside the workspace crop box grown by
     `DEPTH_MASK_MARGIN_M`; the step's exact crop then gives the same points as from the full image.
+    `end_after_success`: frames recorded after the first solved frame before the episode ends (the last
+    frame must still be solved; `None`: all `max_steps` frames, judged at the end).
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
+    if end_after_success is not None and end_after_success < 0:
+        raise ValueError(f"end_after_success must be >= 0 or None, got {end_after_success}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -147,7 +172,11 @@ def collect(
     spec_m = env.camera_spec(depth_scale=1.0)  # the renderer's depth is in metres
     camera_key = spec_mm.key
     features = dataset_features(
-        layout=layout, camera_key=camera_key, image_size=image_size, num_points=num_points
+        layout=layout,
+        camera_key=camera_key,
+        image_size=image_size,
+        num_points=num_points,
+        env_state=env.has_object,
     )
     ds = LeRobotDataset.create(
         repo_id=repo_id,
@@ -165,14 +194,22 @@ def collect(
         while len(kept) < episodes:
             obs, _ = env.reset(seed=s)
             expert.reset()
-            success = False
-            for _ in range(max_steps):
+            success, solved_at = False, None
+            for t in range(max_steps):
+                if (
+                    end_after_success is not None
+                    and solved_at is not None
+                    and t > solved_at + end_after_success
+                ):
+                    break  # frames solved_at .. solved_at + end_after_success are recorded
                 action = expert(env.privileged_obs())
                 frame = {
                     "observation.state": obs["agent_pos"].astype(np.float32),
                     "action": action,
                     "task": TASK_STRINGS[task],
                 }
+                if "environment_state" in obs:
+                    frame["observation.environment_state"] = obs["environment_state"].astype(np.float32)
                 if layout in DEPTH_LAYOUTS:
                     depth = env.last_depth.astype(np.float32)
                     if mask_depth:
@@ -191,6 +228,8 @@ def collect(
                 ds.add_frame(frame)
                 obs, _, _, _, info = env.step(action)
                 success = info["is_success"]
+                if success and solved_at is None:
+                    solved_at = t + 1  # the observation after this step is solved
             # Fetch's success is judged at the episode's end (the object must rest at the goal).
             if success or max_steps < 50:
                 ds.save_episode()
@@ -242,6 +281,7 @@ def collect(
             "failed_seeds": failed,
             "sector": sector,
             "camera_orbit_deg": camera_orbit_deg,
+            "end_after_success": end_after_success,
             "state_layout": ["position:3", "position:3", "scalar:2"],
             "action_layout": ["vector:3", "scalar:1"],
         }
@@ -294,6 +334,12 @@ def main(argv: list[str] | None = None) -> None:
         default=True,
         help="store depth outside the workspace crop box as 0 (same points, faster video decoding)",
     )
+    p.add_argument(
+        "--end-after-success",
+        type=int,
+        default=END_AFTER_SUCCESS,
+        help="frames kept after the first solved frame; a negative value keeps all --max-steps frames",
+    )
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
     ds = collect(
@@ -311,6 +357,7 @@ def main(argv: list[str] | None = None) -> None:
         overwrite=a.overwrite,
         depth_video_gop=a.depth_video_gop,
         mask_depth=a.mask_depth,
+        end_after_success=None if a.end_after_success < 0 else a.end_after_success,
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
 

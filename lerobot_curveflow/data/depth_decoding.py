@@ -31,19 +31,18 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import threading
 from collections import OrderedDict
-from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported, warn_if_spawned_workers
+
 logger = logging.getLogger(__name__)
 
 ENV_VAR = "CURVEFLOW_CACHED_DEPTH_DECODER"
-SUPPORTED_LEROBOT = "0.6.1"
 
 _lock = threading.Lock()
 _original = None  # LeRobot's decode_video_frames, once install() has replaced it
@@ -160,13 +159,7 @@ def install(*, max_open: int = 32) -> bool:
     Does nothing (returns False, with a warning) on another LeRobot version than `SUPPORTED_LEROBOT`.
     """
     global _original
-    have = version("lerobot")
-    if have != SUPPORTED_LEROBOT:
-        logger.warning(
-            "curveflow: cached depth decoder written for lerobot==%s, found %s; not installed",
-            SUPPORTED_LEROBOT,
-            have,
-        )
+    if not lerobot_supported("cached depth decoder"):
         return False
     from lerobot.datasets import dataset_reader
 
@@ -188,17 +181,7 @@ def uninstall() -> None:
 
 def install_from_env() -> bool:
     """`install()` when the environment variable CURVEFLOW_CACHED_DEPTH_DECODER is 1/true/yes/on."""
-    if os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes", "on"):
+    if not env_flag(ENV_VAR):
         return False
-    argv = " ".join(sys.argv)
-    if (
-        "lerobot-train" in argv
-        and "--num_workers=0" not in argv
-        and "multiprocessing_context=fork" not in argv
-    ):
-        logger.warning(
-            "curveflow: %s=1, but lerobot-train's DataLoader workers are spawned by default and a spawned "
-            "worker does not load the cached depth decoder; add --dataloader_multiprocessing_context=fork",
-            ENV_VAR,
-        )
+    warn_if_spawned_workers(ENV_VAR, "cached depth decoder")
     return install()

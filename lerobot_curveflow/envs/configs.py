@@ -1,6 +1,7 @@
 """`--env.type=curveflow_fetch`: the Fetch point-cloud envs as a LeRobot EnvConfig for lerobot-eval.
 
-The env outputs `agent_pos` -> `observation.state` (8,) and `points` -> `observation.points` (N, 3)
+The env outputs `agent_pos` -> `observation.state` (8,), `points` -> `observation.points` (N, 3) and,
+with a block, `environment_state` -> `observation.environment_state` (6,, privileged object pose)
 directly (computed with the same DepthToPointsStep code the policy preprocessor runs on depth datasets);
 the preprocessor's `curveflow_depth_to_points` step passes points through unchanged.
 """
@@ -13,7 +14,7 @@ import gymnasium as gym
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
-from .fetch import MAX_EPISODE_STEPS, SECTORS, TASKS
+from .fetch import ENV_STATE_NAMES, MAX_EPISODE_STEPS, SECTORS, TASKS
 
 ENV_TYPE = "curveflow_fetch"
 
@@ -43,6 +44,7 @@ class CurveFlowFetchEnvConfig(EnvConfig):
             "action": "action",
             "agent_pos": "observation.state",
             "points": "observation.points",
+            "environment_state": "observation.environment_state",
         }
     )
 
@@ -56,6 +58,10 @@ class CurveFlowFetchEnvConfig(EnvConfig):
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
             "points": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3)),
         }
+        if self.task != "reach":  # the block's pose (privileged; for state-based reference policies)
+            self.features["environment_state"] = PolicyFeature(
+                type=FeatureType.ENV, shape=(len(ENV_STATE_NAMES),)
+            )
 
     @property
     def gym_kwargs(self) -> dict:

@@ -5,7 +5,10 @@ finger joints (2)] and `points` (N, 3) float32 in the world frame (= the Fetch b
 The goal is a MuJoCo site, invisible to depth; it is given as a `position` slice of the state so that it
 rotates and translates with the scene under the policy's SE(3) canonicalisation (a marker in the cloud
 would be lost to FPS/crop and confound object and goal). The object's pose is NOT in the state: the
-policy must see the object through the points. Action (4,): world-frame delta xyz (x 0.05 m per unit)
+policy must see the object through the points; `environment_state` (6,) = [object position (3, world),
+object Euler angles (3)] is the simulator's privileged object pose (LeRobot maps it to
+`observation.environment_state`), for state-based reference policies only (absent in Reach, which has
+no object; CurveFlow ignores it). Action (4,): world-frame delta xyz (x 0.05 m per unit)
 and the gripper command (positive opens; ignored by Push and Reach).
 
 Variants: `sector` ("all" | "train" | "test") places object and goal in disjoint half-planes of directions
@@ -37,6 +40,7 @@ CROP_MIN = (1.0, 0.35, 0.405)
 CROP_MAX = (1.65, 1.15, 1.0)
 SECTORS = {"all": (0.0, 360.0), "train": (0.0, 180.0), "test": (180.0, 360.0)}
 MAX_EPISODE_STEPS = 50
+ENV_STATE_NAMES = ["object_x", "object_y", "object_z", "object_rx", "object_ry", "object_rz"]
 STATE_NAMES = ["grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "finger_r", "finger_l"]
 
 
@@ -109,12 +113,15 @@ class FetchPointCloudEnv(gym.Env):
         self._last_raw: dict[str, Any] = {}
         self.last_depth: np.ndarray | None = None
 
-        self.observation_space = gym.spaces.Dict(
-            {
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64),
-                "points": gym.spaces.Box(-np.inf, np.inf, shape=(num_points, 3), dtype=np.float32),
-            }
-        )
+        spaces = {
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64),
+            "points": gym.spaces.Box(-np.inf, np.inf, shape=(num_points, 3), dtype=np.float32),
+        }
+        if self.has_object:
+            spaces["environment_state"] = gym.spaces.Box(
+                -np.inf, np.inf, shape=(len(ENV_STATE_NAMES),), dtype=np.float64
+            )
+        self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._points_step = DepthToPointsStep(
             cameras=[self.camera_spec(depth_scale=1.0).to_dict()],
@@ -122,6 +129,11 @@ class FetchPointCloudEnv(gym.Env):
             crop_max=list(CROP_MAX),
             num_points=num_points,
         )
+
+    @property
+    def has_object(self) -> bool:
+        """Whether the task has a block (Push, PickAndPlace) and so an `environment_state`."""
+        return bool(self._env.has_object)
 
     # ---------- camera ----------
     def _orbit_camera(self) -> None:
@@ -216,7 +228,10 @@ class FetchPointCloudEnv(gym.Env):
         key = self._points_step.camera_keys[0]
         points = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
         points = self._perturb(points)
-        return {"agent_pos": state, "points": points.astype(np.float32)}
+        out = {"agent_pos": state, "points": points.astype(np.float32)}
+        if self.has_object:
+            out["environment_state"] = np.concatenate([o[3:6], o[11:14]]).astype(np.float64)
+        return out
 
     def _perturb(self, points: np.ndarray) -> np.ndarray:
         if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or (

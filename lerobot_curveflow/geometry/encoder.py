@@ -1,13 +1,20 @@
-"""The CurveFlow observation encoder: canonical frame (eq. 8-13) + spatio-temporal transformer (eq. 14-19).
+"""The CurveFlow observation encoder: canonical frame (eqs. 8-13) + point backbone (eqs. 14-19 or DP3-style).
 
-``CurveFlowEncoder(points (B, m, N, 3), state (B, m, S)) -> EncoderOutput(cond (B, C), rotation, origin)``.
-The LATEST frame of the window defines ``T_t = (R, origin)`` (origin = its centroid) for the whole window,
-the state and, in the policy, the action chunk (``to_canonical`` / ``from_canonical`` of ``layout.py``).
-With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion of the inputs.
+``CurveFlowEncoder(points (B, m, N, 3), state (B, m, S)) -> EncoderOutput(cond (B, C), frame)``.
+One :class:`CanonicalFrame` ``T_t = (R, o)`` is defined for the whole window, the state and, in the policy,
+the action chunk. Its origin is the first ``position`` slice of the LATEST state (``canonical_origin="state"``:
+the gripper on Fetch and Kinova) or the centroid of the latest cloud (``"centroid"``, eq. 12); its rotation
+comes from the canonicaliser on the latest frame or on every frame of the window (``canonical_window``),
+on the first ``canonical_num_points`` points of each cloud: the clouds are farthest-point-sampled, so a
+prefix is a uniform subsample, chosen equivariantly.
+With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion (of the chosen group) of the
+inputs, whatever the backbone does with the canonical coordinates: that is what canonicalisation buys.
 
-Ablations with the same interface: ``use_temporal=False`` (per-frame layers only), ``use_canonical=False``
-(the paper's non-canonical variant: identity frame, zero origin) and ``encoder_type="dp3"`` (DP3-style
-per-point MLP + max-pool on the same, optionally canonical, points).
+Backbones, same interface: ``encoder_type="equivariant"`` (the paper's spatio-temporal transformer; with
+``point_coords`` its scalar channel also receives the canonical coordinates, and it pools scalars by mean
+and max, so where things are survives pooling) and ``"dp3"`` (DP3-style per-point MLP + max-pool per frame).
+Ablations: ``use_temporal=False`` (per-frame layers only), ``use_canonical=False`` (identity rotation at the
+same origin: translation-equivariant only).
 """
 
 from __future__ import annotations
@@ -19,20 +26,27 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.geometry.canonical import Canonicalizer
-from lerobot_curveflow.geometry.layout import parse_layout, position_mask, to_canonical
+from lerobot_curveflow.geometry.frame import CanonicalFrame
+from lerobot_curveflow.geometry.layout import parse_layout
 from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
 
 ENCODER_TYPES = ("equivariant", "dp3")
+CANONICAL_ORIGINS = ("state", "centroid")
 
 
 @dataclass
 class EncoderOutput:
-    cond: (
-        Tensor  # (B, C) invariant conditioning vector (pooled scalars + vector invariants + canonical state)
-    )
-    rotation: Tensor  # (B, 3, 3) canonical frame rotation R (identity when canonical is off)
-    origin: Tensor  # (B, 3) canonical frame origin (centroid of the LATEST frame; zeros when canonical off)
+    cond: Tensor  # (B, C) invariant conditioning vector (pooled point features + canonical state, per frame)
+    frame: CanonicalFrame  # T_t of the window (identity rotation when canonical is off)
+
+    @property
+    def rotation(self) -> Tensor:  # (B, 3, 3)
+        return self.frame.rotation
+
+    @property
+    def origin(self) -> Tensor:  # (B, 3)
+        return self.frame.origin
 
 
 class DP3Encoder(nn.Module):
@@ -76,6 +90,10 @@ class CurveFlowEncoder(nn.Module):
         use_temporal: bool = True,
         use_canonical: bool = True,
         canonical_group: str = "se3",
+        canonical_origin: str = "centroid",
+        canonical_network: str = "dgcnn",
+        canonical_window: bool = False,
+        canonical_num_points: int | None = None,
         position_scale: float = 1.0,
         scalar_dim: int = 32,
         vector_dim: int = 8,
@@ -87,6 +105,7 @@ class CurveFlowEncoder(nn.Module):
         rbf_cutoff: float = 1.0,
         feature_attention: bool = True,
         temporal_consensus: bool = True,
+        point_coords: bool = False,
         canonical_channels: int = 16,
         canonical_layers: int = 2,
         dp3_channels: Sequence[int] = (64, 128, 256),
@@ -101,12 +120,24 @@ class CurveFlowEncoder(nn.Module):
             raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.n_obs_steps, self.state_dim = n_obs_steps, state_dim
         self.state_slices = parse_layout(state_layout, size=state_dim, name="state_layout")
+        if canonical_origin not in CANONICAL_ORIGINS:
+            raise ValueError(f"canonical_origin must be one of {CANONICAL_ORIGINS}, got {canonical_origin!r}")
+        positions = [sl for sl in self.state_slices if sl.kind == "position"]
+        if canonical_origin == "state" and not positions:
+            raise ValueError(
+                f"canonical_origin='state' needs a 'position:3' slice in state_layout {list(state_layout)}"
+            )
+        self.canonical_origin, self.canonical_window = canonical_origin, bool(canonical_window)
+        if canonical_num_points is not None and canonical_num_points < 1:
+            raise ValueError(f"canonical_num_points must be >= 1 or None, got {canonical_num_points}")
+        self.canonical_num_points = canonical_num_points
+        self._origin_slice = positions[0] if positions else None
         self.encoder_type, self.use_temporal, self.use_canonical = encoder_type, use_temporal, use_canonical
         self.position_scale = float(position_scale)
-        self.register_buffer("_pos_mask", position_mask(self.state_slices), persistent=False)
         self.canonicalizer = (
             Canonicalizer(
                 group=canonical_group,
+                network=canonical_network,
                 hidden_channels=canonical_channels,
                 num_layers=canonical_layers,
                 k_neighbors=k_neighbors,
@@ -128,6 +159,7 @@ class CurveFlowEncoder(nn.Module):
                 use_temporal=use_temporal,
                 feature_attention=feature_attention,
                 temporal_consensus=temporal_consensus,
+                point_coords=point_coords,
             )
             self.pool_inv = VNInvariant(vector_dim)
             per_frame = 2 * scalar_dim + self.pool_inv.out_dim + 3 * vector_dim
@@ -151,25 +183,34 @@ class CurveFlowEncoder(nn.Module):
         _check_finite(points, "observation.points")
         _check_finite(state, "observation.state")
 
-    def canonical_frame(self, points: Tensor, idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """(R (B, 3, 3), origin (B, 3)) from the LATEST frame of points (B, m, N, 3)."""
+    def canonical_frame(self, points: Tensor, state: Tensor, idx: Tensor | None = None) -> CanonicalFrame:
+        """The window's frame from points (B, m, N, 3) and state (B, m, S) (base frame).
+
+        ``idx``: the latest frame's kNN graph, reused by a ``"dgcnn"`` canonicaliser on that frame alone.
+        """
+        b, m, n, _ = points.shape
+        if self.canonical_origin == "state":
+            sl = self._origin_slice
+            origin = state[:, -1, sl.start : sl.stop]
+        else:
+            origin = points[:, -1].mean(dim=1)
         if self.canonicalizer is None:
-            b = points.shape[0]
-            eye = torch.eye(3, dtype=points.dtype, device=points.device).expand(b, 3, 3)
-            return eye, points.new_zeros(b, 3)
-        return self.canonicalizer(points[:, -1], idx)
+            return CanonicalFrame.translation(origin, scale=self.position_scale)
+        k = n if self.canonical_num_points is None else min(n, self.canonical_num_points)
+        sub = points[:, :, :k]  # FPS-ordered clouds: a prefix is a uniform subsample (and equivariant)
+        cloud = sub.reshape(b, m * k, 3) if self.canonical_window and m > 1 else sub[:, -1]
+        reuse = idx if (cloud.shape[1] == n and k == n) else None
+        rot, origin = self.canonicalizer(cloud, reuse, origin=origin.to(points.dtype))
+        return CanonicalFrame(rotation=rot, origin=origin, scale=self.position_scale)
 
     def forward(self, points: Tensor, state: Tensor) -> EncoderOutput:
         """points (B, m, N, 3), state (B, m, S) -> EncoderOutput."""
         self._validate(points, state)
-        b, m, n, _ = points.shape
+        b = points.shape[0]
         graphs = self.backbone.graphs(points) if self.encoder_type == "equivariant" else None
-        rot, origin = self.canonical_frame(points, None if graphs is None else graphs.local[:, -1])
-        pts = (points - origin.view(b, 1, 1, 3)) @ rot.view(b, 1, 3, 3)  # rows: R^T (x - o), eq. 12
-        pts = pts / self.position_scale
-        state_cn = to_canonical(state, self.state_slices, rotation=rot, origin=origin)
-        scale = torch.where(self._pos_mask, 1.0 / self.position_scale, 1.0).to(state_cn.dtype)
-        state_cn = state_cn * scale
+        frame = self.canonical_frame(points, state, None if graphs is None else graphs.local[:, -1])
+        pts = frame.points_to_canonical(points)  # eq. 12, in units of position_scale
+        state_cn = frame.to_canonical(state, self.state_slices)  # eq. 13
         if self.encoder_type == "equivariant":
             s, v = self.backbone(pts, graphs)
             pooled_v = v.mean(dim=2)  # (B, m, C_v, 3)
@@ -179,4 +220,4 @@ class CurveFlowEncoder(nn.Module):
         else:
             feats = self.backbone(pts)
         cond = torch.cat([feats, state_cn], dim=-1).reshape(b, -1)
-        return EncoderOutput(cond=cond, rotation=rot, origin=origin)
+        return EncoderOutput(cond=cond, frame=frame)

@@ -257,7 +257,9 @@ class SpatioTemporalEncoder(nn.Module):
 
     points (B, T, N, 3) (already canonical and scaled) -> s (B, T, N, C_s), v (B, T, N, C_v, 3).
     The per-frame encoder is a VN edge convolution on ``[x_j - x_i, x_i]`` (VN-DGCNN) whose invariants
-    (norms, inner products) give the scalars.
+    (norms, inner products) give the scalars. ``point_coords``: the scalars also receive the coordinates
+    ``x_i`` themselves. Use it on canonical points only (they are invariant there); on raw points it makes
+    the scalars depend on the pose, so this module alone is then no longer equivariant.
     """
 
     def __init__(
@@ -275,13 +277,15 @@ class SpatioTemporalEncoder(nn.Module):
         use_temporal: bool = True,
         feature_attention: bool = True,
         temporal_consensus: bool = True,
+        point_coords: bool = False,
     ):
         super().__init__()
         self.k_neighbors, self.k_temporal, self.use_temporal = k_neighbors, k_temporal, use_temporal
+        self.point_coords = point_coords
         self.scalar_dim, self.vector_dim = scalar_dim, vector_dim
         self.embed_v = VNEdgeConv(1, vector_dim)
         self.embed_inv = VNInvariant(vector_dim)
-        self.embed_s = nn.Linear(self.embed_inv.out_dim, scalar_dim)
+        self.embed_s = nn.Linear(self.embed_inv.out_dim + (3 if point_coords else 0), scalar_dim)
         self.layers = nn.ModuleList(
             SpatioTemporalLayer(
                 scalar_dim=scalar_dim,
@@ -310,7 +314,8 @@ class SpatioTemporalEncoder(nn.Module):
         x = points.reshape(b * t * n, 3)
         v = self.embed_v(x.view(b * t, n, 1, 3), g.local.reshape(b * t, n, -1))
         v = v.reshape(b * t * n, self.vector_dim, 3)
-        s = self.embed_s(self.embed_inv(v))
+        inv = self.embed_inv(v)
+        s = self.embed_s(torch.cat([inv, x], dim=-1) if self.point_coords else inv)
         for layer in self.layers:
             s, v = layer(s, v, x, g.spatial, g.temporal, g.offset)
         return s.view(b, t, n, -1), v.view(b, t, n, self.vector_dim, 3)

@@ -223,3 +223,58 @@ def test_existing_root_is_not_overwritten_silently(tiny):
     with pytest.raises(FileExistsError):
         collect(task="push", episodes=1, root=tiny, max_steps=2, progress=False)
     assert (tiny / "meta/info.json").is_file()
+
+
+def _replay_success(seed: int, actions: np.ndarray) -> list[bool]:
+    """is_success after each stored action, replayed on the same seed."""
+    env = FetchPointCloudEnv(task="push", num_points=64, render_mode=None)
+    try:
+        env.reset(seed=seed)
+        return [env.step(a)[4]["is_success"] for a in actions]
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("keep", [0, 3])
+def test_episodes_end_a_few_frames_after_success(tmp_path, keep):
+    from lerobot_curveflow.data.collect import collect
+
+    root = tmp_path / f"trim{keep}"
+    collect(task="push", episodes=2, root=root, layout="state_only", end_after_success=keep, progress=False)
+    ds = LeRobotDataset("local/x", root=root)
+    seeds = json.loads((root / "meta/curveflow_pointcloud.json").read_text())["seeds"]
+    for ep, seed in enumerate(seeds):
+        lo = ds.meta.episodes[ep]["dataset_from_index"]
+        hi = ds.meta.episodes[ep]["dataset_to_index"]
+        actions = ds.hf_dataset.select(range(lo, hi))["action"]
+        solved = _replay_success(seed, torch.stack(actions).numpy())
+        first = 1 + solved.index(True)  # the first solved observation (after that many actions)
+        assert hi - lo == first + keep + 1, (seed, hi - lo, first)
+        assert solved[-1], "the last stored frame leads to a solved state"
+        assert hi - lo < 50
+
+
+def test_full_episodes_when_trimming_is_off(tmp_path):
+    from lerobot_curveflow.data.collect import collect
+
+    root = tmp_path / "full"
+    collect(task="push", episodes=1, root=root, layout="state_only", end_after_success=None, progress=False)
+    assert LeRobotDataset("local/x", root=root).meta.total_frames == 50
+    with pytest.raises(ValueError, match="end_after_success"):
+        collect(task="push", episodes=1, root=tmp_path / "bad", end_after_success=-1, progress=False)
+
+
+def test_environment_state_is_the_blocks_pose(tiny):
+    ds = LeRobotDataset("local/curveflow_fetch_push", root=tiny, episodes=[0])
+    assert ds.meta.features["observation.environment_state"]["shape"] == (6,)
+    env = FetchPointCloudEnv(task="push", num_points=64, render_mode=None)
+    try:
+        obs, _ = env.reset(seed=0)
+        for t in range(5):
+            row = ds.hf_dataset[t]
+            want = np.concatenate([env.privileged_obs()["observation"][3:6], env.privileged_obs()["observation"][11:14]])
+            np.testing.assert_array_equal(row["observation.environment_state"].numpy(), want.astype(np.float32))
+            np.testing.assert_array_equal(obs["environment_state"], want)
+            obs, *_ = env.step(row["action"].numpy())
+    finally:
+        env.close()

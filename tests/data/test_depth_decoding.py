@@ -7,7 +7,7 @@ from lerobot.datasets import dataset_reader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames_pyav
 
-from lerobot_curveflow.data import depth_decoding
+from lerobot_curveflow.data import depth_decoding, opt_in
 
 FPS = 25
 DEPTH = "observation.images.external_camera_0_depth"
@@ -88,7 +88,7 @@ def test_non_depth_queries_go_to_lerobot(tiny, restore, monkeypatch):
 
 
 def test_other_lerobot_versions_are_left_alone(monkeypatch, restore, caplog):
-    monkeypatch.setattr(depth_decoding, "version", lambda _: "9.9.9")
+    monkeypatch.setattr(opt_in, "version", lambda _: "9.9.9")
     assert depth_decoding.install() is False
     assert not depth_decoding.installed() and "not installed" in caplog.text
 
@@ -111,6 +111,6 @@ def test_environment_switch(monkeypatch, restore, value, expect):
 )
 def test_spawned_lerobot_train_workers_are_warned_about(monkeypatch, restore, caplog, argv, warns):
     monkeypatch.setenv(depth_decoding.ENV_VAR, "1")
-    monkeypatch.setattr(depth_decoding.sys, "argv", argv)
+    monkeypatch.setattr(opt_in.sys, "argv", argv)
     assert depth_decoding.install_from_env()
     assert ("dataloader_multiprocessing_context=fork" in caplog.text) is warns

@@ -1,5 +1,7 @@
 """Canonicaliser (eq. 11-12): R(g x) = R_g R(x), det R = +1, invariant canonical points, degenerate clouds."""
 
+import itertools
+
 import pytest
 import torch
 
@@ -7,9 +9,9 @@ from lerobot_curveflow.geometry.canonical import Canonicalizer
 from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
 
 
-def _net(group="se3", seed=0):
+def _net(group="se3", seed=0, network="dgcnn"):
     torch.manual_seed(seed)
-    return Canonicalizer(group=group, hidden_channels=8, k_neighbors=8).double()
+    return Canonicalizer(group=group, network=network, hidden_channels=8, k_neighbors=8).double()
 
 
 def _cloud(b, n, gen):
@@ -18,10 +20,11 @@ def _cloud(b, n, gen):
     )
 
 
+@pytest.mark.parametrize("network", ["dgcnn", "pointnet"])
 @pytest.mark.parametrize("seed", range(6))
-def test_rotation_equivariant_and_points_invariant(seed):
+def test_rotation_equivariant_and_points_invariant(seed, network):
     gen = torch.Generator().manual_seed(seed)
-    net = _net(seed=seed)
+    net = _net(seed=seed, network=network)
     x = _cloud(4, 64, gen)
     g, t = random_rotation(4, generator=gen), torch.randn(4, 3, generator=gen, dtype=torch.float64)
     gx = x @ g.transpose(1, 2) + t[:, None]
@@ -36,16 +39,32 @@ def test_rotation_equivariant_and_points_invariant(seed):
     assert rel < 1e-6
 
 
+@pytest.mark.parametrize("network", ["dgcnn", "pointnet"])
 @pytest.mark.parametrize("seed", range(3))
-def test_so2_group_is_yaw_only_and_yaw_equivariant(seed):
+def test_so2_group_is_yaw_only_and_yaw_equivariant(seed, network):
     gen = torch.Generator().manual_seed(seed)
-    net = _net("so2", seed)
+    net = _net("so2", seed, network)
     x = _cloud(3, 64, gen)
     g, t = random_yaw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
     r, _ = net(x)
     rg, _ = net(x @ g.transpose(1, 2) + t[:, None])
     torch.testing.assert_close(rg, g @ r)
     torch.testing.assert_close(r[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(3, 3))
+
+
+@pytest.mark.parametrize("network", ["dgcnn", "pointnet"])
+def test_a_given_origin_is_used_and_moves_with_the_cloud(network):
+    gen = torch.Generator().manual_seed(3)
+    net = _net(network=network)
+    x = _cloud(3, 40, gen)
+    o = x[:, 5] + 0.1  # e.g. a gripper near the cloud
+    g, t = random_rotation(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    r, o_out = net(x, origin=o)
+    assert torch.equal(o_out, o)
+    rg, _ = net(x @ g.transpose(1, 2) + t[:, None], origin=(g @ o.unsqueeze(-1)).squeeze(-1) + t)
+    torch.testing.assert_close(rg, g @ r, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="origin must be"):
+        net(x, origin=o[:2])
 
 
 def test_order_of_points_does_not_matter():
@@ -61,7 +80,6 @@ def test_order_of_points_does_not_matter():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_degenerate_clouds_give_rotations(dtype):
     gen = torch.Generator().manual_seed(0)
-    net = _net().to(dtype)
     line = torch.linspace(-1, 1, 32, dtype=dtype)[:, None] * torch.tensor([1.0, 2.0, -0.5], dtype=dtype)
     plane = torch.cat([torch.rand(32, 2, generator=gen, dtype=dtype), torch.zeros(32, 1, dtype=dtype)], -1)
     clouds = {
@@ -72,7 +90,8 @@ def test_degenerate_clouds_give_rotations(dtype):
         "one point": torch.ones(1, 3, dtype=dtype),
         "duplicates": torch.randn(4, 3, generator=gen, dtype=dtype).repeat(8, 1),
     }
-    for name, c in clouds.items():
+    for (name, c), network in itertools.product(clouds.items(), ["dgcnn", "pointnet"]):
+        net = _net(network=network).to(dtype)
         x = c.unsqueeze(0).requires_grad_(True)
         r, o = net(x)
         assert torch.isfinite(r).all() and torch.isfinite(o).all(), name
@@ -109,3 +128,5 @@ def test_bad_input():
         net(torch.zeros(1, 5, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="canonical_group"):
         Canonicalizer(group="so3x")
+    with pytest.raises(ValueError, match="canonical_network"):
+        Canonicalizer(network="pointnet++")

@@ -100,16 +100,66 @@ def test_so2_option_invariant_under_yaw():
     )
 
 
-def test_canonical_off_gives_identity_frame_and_raw_state():
+@pytest.mark.parametrize("origin", ["centroid", "state"])
+def test_canonical_off_is_a_translation_to_the_same_origin(origin):
+    """The non-canonical variant keeps the frame's origin (points near 0), with the identity rotation."""
     gen = torch.Generator().manual_seed(2)
-    enc = _enc(FETCH, 8, use_canonical=False)
+    enc = _enc(FETCH, 8, use_canonical=False, canonical_origin=origin)
     pts, state = _inputs(2, 40, FETCH, gen)
     out = enc(pts, state)
     torch.testing.assert_close(out.rotation, torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
-    torch.testing.assert_close(out.origin, torch.zeros(2, 3, dtype=torch.float64))
-    scaled = state.clone()
-    scaled[..., :6] /= 0.5
-    torch.testing.assert_close(out.cond.view(2, 2, -1)[..., -8:], scaled)
+    want = pts[:, -1].mean(1) if origin == "centroid" else state[:, -1, :3]
+    torch.testing.assert_close(out.origin, want)
+    expected = state.clone()
+    expected[..., 0:3] = (state[..., 0:3] - want[:, None]) / 0.5
+    expected[..., 3:6] = (state[..., 3:6] - want[:, None]) / 0.5
+    torch.testing.assert_close(out.cond.view(2, 2, -1)[..., -8:], expected)
+    # Translation-equivariant: a shifted scene gives the same condition.
+    t = torch.randn(2, 3, generator=gen, dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    torch.testing.assert_close(enc(*_move(pts, state, FETCH, eye, t)).cond, out.cond)
+
+
+POLICY_FRAME = dict(canonical_origin="state", canonical_network="pointnet", canonical_window=True)
+
+
+@pytest.mark.parametrize("group", ["se3", "so2"])
+@pytest.mark.parametrize("num_points", [None, 16])
+@pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
+def test_policy_frame_options_are_exactly_equivariant(group, num_points, encoder_type):
+    """Gripper origin, VN-PointNet on the whole window (or an FPS prefix): cond invariant in float64,
+    R(g x) = g R(x), origin = the latest gripper position."""
+    gen = torch.Generator().manual_seed(7)
+    enc = _enc(FETCH, 8, canonical_group=group, canonical_num_points=num_points, encoder_type=encoder_type,
+               point_coords=True, **POLICY_FRAME)  # fmt: skip
+    pts, state = _inputs(3, 40, FETCH, gen)
+    draw = random_rotation if group == "se3" else random_yaw
+    g, t = draw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    out, out_g = enc(pts, state), enc(*_move(pts, state, FETCH, g, t))
+    assert (out_g.cond - out.cond).norm() / out.cond.norm() < 1e-12
+    torch.testing.assert_close(out_g.rotation, g @ out.rotation, rtol=0, atol=1e-12)
+    torch.testing.assert_close(out.origin, state[:, -1, :3])
+
+
+def test_the_window_defines_the_frame_and_a_prefix_limits_its_input():
+    gen = torch.Generator().manual_seed(8)
+    pts, state = _inputs(2, 40, FETCH, gen)
+    enc = _enc(FETCH, 8, canonical_num_points=16, **POLICY_FRAME)
+    older = pts.clone()
+    older[:, 0] += 0.3 * torch.randn(2, 40, 3, generator=gen, dtype=torch.float64)
+    assert not torch.allclose(enc(older, state).rotation, enc(pts, state).rotation)  # frame t-1 counts
+    beyond = pts.clone()
+    beyond[:, :, 16:] += 0.3
+    torch.testing.assert_close(enc(beyond, state).rotation, enc(pts, state).rotation)  # points >= 16 do not
+    latest = _enc(FETCH, 8, canonical_num_points=16, **{**POLICY_FRAME, "canonical_window": False})
+    torch.testing.assert_close(latest(older, state).rotation, latest(pts, state).rotation)
+
+
+def test_state_origin_needs_a_position_slice():
+    with pytest.raises(ValueError, match="position:3"):
+        CurveFlowEncoder(n_obs_steps=2, state_dim=4, state_layout=["scalar:4"], canonical_origin="state")
+    with pytest.raises(ValueError, match="canonical_origin"):
+        CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=FETCH, canonical_origin="gripper")
 
 
 @pytest.mark.parametrize(

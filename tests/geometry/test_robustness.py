@@ -27,6 +27,7 @@ def _mean_sensitivity(points, perturbed, state, *, use_temporal, use_canonical):
             state_layout=FETCH,
             use_temporal=use_temporal,
             use_canonical=use_canonical,
+            canonical_origin="state",  # the gripper: a perturbed cloud does not move the origin
             position_scale=0.1,
         ).double()
         vals.append(sensitivity(enc, points, perturbed, state))

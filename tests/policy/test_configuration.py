@@ -4,7 +4,7 @@ import pytest
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
@@ -21,19 +21,22 @@ def test_registered_under_curveflow():
     assert CurveFlowConfig(device="cpu").type == "curveflow"
 
 
-def test_defaults_follow_the_paper():
+def test_defaults_follow_the_paper_where_it_is_specific():
     cfg = CurveFlowConfig(device="cpu")
     assert (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps) == (2, 16, 8)
     assert cfg.observation_delta_indices == [-1, 0]
     assert cfg.action_delta_indices == list(range(-1, 15))
     assert cfg.reward_delta_indices is None
     assert cfg.flow_schedule == "curved" and cfg.curvature_weight > 0
-    assert cfg.use_canonical and cfg.use_temporal and cfg.encoder_type == "equivariant"
+    assert cfg.use_canonical and cfg.use_temporal
+    # Departures from the paper, measured (README, Results): a yaw frame about gravity at the gripper.
+    assert (cfg.canonical_group, cfg.canonical_origin) == ("so2", "state")
     assert cfg.drop_n_last_frames == cfg.horizon - cfg.n_action_steps - cfg.n_obs_steps + 1
     opt = cfg.get_optimizer_preset()
     assert isinstance(opt, AdamWConfig) and opt.lr == cfg.optimizer_lr
     sched = cfg.get_scheduler_preset()
-    assert isinstance(sched, CosineDecayWithWarmupSchedulerConfig) and sched.peak_lr == cfg.optimizer_lr
+    assert isinstance(sched, CosineAnnealingWithWarmupSchedulerConfig)
+    assert sched.num_warmup_steps == cfg.scheduler_warmup_steps
 
 
 @pytest.mark.parametrize(
@@ -44,6 +47,10 @@ def test_defaults_follow_the_paper():
         ({"n_action_steps": 20}, "n_action_steps"),
         ({"horizon": 10}, "horizon"),
         ({"position_scale": 0.0}, "position_scale"),
+        ({"canonical_group": "so3"}, "canonical_group"),
+        ({"canonical_origin": "gripper"}, "canonical_origin"),
+        ({"canonical_network": "pointnet++"}, "canonical_network"),
+        ({"encoder_type": "pointnet"}, "encoder_type"),
     ],
 )
 def test_bad_values_are_named(kwargs, message):

@@ -5,7 +5,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
-from lerobot_curveflow.geometry.rotations import random_rotation
+from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 
@@ -123,16 +123,35 @@ def test_select_action_uses_queues():
     assert len(calls) == 3
 
 
-def test_ema_follows_the_model():
-    policy = CurveFlowPolicy(make_config(use_ema=True, ema_warmup_steps=1, ema_decay=0.5))
-    with torch.no_grad():
-        for p in policy.model.parameters():
-            p.add_(1.0)
-    policy.update()
-    p_model = next(policy.model.parameters())
-    p_ema = next(policy.ema_model.parameters())
-    assert int(policy.ema_num_updates) == 1
-    assert not torch.equal(p_model, p_ema) and torch.allclose(p_ema, p_model - 0.5, atol=1e-6)
+def test_ema_decay_ramps_to_its_setting_over_the_warmup():
+    """decay_n = ema_decay * min(1, n / ema_warmup_steps): exact values on a weight moved by 1 per step."""
+    policy = CurveFlowPolicy(make_config(use_ema=True, ema_warmup_steps=4, ema_decay=0.8))
+    p_model, p_ema = next(policy.model.parameters()), next(policy.ema_model.parameters())
+    ema = p_ema.detach().clone()
+    for n, decay in enumerate([0.0, 0.2, 0.4, 0.6, 0.8, 0.8, 0.8]):
+        with torch.no_grad():
+            p_model.add_(1.0)
+        policy.update()
+        ema = decay * ema + (1 - decay) * p_model.detach()
+        assert int(policy.ema_num_updates) == n + 1
+        torch.testing.assert_close(p_ema, ema, rtol=0, atol=1e-6)
+    assert not torch.equal(p_model, p_ema)
+
+
+def test_scheduler_warms_up_as_configured_whatever_the_run_length():
+    """LeRobot's cosine_decay_with_warmup would shrink the warmup of a short run; this preset does not."""
+    cfg = make_config(scheduler_warmup_steps=100, optimizer_lr=1e-3)
+    for steps in (400, 5000):
+        param = torch.nn.Parameter(torch.zeros(1))
+        opt = torch.optim.AdamW([param], lr=cfg.optimizer_lr)
+        sched = cfg.get_scheduler_preset().build(opt, num_training_steps=steps)
+        lrs = []
+        for _ in range(steps):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        assert lrs[0] == 0.0 and lrs[50] == pytest.approx(5e-4) and lrs[100] == pytest.approx(1e-3)
+        assert lrs[-1] < 1e-6 * steps / 400  # cosine to zero over the rest of the run
 
 
 def test_save_load_is_bit_exact(tmp_path):
@@ -192,22 +211,26 @@ def _transform(batch, rot, trans):
     return out
 
 
-@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-5), (torch.float32, 1e-3)])
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-9), (torch.float32, 1e-3)])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_end_to_end_se3_equivariance_with_processors(dtype, tol, seed):
-    """pi(T . o) = T . pi(o) (eq. 5): same generator seed, random SE(3), processors included."""
+@pytest.mark.parametrize("group", ["se3", "so2"])
+def test_end_to_end_equivariance_with_processors(dtype, tol, seed, group):
+    """pi(T . o) = T . pi(o) (eq. 5): same generator seed, a random rigid motion of the frame's group
+    (any rotation for se3, a rotation about gravity for so2, any translation), processors included."""
     torch.manual_seed(seed)
-    cfg = make_config()
+    cfg = make_config(canonical_group=group)
     policy = CurveFlowPolicy(cfg).eval().to(dtype)
     pre, post = make_curveflow_pre_post_processors(cfg, dataset_stats=make_stats())
     g = torch.Generator().manual_seed(100 + seed)
-    rot = random_rotation(1, generator=g, dtype=dtype)[0]
+    draw = random_rotation if group == "se3" else random_yaw
+    rot = draw(1, generator=g, dtype=dtype)[0]
     trans = torch.randn(3, generator=g, dtype=dtype)
     batch = make_batch(b=2, seed=seed, dtype=dtype)
     batch.pop("action")
 
     def run(obs):
         obs = pre(dict(obs))
+        obs = {k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v for k, v in obs.items()}
         chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(5))
         return post(chunk)
 

@@ -1,0 +1,196 @@
+"""Opt-in fast training reads of LeRobot datasets: columns in memory, point clouds computed once per frame.
+
+LeRobot 0.6.1's dataset reader answers every item with a handful of windowed Arrow queries (each copies the
+dataset's feature schema) and decodes the depth video of the window, after which the policy's preprocessor
+back-projects and farthest-point-samples every frame again, at every training step. On this benchmark that is
+~10 ms per sample: ~0.3 s of data per batch of 32, more than the model's step.
+
+``install()`` replaces ``DatasetReader.get_item`` with a version that returns the same item from memory:
+
+- every non-video column is read once into tensors (through LeRobot's own transform, so dtypes and values
+  are the same) and windows are gathered by indexing them with LeRobot's own query indices and padding;
+- for datasets written by this package's collectors (``meta/curveflow_pointcloud.json`` and depth videos),
+  the cloud of each frame is computed once, by the dataset's own ``curveflow_depth_to_points`` step on the
+  frames that LeRobot's own decoder returns, and the item carries ``observation.points`` (window, N, 3)
+  instead of the depth window. The policy's preprocessor step passes such points through unchanged when its
+  ``num_points`` is the dataset's N (FPS is deterministic: these are exactly the points the step would
+  compute from the depth at every step; ``tests/data/test_fast_reader.py`` checks it item by item). With
+  another N the step resamples them (farthest point sampling of the cached cloud).
+
+Other datasets get LeRobot's ``get_item`` unchanged. The files stay plain LeRobot v3 datasets.
+
+It is off by default (it replaces a LeRobot method at run time). Turn it on for the LeRobot CLIs with
+``CURVEFLOW_FAST_READER=1`` (read when the plugin is imported, e.g. by ``lerobot-train``) or call
+``install()``. It installs only on the LeRobot version it was written against (``opt_in.SUPPORTED_LEROBOT``;
+otherwise it warns and leaves LeRobot alone). Each process builds its own cache on its first item (a progress bar; seconds for 100 demos):
+use ``--num_workers=0`` or forked workers (``--dataloader_multiprocessing_context=fork``): a spawned worker
+does not import plugins, and would read as LeRobot does. Memory: the dataset's small columns plus
+``frames x N x 12`` bytes of points.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+import torch
+from tqdm import tqdm
+
+from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported, warn_if_spawned_workers
+
+logger = logging.getLogger(__name__)
+
+ENV_VAR = "CURVEFLOW_FAST_READER"
+DECODE_CHUNK = 256  # frames per call to LeRobot's decoder while the cache is built
+
+_lock = threading.Lock()
+_original = None  # LeRobot's DatasetReader.get_item, once install() has replaced it
+
+
+class _ReaderCache:
+    """What the fast path keeps per reader (and process): columns, and points per relative row."""
+
+    def __init__(self, reader):
+        from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+
+        self.pid = os.getpid()
+        self.hf_dataset = reader.hf_dataset
+        rows = reader.hf_dataset[:]  # LeRobot's torch transform: the same tensors as item by item
+        self.columns = {k: torch.stack(v) for k, v in rows.items() if v and isinstance(v[0], torch.Tensor)}
+        self.other = {k: v for k, v in rows.items() if k not in self.columns}
+        meta = reader._meta
+        step = depth_to_points_step_from_dataset_meta(reader.root)
+        self.points_key: str | None = None
+        self.depth_keys: list[str] = []
+        self.points: torch.Tensor | None = None
+        if step is not None and all(
+            k in meta.video_keys and k in meta.depth_keys for k in step.camera_keys
+        ):
+            self.points_key, self.depth_keys = step.points_key, list(step.camera_keys)
+            self.points = self._build_points(reader, step)
+
+    def _build_points(self, reader, step) -> torch.Tensor:
+        """(rows, N, 3): the step's cloud of every frame, from LeRobot's own decoding of the depth video."""
+        episode = self.columns["episode_index"]
+        stamps = self.columns["timestamp"]
+        out = torch.empty(len(episode), step.num_points, 3, dtype=torch.float32)
+        episodes = torch.unique(episode).tolist()
+        bar = tqdm(episodes, desc=f"curveflow: clouds of {reader.root.name} (pid {self.pid})", leave=False)
+        for ep_idx in bar:
+            rows = torch.nonzero(episode == ep_idx).flatten()
+            for chunk in rows.split(DECODE_CHUNK):
+                ts = stamps[chunk].tolist()
+                depth = reader._query_videos({k: ts for k in self.depth_keys}, int(ep_idx))
+                out[chunk] = step.points_from_depth(depth)
+        bar.close()
+        logger.info(
+            "curveflow: fast reader cached %d clouds of %d points for %s (pid %d)",
+            len(out),
+            step.num_points,
+            reader.root,
+            self.pid,
+        )
+        return out
+
+
+def _cache(reader) -> _ReaderCache:
+    cache = getattr(reader, "_curveflow_cache", None)
+    if cache is None or cache.pid != os.getpid() or cache.hf_dataset is not reader.hf_dataset:
+        cache = _ReaderCache(reader)
+        reader._curveflow_cache = cache
+    return cache
+
+
+def _relative(reader, indices: list[int]) -> list[int]:
+    mapping = reader._absolute_to_relative_idx
+    return indices if mapping is None else [mapping[i] for i in indices]
+
+
+def fast_get_item(reader, idx) -> dict:
+    """LeRobot 0.6.1's ``DatasetReader.get_item`` from memory (module docstring); same keys, except that a
+    cached depth window is replaced by ``observation.points``."""
+    from lerobot.configs import DEPTH_METER_UNIT
+    from lerobot.datasets.depth_utils import MM_PER_METRE
+
+    c = _cache(reader)
+    idx = int(idx)
+    item = {k: col[idx] for k, col in c.columns.items()}
+    item.update({k: v[idx] for k, v in c.other.items()})
+    ep_idx = item["episode_index"].item()
+    abs_idx = item["index"].item()
+
+    query_indices = None
+    if reader.delta_indices is not None:
+        query_indices, padding = reader._get_query_indices(abs_idx, ep_idx)
+        item = {**item, **padding}
+        for key, q_idx in query_indices.items():
+            if key in reader._meta.video_keys:
+                continue
+            item[key] = c.columns[key][_relative(reader, q_idx)]
+
+    video_keys = [k for k in reader._meta.video_keys if k not in c.depth_keys]
+    if c.points is not None:
+        if query_indices is not None and c.depth_keys[0] in query_indices:
+            rows = _relative(reader, query_indices[c.depth_keys[0]])
+            if any(query_indices[k] != query_indices[c.depth_keys[0]] for k in c.depth_keys[1:]):
+                raise ValueError(f"fast reader: the depth keys {c.depth_keys} have different windows")
+            item[c.points_key] = c.points[rows]
+        else:
+            item[c.points_key] = c.points[idx]
+    if video_keys:
+        current_ts = item["timestamp"].item()
+        stamps = reader._get_query_timestamps(current_ts, query_indices)
+        frames = reader._query_videos({k: stamps[k] for k in video_keys}, ep_idx)
+        item = {**frames, **item}
+
+    if reader._image_transforms is not None:
+        for cam in reader._meta.camera_keys:
+            if cam in reader._meta.depth_keys or cam not in item:
+                continue
+            item[cam] = reader._image_transforms(item[cam])
+    for key, stored_unit in reader._image_depth_units.items():
+        if key in item and stored_unit is not None and stored_unit != reader._depth_output_unit:
+            item[key] = item[key] * MM_PER_METRE if stored_unit == DEPTH_METER_UNIT else item[key] / MM_PER_METRE
+    item["task"] = reader._meta.tasks.iloc[item["task_index"].item()].name
+    return item
+
+
+def install() -> bool:
+    """Replace LeRobot's ``DatasetReader.get_item`` by :func:`fast_get_item`; True when installed."""
+    global _original
+    if not lerobot_supported("fast reader"):
+        return False
+    from lerobot.datasets import dataset_reader
+
+    with _lock:
+        if _original is None:
+            _original = dataset_reader.DatasetReader.get_item
+            dataset_reader.DatasetReader.get_item = fast_get_item
+    return True
+
+
+def uninstall() -> None:
+    """Put LeRobot's ``get_item`` back."""
+    global _original
+    from lerobot.datasets import dataset_reader
+
+    with _lock:
+        if _original is not None:
+            dataset_reader.DatasetReader.get_item = _original
+            _original = None
+
+
+def installed() -> bool:
+    """Whether LeRobot's dataset reader currently answers from memory."""
+    from lerobot.datasets import dataset_reader
+
+    return dataset_reader.DatasetReader.get_item is fast_get_item
+
+
+def install_from_env() -> bool:
+    """`install()` when the environment variable ``CURVEFLOW_FAST_READER`` is 1/true/yes/on."""
+    if not env_flag(ENV_VAR):
+        return False
+    warn_if_spawned_workers(ENV_VAR, "fast reader")
+    return install()
