@@ -36,6 +36,7 @@ ROWS = {
             canonical_window=False,
             canonical_num_points=None,
             encoder_point_coords=False,
+            canonical_channels=16,
         ),
         False,
     ),

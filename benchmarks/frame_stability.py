@@ -29,13 +29,17 @@ CONFIGS = {
         canonical_group="so2", canonical_origin="centroid", canonical_network="dgcnn", canonical_window=False,
         canonical_num_points=None,
     ),
-    "se3, gripper, pointnet, window (64 pts)": dict(
-        canonical_group="se3", canonical_origin="state", canonical_network="pointnet", canonical_window=True,
-        canonical_num_points=64,
-    ),
-    "so2, gripper, pointnet, window (64 pts): default": dict(
+    "so2, gripper, pointnet, window, 64 pts by distance": dict(
         canonical_group="so2", canonical_origin="state", canonical_network="pointnet", canonical_window=True,
         canonical_num_points=64,
+    ),
+    "se3, gripper, pointnet, latest frame": dict(
+        canonical_group="se3", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
+        canonical_num_points=None,
+    ),
+    "so2, gripper, pointnet, latest frame: default": dict(
+        canonical_group="so2", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
+        canonical_num_points=None,
     ),
 }
 
@@ -109,7 +113,7 @@ def encoder_for(config: dict, seed: int):
         state_layout=["position:3", "position:3", "scalar:2"],
         encoder_type="dp3",
         position_scale=0.1,
-        canonical_channels=16,
+        canonical_channels=8,
         **config,
     ).double()
 

@@ -1,5 +1,6 @@
-# lerobot-train --config_path=configs/fetch_push_cpu.yaml --dataset.root=<dataset dir>
-# The reduced CurveFlow used by examples/main_job.py (fits a 2-core CPU); Fetch layouts.
+# CURVEFLOW_FAST_READER=1 lerobot-train --config_path=configs/fetch_push_cpu.yaml --dataset.root=<dataset dir>
+# The reduced CurveFlow used by examples/main_job.py (fits a 2-core CPU); Fetch layouts. Collect the dataset
+# with `curveflow-collect --num-points 256` so that the fast reader's cached clouds are the policy's.
 dataset:
   repo_id: local/curveflow_fetch_push
 policy:
@@ -9,16 +10,16 @@ policy:
   state_layout: ["position:3", "position:3", "scalar:2"]
   action_layout: ["vector:3", "scalar:1"]
   num_points: 256
+  encoder_type: dp3
+  dp3_channels: [32, 64, 128]
   down_dims: [64, 128, 256]
-  encoder_num_layers: 1
   time_embed_dim: 64
   optimizer_lr: 0.001
-  scheduler_warmup_steps: 50
-  ema_decay: 0.99
-steps: 1500
+  scheduler_warmup_steps: 200
+steps: 4000
 batch_size: 32
-num_workers: 1
-save_freq: 1500
+num_workers: 0
+save_freq: 1000
 log_freq: 100
 seed: 0
 wandb:

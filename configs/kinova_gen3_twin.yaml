@@ -15,7 +15,7 @@ policy:
   encoder_num_layers: 1
   time_embed_dim: 64
   optimizer_lr: 0.001
-  scheduler_warmup_steps: 50
+  scheduler_warmup_steps: 200
 steps: 3000
 batch_size: 32
 num_workers: 1

@@ -44,9 +44,30 @@ class CurveFlowConfig(PreTrainedConfig):
             "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``).
         position_scale: metres per unit once canonical (points and position slices are divided by it
             after centring; a scalar, so it commutes with rotations).
+        use_canonical: map everything into the canonical frame (False: identity rotation at the same
+            origin, translation-equivariant only).
+        canonical_group: "so2" (default: yaw about gravity, the symmetry of a fixed-base arm on a table;
+            up stays up, which Push and PickAndPlace need) or "se3" (the paper's full rotation).
+        canonical_origin: "state" (default: the first position slice of the latest state, the gripper on
+            Fetch and Kinova: exact and equivariant) or "centroid" (the paper's eq. 12; on Fetch the centroid
+            is dominated by the arm and drifts 13-16 cm per episode).
+        canonical_network / canonical_window / canonical_num_points: the frame network ("pointnet": per-point
+            VN layers, cheap; "dgcnn": VN edge convolutions), whether every frame of the window defines the
+            frame (default: the latest frame, steadier on Fetch: README), and how many points of each cloud
+            it sees (every (N // k)-th by distance from the origin: an equivariant, order-free subsample;
+            default None: all).
+        encoder_type: "equivariant" (the paper's spatio-temporal transformer, eqs. 14-19) or "dp3" (per-point
+            MLP + max-pool per frame on the canonical points). Both are exactly equivariant through the
+            frame. The main job uses "dp3": at equal training wall-clock on 2 CPU cores it learned Push
+            better (README, Results).
+        encoder_point_coords: the transformer's scalar channel also gets the canonical coordinates, so that
+            where the block is relative to gripper and goal survives pooling.
         flow_schedule: "curved" (learnable a(t), b(t), eq. 20-21) or "linear" (rectified flow, eq. 6).
         curvature_weight: lambda of eq. 23/25.
         num_inference_steps / solver: the ODE sampler (NFE and method).
+        scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
+        ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
+            ema_warmup_steps updates.
     """
 
     # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
@@ -73,8 +94,8 @@ class CurveFlowConfig(PreTrainedConfig):
     canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
     canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
     canonical_network: str = "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs)
-    canonical_window: bool = True  # every frame of the window defines the rotation (else the latest)
-    canonical_num_points: int | None = 64  # FPS prefix of each cloud seen by the canonicaliser (None: all)
+    canonical_window: bool = False  # every frame of the window defines the rotation (False: the latest)
+    canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
@@ -91,7 +112,7 @@ class CurveFlowConfig(PreTrainedConfig):
     encoder_feature_attention: bool = True
     encoder_temporal_consensus: bool = True
     encoder_point_coords: bool = True  # canonical coordinates also enter the transformer's scalars
-    canonical_channels: int = 16
+    canonical_channels: int = 8
     canonical_layers: int = 2
     dp3_channels: tuple[int, ...] = (64, 128, 256)
     dp3_out_channels: int = 64

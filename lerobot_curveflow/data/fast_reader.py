@@ -17,14 +17,17 @@ back-projects and farthest-point-samples every frame again, at every training st
   compute from the depth at every step; ``tests/data/test_fast_reader.py`` checks it item by item). With
   another N the step resamples them (farthest point sampling of the cached cloud).
 
-Other datasets get LeRobot's ``get_item`` unchanged. The files stay plain LeRobot v3 datasets.
+Other datasets (no ``meta/curveflow_pointcloud.json`` or depth not stored as video: RGB images in parquet,
+this package's ``points``/``depth`` layouts) get LeRobot's ``get_item`` unchanged, and nothing of them is
+cached. Image and video columns are never read into memory. The files stay plain LeRobot v3 datasets.
 
 It is off by default (it replaces a LeRobot method at run time). Turn it on for the LeRobot CLIs with
 ``CURVEFLOW_FAST_READER=1`` (read when the plugin is imported, e.g. by ``lerobot-train``) or call
 ``install()``. It installs only on the LeRobot version it was written against (``opt_in.SUPPORTED_LEROBOT``;
-otherwise it warns and leaves LeRobot alone). Each process builds its own cache on its first item (a progress bar; seconds for 100 demos):
-use ``--num_workers=0`` or forked workers (``--dataloader_multiprocessing_context=fork``): a spawned worker
-does not import plugins, and would read as LeRobot does. Memory: the dataset's small columns plus
+otherwise it warns and leaves LeRobot alone). A process builds the cache on its first item (a progress bar; ~4 s for 100 demos here), and
+forked workers inherit a cache built before they start (lerobot-train's workers build their own): use
+``--num_workers=0`` or forked workers (``--dataloader_multiprocessing_context=fork``): a spawned worker
+does not import plugins, and would read as LeRobot does. Memory: the dataset's non-media columns plus
 ``frames x N x 12`` bytes of points.
 """
 
@@ -48,27 +51,33 @@ _lock = threading.Lock()
 _original = None  # LeRobot's DatasetReader.get_item, once install() has replaced it
 
 
+def _points_step(reader):
+    """The dataset's depth -> points step when every one of its cameras is a depth video, else None."""
+    from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+
+    step = depth_to_points_step_from_dataset_meta(reader.root)
+    meta = reader._meta
+    if step is None or not all(k in meta.video_keys and k in meta.depth_keys for k in step.camera_keys):
+        return None
+    return step
+
+
 class _ReaderCache:
-    """What the fast path keeps per reader (and process): columns, and points per relative row."""
+    """What the fast path keeps per reader: small columns, and the cloud of every relative row.
 
-    def __init__(self, reader):
-        from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+    Forked DataLoader workers inherit it (copy-on-write memory), so it is built once per process tree when
+    the parent reads an item before the workers start (lerobot-train does not; each worker then builds it).
+    """
 
-        self.pid = os.getpid()
+    def __init__(self, reader, step):
         self.hf_dataset = reader.hf_dataset
-        rows = reader.hf_dataset[:]  # LeRobot's torch transform: the same tensors as item by item
+        media = set(reader._meta.video_keys) | set(reader._meta.image_keys)
+        columns = [c for c in reader.hf_dataset.column_names if c not in media]
+        rows = reader.hf_dataset.select_columns(columns)[:]  # LeRobot's torch transform, all rows at once
         self.columns = {k: torch.stack(v) for k, v in rows.items() if v and isinstance(v[0], torch.Tensor)}
         self.other = {k: v for k, v in rows.items() if k not in self.columns}
-        meta = reader._meta
-        step = depth_to_points_step_from_dataset_meta(reader.root)
-        self.points_key: str | None = None
-        self.depth_keys: list[str] = []
-        self.points: torch.Tensor | None = None
-        if step is not None and all(
-            k in meta.video_keys and k in meta.depth_keys for k in step.camera_keys
-        ):
-            self.points_key, self.depth_keys = step.points_key, list(step.camera_keys)
-            self.points = self._build_points(reader, step)
+        self.points_key, self.depth_keys = step.points_key, list(step.camera_keys)
+        self.points = self._build_points(reader, step)
 
     def _build_points(self, reader, step) -> torch.Tensor:
         """(rows, N, 3): the step's cloud of every frame, from LeRobot's own decoding of the depth video."""
@@ -76,7 +85,8 @@ class _ReaderCache:
         stamps = self.columns["timestamp"]
         out = torch.empty(len(episode), step.num_points, 3, dtype=torch.float32)
         episodes = torch.unique(episode).tolist()
-        bar = tqdm(episodes, desc=f"curveflow: clouds of {reader.root.name} (pid {self.pid})", leave=False)
+        pid = os.getpid()
+        bar = tqdm(episodes, desc=f"curveflow: clouds of {reader.root.name} (pid {pid})", leave=False)
         for ep_idx in bar:
             rows = torch.nonzero(episode == ep_idx).flatten()
             for chunk in rows.split(DECODE_CHUNK):
@@ -89,16 +99,20 @@ class _ReaderCache:
             len(out),
             step.num_points,
             reader.root,
-            self.pid,
+            pid,
         )
         return out
 
 
-def _cache(reader) -> _ReaderCache:
+def _cache(reader) -> _ReaderCache | None:
+    """The reader's cache; None for datasets this package did not write with depth videos."""
     cache = getattr(reader, "_curveflow_cache", None)
-    if cache is None or cache.pid != os.getpid() or cache.hf_dataset is not reader.hf_dataset:
-        cache = _ReaderCache(reader)
-        reader._curveflow_cache = cache
+    if cache is False:
+        return None
+    if cache is None or cache.hf_dataset is not reader.hf_dataset:
+        step = _points_step(reader)
+        cache = _ReaderCache(reader, step) if step is not None else None
+        reader._curveflow_cache = cache if cache is not None else False
     return cache
 
 
@@ -108,14 +122,16 @@ def _relative(reader, indices: list[int]) -> list[int]:
 
 
 def fast_get_item(reader, idx) -> dict:
-    """LeRobot 0.6.1's ``DatasetReader.get_item`` from memory (module docstring); same keys, except that a
-    cached depth window is replaced by ``observation.points``."""
+    """LeRobot 0.6.1's ``DatasetReader.get_item`` from memory (module docstring): the same keys, except the
+    depth window, replaced by ``observation.points``. Other datasets go to LeRobot's own ``get_item``."""
     from lerobot.configs import DEPTH_METER_UNIT
     from lerobot.datasets.depth_utils import MM_PER_METRE
 
     c = _cache(reader)
+    if c is None:
+        return _original(reader, idx)
     idx = int(idx)
-    item = {k: col[idx] for k, col in c.columns.items()}
+    item = {k: col[idx].clone() for k, col in c.columns.items()}
     item.update({k: v[idx] for k, v in c.other.items()})
     ep_idx = item["episode_index"].item()
     abs_idx = item["index"].item()
@@ -129,15 +145,14 @@ def fast_get_item(reader, idx) -> dict:
                 continue
             item[key] = c.columns[key][_relative(reader, q_idx)]
 
+    if query_indices is not None and c.depth_keys[0] in query_indices:
+        window = query_indices[c.depth_keys[0]]
+        if any(query_indices.get(k) != window for k in c.depth_keys[1:]):
+            raise ValueError(f"fast reader: the depth keys {c.depth_keys} have different windows")
+        item[c.points_key] = c.points[_relative(reader, window)]
+    else:
+        item[c.points_key] = c.points[idx].clone()
     video_keys = [k for k in reader._meta.video_keys if k not in c.depth_keys]
-    if c.points is not None:
-        if query_indices is not None and c.depth_keys[0] in query_indices:
-            rows = _relative(reader, query_indices[c.depth_keys[0]])
-            if any(query_indices[k] != query_indices[c.depth_keys[0]] for k in c.depth_keys[1:]):
-                raise ValueError(f"fast reader: the depth keys {c.depth_keys} have different windows")
-            item[c.points_key] = c.points[rows]
-        else:
-            item[c.points_key] = c.points[idx]
     if video_keys:
         current_ts = item["timestamp"].item()
         stamps = reader._get_query_timestamps(current_ts, query_indices)

@@ -5,8 +5,8 @@ One :class:`CanonicalFrame` ``T_t = (R, o)`` is defined for the whole window, th
 the action chunk. Its origin is the first ``position`` slice of the LATEST state (``canonical_origin="state"``:
 the gripper on Fetch and Kinova) or the centroid of the latest cloud (``"centroid"``, eq. 12); its rotation
 comes from the canonicaliser on the latest frame or on every frame of the window (``canonical_window``),
-on the first ``canonical_num_points`` points of each cloud: the clouds are farthest-point-sampled, so a
-prefix is a uniform subsample, chosen equivariantly.
+on ``canonical_num_points`` points of each cloud spread over all distances from the origin (every
+(N // k)-th point by distance: an equivariant, order-free choice).
 With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion (of the chosen group) of the
 inputs, whatever the backbone does with the canonical coordinates: that is what canonicalisation buys.
 
@@ -75,6 +75,15 @@ def _check_finite(x: Tensor, name: str) -> None:
     if bool(bad.any()):
         n_nan, n_inf = int(torch.isnan(x).sum()), int(torch.isinf(x).sum())
         raise ValueError(f"{name} contains {n_nan} NaN and {n_inf} inf values (shape {tuple(x.shape)})")
+
+
+def _subsample_by_distance(points: Tensor, origin: Tensor, k: int) -> Tensor:
+    """k of the N points of each cloud (B, m, N, 3) -> (B, m, k, 3): every (N // k)-th point in the order of
+    distance from ``origin`` (B, 3). Distances are invariant, so the choice is equivariant under rigid
+    motions and does not depend on the order of the points (up to exact ties)."""
+    dist = (points - origin.to(points.dtype)[:, None, None]).square().sum(-1)  # (B, m, N)
+    order = dist.argsort(dim=-1)[..., :: points.shape[2] // k][..., :k]
+    return torch.gather(points, 2, order.unsqueeze(-1).expand(*order.shape, 3))
 
 
 class CurveFlowEncoder(nn.Module):
@@ -197,7 +206,7 @@ class CurveFlowEncoder(nn.Module):
         if self.canonicalizer is None:
             return CanonicalFrame.translation(origin, scale=self.position_scale)
         k = n if self.canonical_num_points is None else min(n, self.canonical_num_points)
-        sub = points[:, :, :k]  # FPS-ordered clouds: a prefix is a uniform subsample (and equivariant)
+        sub = points if k == n else _subsample_by_distance(points, origin, k)
         cloud = sub.reshape(b, m * k, 3) if self.canonical_window and m > 1 else sub[:, -1]
         reuse = idx if (cloud.shape[1] == n and k == n) else None
         rot, origin = self.canonicalizer(cloud, reuse, origin=origin.to(points.dtype))

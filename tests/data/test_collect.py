@@ -246,8 +246,8 @@ def test_episodes_end_a_few_frames_after_success(tmp_path, keep):
     for ep, seed in enumerate(seeds):
         lo = ds.meta.episodes[ep]["dataset_from_index"]
         hi = ds.meta.episodes[ep]["dataset_to_index"]
-        actions = ds.hf_dataset.select(range(lo, hi))["action"]
-        solved = _replay_success(seed, torch.stack(actions).numpy())
+        actions = torch.stack([ds.hf_dataset[i]["action"] for i in range(lo, hi)])
+        solved = _replay_success(seed, actions.numpy())
         first = 1 + solved.index(True)  # the first solved observation (after that many actions)
         assert hi - lo == first + keep + 1, (seed, hi - lo, first)
         assert solved[-1], "the last stored frame leads to a solved state"

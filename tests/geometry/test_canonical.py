@@ -130,3 +130,57 @@ def test_bad_input():
         Canonicalizer(group="so3x")
     with pytest.raises(ValueError, match="canonical_network"):
         Canonicalizer(network="pointnet++")
+
+
+@pytest.fixture(scope="module")
+def push_episode():
+    """Clouds (T, 2, 256, 3) and states (T, 2, 8) of the observation windows of one Push expert episode."""
+    import numpy as np
+
+    from lerobot_curveflow.envs.experts import make_expert
+    from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
+
+    env = FetchPointCloudEnv(task="push", num_points=256, render_mode=None)
+    expert = make_expert("push")
+    pts, st = [], []
+    try:
+        obs, _ = env.reset(seed=500)
+        for _ in range(30):
+            pts.append(obs["points"])
+            st.append(obs["agent_pos"])
+            obs, *_ = env.step(expert(env.privileged_obs()))
+    finally:
+        env.close()
+    p = torch.from_numpy(np.stack(pts)).double()
+    s = torch.from_numpy(np.stack(st)).double()
+    return torch.stack([p[:-1], p[1:]], 1), torch.stack([s[:-1], s[1:]], 1)
+
+
+def _step_angles(rot):
+    rel = rot[:-1].transpose(-1, -2) @ rot[1:]
+    return torch.rad2deg(torch.arccos(((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+
+
+def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episode):
+    """Measured on a real expert episode (40 ms between windows), at initialisation: the policy's frame (yaw
+    at the gripper) turns less per step than the paper's (SE(3) at the centroid), and keeps gravity exactly."""
+    from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
+
+    pts, state = push_episode
+    medians = {}
+    for name, kw in {
+        "paper": dict(canonical_group="se3", canonical_origin="centroid", canonical_network="dgcnn"),
+        "policy": dict(canonical_group="so2", canonical_origin="state", canonical_network="pointnet"),
+    }.items():
+        per_seed = []
+        for seed in range(3):
+            torch.manual_seed(seed)
+            enc = CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=["position:3", "position:3", "scalar:2"],
+                                   encoder_type="dp3", position_scale=0.1, canonical_channels=8, **kw).double()  # fmt: skip
+            with torch.no_grad():
+                rot = enc.canonical_frame(pts, state).rotation
+            per_seed.append(float(_step_angles(rot).median()))
+            if name == "policy":
+                torch.testing.assert_close(rot[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(len(rot), 3))
+        medians[name] = per_seed
+    assert max(medians["policy"]) < min(medians["paper"]), medians

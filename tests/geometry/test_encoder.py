@@ -141,18 +141,21 @@ def test_policy_frame_options_are_exactly_equivariant(group, num_points, encoder
     torch.testing.assert_close(out.origin, state[:, -1, :3])
 
 
-def test_the_window_defines_the_frame_and_a_prefix_limits_its_input():
+def test_the_window_option_and_an_order_free_subsample():
     gen = torch.Generator().manual_seed(8)
     pts, state = _inputs(2, 40, FETCH, gen)
-    enc = _enc(FETCH, 8, canonical_num_points=16, **POLICY_FRAME)
     older = pts.clone()
     older[:, 0] += 0.3 * torch.randn(2, 40, 3, generator=gen, dtype=torch.float64)
-    assert not torch.allclose(enc(older, state).rotation, enc(pts, state).rotation)  # frame t-1 counts
-    beyond = pts.clone()
-    beyond[:, :, 16:] += 0.3
-    torch.testing.assert_close(enc(beyond, state).rotation, enc(pts, state).rotation)  # points >= 16 do not
-    latest = _enc(FETCH, 8, canonical_num_points=16, **{**POLICY_FRAME, "canonical_window": False})
-    torch.testing.assert_close(latest(older, state).rotation, latest(pts, state).rotation)
+    window = _enc(FETCH, 8, **POLICY_FRAME)
+    assert not torch.allclose(window(older, state).rotation, window(pts, state).rotation)  # frame t-1 counts
+    latest = _enc(FETCH, 8, **{**POLICY_FRAME, "canonical_window": False})
+    torch.testing.assert_close(latest(older, state).rotation, latest(pts, state).rotation)  # it does not
+    # A subsample of 16 of the 40 points, chosen by distance from the origin: the order of the points does
+    # not matter, and it is not the whole cloud (the frame differs from the all-points frame).
+    sub = _enc(FETCH, 8, canonical_num_points=16, **POLICY_FRAME)
+    perm = torch.randperm(40, generator=gen)
+    torch.testing.assert_close(sub(pts[:, :, perm], state).rotation, sub(pts, state).rotation)
+    assert not torch.allclose(sub(pts, state).rotation, window(pts, state).rotation)
 
 
 def test_state_origin_needs_a_position_slice():

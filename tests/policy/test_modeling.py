@@ -243,3 +243,67 @@ def test_end_to_end_equivariance_with_processors(dtype, tol, seed, group):
     # And the symmetry is not trivial: the chunk does depend on the observation.
     other = run({**batch, "observation.points": batch["observation.points"].flip(-1)})
     assert (other - base).norm() / base.norm() > 1e-3
+
+
+def _env_windows(n_points, steps=12):
+    """Observation windows (1, 2, N, 3) / (1, 2, 8) of a Push expert episode (real clouds and states)."""
+    import numpy as np
+
+    from lerobot_curveflow.envs.experts import make_expert
+    from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
+
+    env = FetchPointCloudEnv(task="push", num_points=n_points, render_mode=None)
+    expert = make_expert("push")
+    out, prev = [], None
+    try:
+        obs, _ = env.reset(seed=3)
+        prev = obs
+        for t in range(steps):
+            if t % 4 == 3:
+                out.append({
+                    "observation.points": torch.from_numpy(np.stack([prev["points"], obs["points"]])).double()[None],
+                    "observation.state": torch.from_numpy(np.stack([prev["agent_pos"], obs["agent_pos"]]))[None],
+                })  # fmt: skip
+            prev = obs
+            obs, *_ = env.step(expert(env.privileged_obs()))
+    finally:
+        env.close()
+    return out
+
+
+def test_equivariance_through_a_saved_checkpoint_on_env_observations(tmp_path):
+    """A trained-then-reloaded policy with the default frame (so2 at the gripper) on real Fetch clouds:
+    pi(T o) = T pi(o) for yaw rotations about any vertical axis, float64 <= 1e-9, float32 <= 1e-3."""
+    torch.manual_seed(0)
+    cfg = make_config(use_ema=True, encoder_type="dp3")
+    assert cfg.canonical_group == "so2" and cfg.canonical_origin == "state"
+    policy = CurveFlowPolicy(cfg)
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    batch = make_batch(b=8)
+    batch["observation.points"] = batch["observation.points"] + torch.tensor([1.3, 0.75, 0.5])
+    for _ in range(5):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = CurveFlowPolicy.from_pretrained(tmp_path).eval()
+    gen = torch.Generator().manual_seed(1)
+    for dtype, tol in ((torch.float64, 1e-9), (torch.float32, 1e-3)):
+        loaded.to(dtype)
+        for obs in _env_windows(N):
+            rot = random_yaw(1, generator=gen)[0]
+            trans = torch.randn(3, generator=gen, dtype=torch.float64) * 0.2
+            moved = _transform({k: v.double() for k, v in obs.items()}, rot, trans)
+            noise = torch.randn(1, cfg.horizon, ACT, generator=torch.Generator().manual_seed(2))
+
+            def run(o, dtype=dtype, noise=noise):
+                o = {k: v.to(dtype) for k, v in o.items()}
+                return loaded.predict_action_chunk(o, noise=noise.to(dtype)).double()
+
+            base, got = run(obs), run(moved)
+            want = base.clone()
+            want[..., :3] = base[..., :3] @ rot.T
+            err = float((got - want).norm() / want.norm())
+            assert err < tol, f"{dtype}: relative error {err:.2e}"

@@ -1,0 +1,147 @@
+"""Success rate against training wall-clock: evaluate every checkpoint of a lerobot-train run.
+
+    uv run python examples/learning_curve.py --run outputs/main_job/train --label "CurveFlow (default)" \\
+        --task push --out results/learning_curve.json
+    uv run python examples/learning_curve.py --plot results/learning_curve.json --png results/learning_curve.png
+
+For each ``checkpoints/<step>/pretrained_model`` of the run, ``lerobot-eval`` on ``--episodes`` seeds from
+``--seed`` (50 held-out seeds from 1000 by default), and the training minutes at that step, read from the
+run's log (``--log``, default ``<run>/../train.log``: the time from "Start offline training" to "Checkpoint
+policy after step N"; whole seconds). Results are appended to ``--out`` (one JSON list for all curves), with the success of doing
+nothing on the same seeds. ``--plot`` draws every curve of such a file (one panel per task) as a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+from datetime import datetime
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# lerobot-train's log lines carry a timestamp; "Checkpoint policy after step N" carries the exact step (its
+# periodic "step:4K" lines round the step).
+STAMP = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) .*?(Start offline training|Checkpoint policy after step (\d+))")
+
+
+def minutes_at_steps(log: Path) -> dict[int, float]:
+    """Training minutes at each saved checkpoint's step, from lerobot-train's log."""
+    start, out = None, {}
+    for line in log.read_text(errors="replace").splitlines():
+        m = STAMP.search(line)
+        if not m:
+            continue
+        t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
+        if m.group(2).startswith("Start"):
+            start = t
+        elif start is not None:
+            out[int(m.group(3))] = (t - start).total_seconds() / 60.0
+    if start is None:
+        raise ValueError(f"{log}: no 'Start offline training' line (is it a lerobot-train log?)")
+    return out
+
+
+def evaluate(checkpoint: Path, *, task: str, episodes: int, seed: int, out: Path, extra: list[str]) -> float:
+    exe = Path(sys.executable).parent / "lerobot-eval"
+    config = json.loads((checkpoint / "config.json").read_text())
+    # The env samples its clouds to the policy's N (as the main job does); other policies ignore the points.
+    points = [f"--env.num_points={config['num_points']}"] if "num_points" in config else []
+    cmd = [
+        str(exe if exe.exists() else "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--env.type=curveflow_fetch",
+        f"--env.task={task}",
+        f"--eval.n_episodes={episodes}",
+        "--eval.batch_size=1",
+        f"--seed={seed}",
+        f"--output_dir={out}",
+        "--policy.device=cpu",
+        *points,
+        *extra,
+    ]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return float(json.loads((out / "eval_info.json").read_text())["overall"]["pc_success"])
+
+
+def curve(args: argparse.Namespace) -> None:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from main_job import zero_action_success
+
+    run = Path(args.run)
+    log = Path(args.log) if args.log else run.parent / "train.log"
+    minutes = minutes_at_steps(log)
+    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=256)
+    points = []
+    for step in steps:
+        ck = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        pct = evaluate(ck, task=args.task, episodes=args.episodes, seed=args.seed,
+                       out=run / "curve_eval" / f"{step:06d}", extra=args.extra)  # fmt: skip
+        mins = minutes.get(step, float("nan"))
+        points.append({"step": step, "minutes": round(mins, 2), "success_pct": pct})
+        print(f"{args.label}: step {step} ({mins:.1f} min) {pct:.1f}% (doing nothing {floor:.1f}%)", flush=True)
+    record = {"label": args.label, "task": args.task, "seeds": [seeds[0], seeds[-1]], "zero_action_pct": floor,
+              "points": points, "run": str(run), "extra": args.extra}  # fmt: skip
+    out = Path(args.out)
+    data = json.loads(out.read_text()) if out.exists() else []
+    data = [d for d in data if not (d["label"] == args.label and d["task"] == args.task)] + [record]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=2))
+
+
+def plot(path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = json.loads(path.read_text())
+    tasks = sorted({d["task"] for d in data})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        floor = None
+        for d in (d for d in data if d["task"] == task):
+            xs = [p["minutes"] for p in d["points"]]
+            ax.plot(xs, [p["success_pct"] for p in d["points"]], marker="o", label=d["label"])
+            floor = d["zero_action_pct"]
+        if floor is not None:
+            ax.axhline(floor, color="grey", ls="--", label=f"doing nothing ({floor:.0f}%)")
+        ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min, 2 CPU cores)",
+               ylabel="success (%)", ylim=(0, 100))  # fmt: skip
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    print(f"wrote {png}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", help="a lerobot-train output_dir with checkpoints/")
+    p.add_argument("--log", default=None)
+    p.add_argument("--label", default="CurveFlow")
+    p.add_argument("--task", default="push")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--out", default="results/learning_curve.json")
+    p.add_argument("--plot", default=None, help="draw the curves of this JSON file instead")
+    p.add_argument("--png", default="results/learning_curve.png")
+    a, a.extra = p.parse_known_args(argv)  # anything else goes to lerobot-eval (e.g. --env.sector=test)
+    if a.plot:
+        plot(Path(a.plot), Path(a.png))
+    elif a.run:
+        curve(a)
+    else:
+        p.error("give --run (evaluate a run) or --plot (draw a results file)")
+
+
+if __name__ == "__main__":
+    main()
