@@ -8,7 +8,7 @@
 Each timing runs in a fresh subprocess (so its peak RSS is its own) with torch.set_num_threads(T) for
 each T of ``--threads``; the other engineers' jobs share the 2 cores, so the load average is printed with
 the numbers. A 256x256 matmul is timed in the same subprocess as a speed reference for comparing runs.
-``--baseline REV`` also runs every row of the default variant on the package as of git revision REV
+``--baseline REV`` also runs every row of the paper-frame equivariant variant on the package as of git revision REV
 (extracted with ``git archive`` to a temporary folder put first on PYTHONPATH), right before the current
 code, and prints the speed-up and the largest |cond difference| of the two on the same seeded weights
 and inputs (same maths: it should be at rounding level).
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 VARIANTS = {
-    "equivariant (default)": {},
+    "equivariant (paper frame)": {},
     "temporal off": {"use_temporal": False},
     "canonical off": {"use_canonical": False},
     "dp3 baseline": {"encoder_type": "dp3"},
@@ -156,7 +156,7 @@ def main() -> None:
     if args.one:
         print(json.dumps(_one(json.loads(args.one))))
         return
-    names = ["equivariant (default)"] if args.only_default else list(VARIANTS)
+    names = ["equivariant (paper frame)"] if args.only_default else list(VARIANTS)
     rows = [(v, 1, n, False, 20) for v in names for n in (256, 512, 1024)]
     if args.train:
         rows += [(v, b, n, True, 2) for v in names for b, n in ((32, 256), (64, 512))]
@@ -186,7 +186,7 @@ def _table(rows: list, *, threads: int, baseline: str | None, tmp: str) -> None:
             "reps": reps,
             "threads": threads,
         }
-        with_base = baseline is not None and name == "equivariant (default)"
+        with_base = baseline is not None and name == "equivariant (paper frame)"
         if with_base:
             r0 = _run({**spec, "cond_out": f"{tmp}/c0.pt"}, pythonpath=tmp)
             if not r0["src"].startswith(tmp):

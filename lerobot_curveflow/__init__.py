@@ -5,7 +5,7 @@ config ``curveflow``, the depth-to-points processor step, the Fetch point-cloud 
 ``kinova_gen3`` robot). Heavy dependencies (MuJoCo, rendering) are imported lazily by those modules.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # --- registrations (each line imports one module that registers with LeRobot) ---
 from lerobot_curveflow import configuration_curveflow  # noqa: F401,E402  policy type 'curveflow'

@@ -3,8 +3,13 @@
 Every ablation of the paper is a field of this one config, so it is a flag of the same command:
 ``--policy.flow_schedule=linear`` (rectified flow instead of the curved path), ``--policy.curvature_weight=0``
 (curved path without the regulariser of eq. 23), ``--policy.use_temporal=false`` (per-frame encoder only),
-``--policy.use_canonical=false`` (the paper's non-canonical variant), ``--policy.encoder_type=dp3``
-(DP3-style per-point MLP + max-pool baseline).
+``--policy.use_canonical=false`` (no rotation: a translation to the frame's origin),
+``--policy.canonical_group=se3`` / ``--policy.canonical_origin=centroid`` (the paper's frame),
+``--policy.encoder_type=equivariant|dp3`` (the paper's transformer or a DP3-style per-point MLP + max-pool).
+
+Where this departs from the paper (measured on Fetch Push on 2 CPU cores; README, Results): the frame is a
+yaw about gravity at the gripper, not a full rotation at the centroid; demonstrations end shortly after
+success; the main job uses the DP3-style encoder on the canonical points.
 """
 
 from dataclasses import dataclass, field

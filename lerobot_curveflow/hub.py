@@ -38,8 +38,8 @@ def hub_offline() -> bool:
 def _config_rows(config: dict[str, Any]) -> list[str]:
     keys = [
         "n_obs_steps", "horizon", "n_action_steps", "num_points", "state_layout", "action_layout",
-        "use_canonical", "canonical_group", "canonical_origin", "canonical_network", "encoder_type",
-        "use_temporal", "flow_schedule",
+        "use_canonical", "canonical_group", "canonical_origin", "canonical_network", "canonical_window",
+        "canonical_num_points", "encoder_type", "encoder_point_coords", "use_temporal", "flow_schedule",
         "curvature_weight", "num_inference_steps", "solver", "down_dims", "use_ema",
     ]  # fmt: skip
     return [f"| `{k}` | `{json.dumps(config[k])}` |" for k in keys if k in config]
@@ -56,7 +56,7 @@ def _frame_words(config: dict[str, Any]) -> str:
 def _encoder_words(config: dict[str, Any]) -> str:
     if config.get("encoder_type") == "dp3":
         return "a DP3-style point encoder (per-point MLP, max-pool) on the canonical points"
-    return "an SE(3)-equivariant spatio-temporal transformer (eqs. 14-19)"
+    return "the spatio-temporal transformer of eqs. 14-19 on the canonical points"
 
 
 def render_model_card(

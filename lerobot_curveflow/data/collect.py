@@ -138,8 +138,9 @@ def collect(
 
     `mask_depth` (depth layouts): store 0 (invalid) for the pixels outside the workspace crop box grown by
     `DEPTH_MASK_MARGIN_M`; the step's exact crop then gives the same points as from the full image.
-    `end_after_success`: frames recorded after the first solved frame before the episode ends (the last
-    frame must still be solved; `None`: all `max_steps` frames, judged at the end).
+    `end_after_success`: frames recorded after the first solved frame before the episode ends; the episode
+    is kept when the state after its last recorded action is still solved (else its seed is listed as
+    failed). `None`: all `max_steps` frames, judged after the last one.
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
     if end_after_success is not None and end_after_success < 0:
@@ -230,7 +231,7 @@ def collect(
                 success = info["is_success"]
                 if success and solved_at is None:
                     solved_at = t + 1  # the observation after this step is solved
-            # Fetch's success is judged at the episode's end (the object must rest at the goal).
+            # Kept when the state after the last recorded action is solved (Fetch judges success per step).
             if success or max_steps < 50:
                 ds.save_episode()
                 kept.append(s)

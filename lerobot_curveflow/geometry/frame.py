@@ -11,11 +11,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 from torch import Tensor
 
 from lerobot_curveflow.geometry.layout import LayoutSlice, from_canonical, position_mask, to_canonical
+
+
+@lru_cache(maxsize=64)
+def _units(layout: tuple[LayoutSlice, ...], scale: float) -> Tensor:
+    """(D,) float64: ``scale`` on position slices, 1 elsewhere (the length unit of each entry)."""
+    return torch.where(position_mask(layout), scale, 1.0).to(torch.float64)
 
 
 @dataclass
@@ -61,8 +68,7 @@ class CanonicalFrame:
 
     # --- layout vectors (state, actions) -------------------------------------------------------------
     def _unit(self, layout: Sequence[LayoutSlice], like: Tensor) -> Tensor:
-        mask = position_mask(layout).to(device=like.device)
-        return torch.where(mask, self.scale, 1.0).to(like.dtype)
+        return _units(tuple(layout), self.scale).to(device=like.device, dtype=like.dtype)
 
     def to_canonical(self, x: Tensor, layout: Sequence[LayoutSlice]) -> Tensor:
         """x (B, ..., D) in the base frame -> canonical (eq. 13); position slices also ``/ scale``."""

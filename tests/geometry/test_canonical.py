@@ -184,3 +184,17 @@ def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episod
                 torch.testing.assert_close(rot[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(len(rot), 3))
         medians[name] = per_seed
     assert max(medians["policy"]) < min(medians["paper"]), medians
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_r1_starts_as_the_mean_of_the_cloud_about_the_origin(seed):
+    """The head's initialisation: r1 = mean(x - o) + a small learned part, so an untrained frame is as
+    steady as that mean (a large vector when the origin is not the centroid)."""
+    gen = torch.Generator().manual_seed(seed)
+    net = _net(seed=seed, network="pointnet")
+    x = _cloud(4, 64, gen) + torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    o = torch.zeros(4, 3, dtype=torch.float64)  # the origin 1 unit below the cloud
+    r = net.vectors(x - o[:, None])
+    mean = (x - o[:, None]).mean(1)
+    cos = torch.nn.functional.cosine_similarity(r[:, 0], mean, dim=-1)
+    assert (cos > 0.95).all(), cos
