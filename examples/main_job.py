@@ -35,7 +35,6 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 REDUCED_NUM_POINTS = 256
 REDUCED_POLICY = [
     "--policy.down_dims=[64,128,256]",
-    "--policy.encoder_type=dp3",
     "--policy.dp3_channels=[32,64,128]",
     "--policy.encoder_num_layers=1",
     f"--policy.num_points={REDUCED_NUM_POINTS}",

@@ -9,7 +9,7 @@ Every ablation of the paper is a field of this one config, so it is a flag of th
 
 Where this departs from the paper (measured on Fetch Push on 2 CPU cores; README, Results): the frame is a
 yaw about gravity at the gripper, not a full rotation at the centroid; demonstrations end shortly after
-success; the main job uses the DP3-style encoder on the canonical points.
+success; the default encoder is the DP3-style one on the canonical points (the transformer is an option).
 """
 
 from dataclasses import dataclass, field
@@ -61,10 +61,11 @@ class CurveFlowConfig(PreTrainedConfig):
             frame (default: the latest frame, steadier on Fetch: README), and how many points of each cloud
             it sees (every (N // k)-th by distance from the origin: an equivariant, order-free subsample;
             default None: all).
-        encoder_type: "equivariant" (the paper's spatio-temporal transformer, eqs. 14-19) or "dp3" (per-point
-            MLP + max-pool per frame on the canonical points). Both are exactly equivariant through the
-            frame. The main job uses "dp3": at equal training wall-clock on 2 CPU cores it learned Push
-            better (README, Results).
+        encoder_type: "dp3" (default: per-point MLP + max-pool per frame on the canonical points) or
+            "equivariant" (the paper's spatio-temporal transformer, eqs. 14-19). Both are exactly equivariant
+            through the frame. At equal training wall-clock on 2 CPU cores (7 min, main job's sizes, Push,
+            50 seeds) the DP3-style encoder reached 66% and the transformer 44%: a DP3-style step costs
+            ~0.17 s, a transformer step ~0.7 s (results/README.md).
         encoder_point_coords: the transformer's scalar channel also gets the canonical coordinates, so that
             where the block is relative to gripper and goal survives pooling.
         flow_schedule: "curved" (learnable a(t), b(t), eq. 20-21) or "linear" (rectified flow, eq. 6).
@@ -104,7 +105,7 @@ class CurveFlowConfig(PreTrainedConfig):
     position_scale: float = 0.1
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
-    encoder_type: str = "equivariant"  # "equivariant" | "dp3"
+    encoder_type: str = "dp3"  # "dp3" (learned Push faster per minute on 2 CPU cores) | "equivariant"
     use_temporal: bool = True
     encoder_scalar_dim: int = 32
     encoder_vector_dim: int = 8

@@ -30,7 +30,7 @@ def test_defaults_follow_the_paper_where_it_is_specific():
     assert cfg.flow_schedule == "curved" and cfg.curvature_weight > 0
     assert cfg.use_canonical and cfg.use_temporal
     # Departures from the paper, measured (README, Results): a yaw frame about gravity at the gripper.
-    assert (cfg.canonical_group, cfg.canonical_origin) == ("so2", "state")
+    assert (cfg.canonical_group, cfg.canonical_origin, cfg.encoder_type) == ("so2", "state", "dp3")
     assert cfg.drop_n_last_frames == cfg.horizon - cfg.n_action_steps - cfg.n_obs_steps + 1
     opt = cfg.get_optimizer_preset()
     assert isinstance(opt, AdamWConfig) and opt.lr == cfg.optimizer_lr
