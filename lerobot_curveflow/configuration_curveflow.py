@@ -21,10 +21,13 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS, CANONICAL_NETWORKS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES
+from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 
 OBS_POINTS = "observation.points"
 OBS_STATE = "observation.state"
 ACTION = "action"
+# (B, A): the normalised action that holds the robot, added by the preprocessor for frames without a view.
+OBS_HOLD_ACTION = "observation.hold_action"
 
 # Fetch benchmark: state = gripper position, goal position, two finger joints; action = world-frame
 # delta xyz + gripper command.
@@ -74,6 +77,13 @@ class CurveFlowConfig(PreTrainedConfig):
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
             ema_warmup_steps updates.
+        max_empty_frames: with depth inputs, a live frame with no point in the crop box (marked by the
+            preprocessor) makes ``select_action`` return ``hold_action``; this many in a row raise
+            ``EmptyViewError``, which ends a rollout (0 or 1: the first one does). In training a marked
+            sample is an error.
+        hold_action: the action that holds the robot: "zero" (delta actions), "state" (absolute targets:
+            the first action_dim values of the state) or "auto" (from the layouts, see
+            ``geometry.layout.resolve_hold_action``).
     """
 
     # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
@@ -103,6 +113,8 @@ class CurveFlowConfig(PreTrainedConfig):
     canonical_window: bool = False  # every frame of the window defines the rotation (False: the latest)
     canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1
+    max_empty_frames: int = 10
+    hold_action: str = "auto"  # "auto" | "zero" | "state"
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
     encoder_type: str = "dp3"  # "dp3" (learned Push faster per minute on 2 CPU cores) | "equivariant"
@@ -159,6 +171,7 @@ class CurveFlowConfig(PreTrainedConfig):
             "canonical_network": CANONICAL_NETWORKS,
             "encoder_type": ENCODER_TYPES,
             "flow_schedule": ("curved", "linear"),
+            "hold_action": HOLD_ACTIONS,
             "solver": ("euler", "midpoint", "heun", "rk4"),
         }
         for name, allowed in choices.items():
@@ -177,6 +190,8 @@ class CurveFlowConfig(PreTrainedConfig):
                 f"`horizon` ({self.horizon}) must be a multiple of 2**(len(down_dims) - 1) = {factor} "
                 f"(down_dims={tuple(self.down_dims)})."
             )
+        if self.max_empty_frames < 0:
+            raise ValueError(f"`max_empty_frames` must be >= 0, got {self.max_empty_frames}.")
         if self.position_scale <= 0:
             raise ValueError(f"`position_scale` must be > 0, got {self.position_scale}.")
         if not 0.0 <= self.ema_decay < 1.0:
@@ -240,8 +255,11 @@ class CurveFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"'{OBS_POINTS}' must have shape (N, 3); the feature has shape {tuple(inputs[OBS_POINTS].shape)}."
             )
-        # Layouts must add up to the feature sizes (raises naming both numbers).
-        from lerobot_curveflow.geometry.layout import parse_layout
-
-        parse_layout(self.state_layout, size=int(inputs[OBS_STATE].shape[-1]), name="state_layout")
-        parse_layout(self.action_layout, size=int(outputs[ACTION].shape[-1]), name="action_layout")
+        # Layouts must add up to the feature sizes (raises naming both numbers) and say how to hold.
+        resolve_hold_action(
+            self.hold_action,
+            state_layout=self.state_layout,
+            action_layout=self.action_layout,
+            state_dim=int(inputs[OBS_STATE].shape[-1]),
+            action_dim=int(outputs[ACTION].shape[-1]),
+        )

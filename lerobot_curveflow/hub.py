@@ -48,7 +48,9 @@ def _config_rows(config: dict[str, Any]) -> list[str]:
 def _frame_words(config: dict[str, Any]) -> str:
     if not config.get("use_canonical", True):
         return "no rotation, a translation to the frame's origin"
-    group = {"so2": "a rotation about gravity", "se3": "a full rotation"}.get(config.get("canonical_group"), "a rotation")
+    group = {"so2": "a rotation about gravity", "se3": "a full rotation"}.get(
+        config.get("canonical_group"), "a rotation"
+    )
     origin = {"state": "the gripper (first position slice of the state)", "centroid": "the cloud's centroid"}
     return f"{group} at {origin.get(config.get('canonical_origin'), 'the frame origin')}"
 

@@ -14,6 +14,7 @@ Data flow for one observation window (paper Fig. 1):
 from __future__ import annotations
 
 import copy
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -23,10 +24,28 @@ from lerobot.policies.utils import populate_queues
 from torch import Tensor, nn
 
 from lerobot_curveflow import hub
-from lerobot_curveflow.configuration_curveflow import ACTION, OBS_POINTS, OBS_STATE, CurveFlowConfig
+from lerobot_curveflow.configuration_curveflow import (
+    ACTION,
+    OBS_HOLD_ACTION,
+    OBS_POINTS,
+    OBS_STATE,
+    CurveFlowConfig,
+)
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 from lerobot_curveflow.geometry.layout import parse_layout
+from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY, EmptyViewError
+
+logger = logging.getLogger(__name__)
+
+
+def _empty_rows(batch: dict[str, Tensor]) -> Tensor | None:
+    """(B,) bool: which samples the preprocessor marked as having an empty view (None: no marks)."""
+    empty = batch.get(POINTS_EMPTY_KEY)
+    if empty is None:
+        return None
+    empty = torch.as_tensor(empty, dtype=torch.bool)
+    return empty.reshape(empty.shape[0], -1).any(dim=1) if empty.ndim > 1 else empty.reshape(-1)
 
 
 def _check_finite(x: Tensor, key: str) -> None:
@@ -86,6 +105,7 @@ class CurveFlowModel(nn.Module):
             n_groups=config.n_groups,
             time_embed_dim=config.time_embed_dim,
         )
+
     def compute_loss(
         self,
         points: Tensor,
@@ -153,6 +173,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             OBS_STATE: deque(maxlen=self.config.n_obs_steps),
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
+        self._empty_streak: Tensor | None = None  # (B,) consecutive frames without a view
 
     def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key."""
@@ -190,6 +211,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Training loss (eq. 25) and a dict of plain floats (flow loss, curvature loss)."""
+        empty = _empty_rows(batch)
+        if empty is not None and bool(empty.any()):
+            raise ValueError(
+                f"'{POINTS_EMPTY_KEY}': sample(s) {torch.nonzero(empty).flatten().tolist()} of the batch have no "
+                "valid point after depth range and crop; training data must not hold empty views (the "
+                "collectors never write one): check the dataset's depth and the crop box."
+            )
         points, state = self._inputs(batch)
         if ACTION not in batch:
             raise KeyError(f"Training needs '{ACTION}' in the batch; found {sorted(batch)}.")
@@ -248,12 +276,74 @@ class CurveFlowPolicy(PreTrainedPolicy):
         for key in (OBS_POINTS, OBS_STATE):
             if key not in batch:
                 raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
+        empty = _empty_rows(batch)
+        if empty is not None:
+            self._count_empty_views(empty)
+            if bool(empty.any()):
+                return self._hold(batch, empty, noise=noise, generator=generator)
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
             chunk = self.predict_action_chunk(batch, noise=noise, generator=generator)
             start = self.config.n_obs_steps - 1
             self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    def _count_empty_views(self, empty: Tensor) -> None:
+        """Streaks of (B,) ``empty`` frames per row: log when one starts or ends; raise at max_empty_frames."""
+        empty = empty.cpu()
+        streak = self._empty_streak
+        if streak is None or streak.shape != empty.shape:
+            streak = torch.zeros(empty.shape, dtype=torch.long)
+        ended = (streak > 0) & ~empty
+        if bool(ended.any()):
+            logger.info("curveflow: the view is back after %s empty frame(s)", streak[ended].tolist())
+        started = empty & (streak == 0)
+        streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
+        self._empty_streak = streak
+        limit = self.config.max_empty_frames
+        if bool(started.any()) and limit > 0:
+            logger.warning(
+                "curveflow: no point inside the crop box in frame(s) of row(s) %s: the policy holds (sends "
+                "its hold action) until the view returns, and stops after %d such frames in a row "
+                "(--policy.max_empty_frames)",
+                torch.nonzero(started).flatten().tolist(),
+                limit,
+            )
+        if int(streak.max()) >= max(limit, 1):
+            raise EmptyViewError(
+                f"'{POINTS_EMPTY_KEY}': no point inside the crop box for {int(streak.max())} consecutive "
+                f"frames (max_empty_frames={limit}); stopping. Check the camera (covered, unplugged, pointed "
+                "away) and the crop box of the 'curveflow_depth_to_points' step (policy_preprocessor.json)."
+            )
+
+    def _hold(
+        self,
+        batch: dict[str, Tensor],
+        empty: Tensor,
+        *,
+        noise: Tensor | None,
+        generator: torch.Generator | None,
+    ) -> Tensor:
+        """An action (B, A) for a batch in which the (B,) ``empty`` frames had no point in the crop.
+
+        Those rows get the preprocessor's hold action (no motion built from a cloud that was not seen). If
+        every row is empty the observation window keeps the last real frames; otherwise the others act on
+        a fresh chunk (their window takes this frame, whose empty clouds the preprocessor filled with the
+        last valid ones). The action queue is cleared either way, so the next frame replans.
+        """
+        if OBS_HOLD_ACTION not in batch:
+            raise KeyError(
+                f"'{POINTS_EMPTY_KEY}' marks frame(s) {torch.nonzero(empty).flatten().tolist()} as empty but "
+                f"'{OBS_HOLD_ACTION}' is missing: run the batch through the policy's preprocessor."
+            )
+        hold = batch[OBS_HOLD_ACTION]
+        self._queues[ACTION].clear()
+        if bool(empty.all()):
+            return hold
+        self._queues = populate_queues(self._queues, batch)
+        chunk = self.predict_action_chunk(batch, noise=noise, generator=generator)
+        action = chunk[:, self.config.n_obs_steps - 1]
+        return torch.where(empty[:, None].to(action.device), hold.to(action), action)
 
     @torch.no_grad()
     def update(self) -> None:

@@ -36,8 +36,9 @@ from lerobot.processor import (
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-from lerobot_curveflow.configuration_curveflow import ACTION, OBS_STATE, CurveFlowConfig
-from lerobot_curveflow.geometry.layout import parse_layout
+from lerobot_curveflow.configuration_curveflow import ACTION, OBS_HOLD_ACTION, OBS_STATE, CurveFlowConfig
+from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
+from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 
 
 def _to_tensor(value: Any) -> torch.Tensor:
@@ -92,8 +93,16 @@ class CurveFlowNormalizerStep(ProcessorStep):
     stats: dict[str, dict[str, Any]] | None = None
     eps: float = 1e-4
     inverse: bool = False  # True: the unnormalizer of the postprocessor (acts on the action only)
+    hold_action: str = "auto"  # see geometry.layout.resolve_hold_action
 
     def __post_init__(self) -> None:
+        self._hold = resolve_hold_action(
+            self.hold_action,
+            state_layout=self.state_layout,
+            action_layout=self.action_layout,
+            state_dim=self.state_dim,
+            action_dim=self.action_dim,
+        )
         stats = self.stats or {}
         self._state = dict(
             zip(
@@ -132,6 +141,7 @@ class CurveFlowNormalizerStep(ProcessorStep):
             "action_dim": self.action_dim,
             "eps": self.eps,
             "inverse": self.inverse,
+            "hold_action": self.hold_action,
         }
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -161,6 +171,19 @@ class CurveFlowNormalizerStep(ProcessorStep):
         _check_last_dim(action, self.action_dim, ACTION)
         return self._apply(action, "action", inverse=True)
 
+    def hold(self, state: torch.Tensor) -> torch.Tensor:
+        """The normalised action (B, A) that keeps the robot where it is, from the raw state (B, [m,] S).
+
+        "zero": the action 0 (deltas); "state": the latest state's first A values (absolute targets).
+        """
+        _check_last_dim(state, self.state_dim, OBS_STATE)
+        latest = state if state.ndim <= 2 else state[:, -1]
+        if self._hold == "zero":
+            raw = torch.zeros(*latest.shape[:-1], self.action_dim, dtype=latest.dtype, device=latest.device)
+        else:
+            raw = latest[..., : self.action_dim]
+        return self.normalize_action(raw)
+
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         transition = transition.copy()
         action = transition.get(TransitionKey.ACTION)
@@ -171,7 +194,11 @@ class CurveFlowNormalizerStep(ProcessorStep):
         observation = transition.get(TransitionKey.OBSERVATION)
         if observation is not None and OBS_STATE in observation:
             observation = dict(observation)
-            observation[OBS_STATE] = self.normalize_state(torch.as_tensor(observation[OBS_STATE]))
+            state = torch.as_tensor(observation[OBS_STATE])
+            empty = observation.get(POINTS_EMPTY_KEY)
+            if empty is not None and bool(torch.as_tensor(empty).any()):
+                observation[OBS_HOLD_ACTION] = self.hold(state)
+            observation[OBS_STATE] = self.normalize_state(state)
             transition[TransitionKey.OBSERVATION] = observation
         if isinstance(action, torch.Tensor):
             transition[TransitionKey.ACTION] = self.normalize_action(action)
@@ -205,6 +232,7 @@ def make_curveflow_pre_post_processors(
         action_dim=action_dim,
         stats=dataset_stats,
         eps=config.scalar_norm_eps,
+        hold_action=config.hold_action,
     )
     features = {**config.input_features, **config.output_features}
     input_steps: list[ProcessorStep] = [

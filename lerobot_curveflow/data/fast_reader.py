@@ -166,7 +166,9 @@ def fast_get_item(reader, idx) -> dict:
             item[cam] = reader._image_transforms(item[cam])
     for key, stored_unit in reader._image_depth_units.items():
         if key in item and stored_unit is not None and stored_unit != reader._depth_output_unit:
-            item[key] = item[key] * MM_PER_METRE if stored_unit == DEPTH_METER_UNIT else item[key] / MM_PER_METRE
+            item[key] = (
+                item[key] * MM_PER_METRE if stored_unit == DEPTH_METER_UNIT else item[key] / MM_PER_METRE
+            )
     item["task"] = reader._meta.tasks.iloc[item["task_index"].item()].name
     return item
 

@@ -26,7 +26,9 @@ def lerobot_supported(what: str) -> bool:
     """True on ``SUPPORTED_LEROBOT``; otherwise logs that ``what`` is not installed and returns False."""
     have = version("lerobot")
     if have != SUPPORTED_LEROBOT:
-        logger.warning("curveflow: %s written for lerobot==%s, found %s; not installed", what, SUPPORTED_LEROBOT, have)
+        logger.warning(
+            "curveflow: %s written for lerobot==%s, found %s; not installed", what, SUPPORTED_LEROBOT, have
+        )
         return False
     return True
 
@@ -34,7 +36,11 @@ def lerobot_supported(what: str) -> bool:
 def warn_if_spawned_workers(env_var: str, what: str) -> None:
     """lerobot-train spawns DataLoader workers by default, and a spawned worker does not import plugins."""
     argv = " ".join(sys.argv)
-    if "lerobot-train" in argv and "--num_workers=0" not in argv and "multiprocessing_context=fork" not in argv:
+    if (
+        "lerobot-train" in argv
+        and "--num_workers=0" not in argv
+        and "multiprocessing_context=fork" not in argv
+    ):
         logger.warning(
             "curveflow: %s=1, but lerobot-train's DataLoader workers are spawned by default and a spawned "
             "worker does not load the %s; add --dataloader_multiprocessing_context=fork (or --num_workers=0)",

@@ -34,6 +34,7 @@ class CurveFlowFetchEnvConfig(EnvConfig):
     sector: str = "all"
     noise_std: float = 0.0
     drop_fraction: float = 0.0
+    blackout: bool = False
     perturb_every: int = 2
     perturb_phase: int = 1
     render_mode: str = "rgb_array"
@@ -74,6 +75,7 @@ class CurveFlowFetchEnvConfig(EnvConfig):
             "sector": self.sector,
             "noise_std": self.noise_std,
             "drop_fraction": self.drop_fraction,
+            "blackout": self.blackout,
             "perturb_every": self.perturb_every,
             "perturb_phase": self.perturb_phase,
             "render_mode": self.render_mode,

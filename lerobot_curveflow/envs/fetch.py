@@ -15,11 +15,21 @@ Variants: `sector` ("all" | "train" | "test") places object and goal in disjoint
 about the table centre; `camera_orbit_deg` orbits the depth camera about the vertical axis through the
 table centre (clouds stay in the world frame, occlusion changes); `noise_std` / `drop_fraction` perturb
 one frame out of every `perturb_every` (with a window of 2 frames and perturb_every=2, every window the
-policy sees holds exactly one perturbed frame, as in the paper's Table III).
+policy sees holds exactly one perturbed frame, as in the paper's Table III); `blackout` makes the camera
+see nothing (depth all 0) on those frames, a fault test for the bad-frame handling below.
+
+Bad frames never end an episode. A frame with no point inside the crop box (the block pushed off the
+table and the gripper out of the box, or a failed render: one retry with a new renderer first) repeats
+the episode's last valid cloud, or, on the first frame, a cloud of N copies of the gripper position;
+NaN/inf depth pixels count as holes. `info` carries `empty_view` (this frame) and `empty_view_frames`
+(this episode so far); `frame_faults` counts over the env's life and `close()` logs them. Success stays
+the simulator's: the block is where it is whatever the camera saw, so such an episode succeeds or fails
+on the physics (the counts tell how often the policy acted on a repeated view).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -28,6 +38,9 @@ import numpy as np
 
 from lerobot_curveflow.pointcloud.depth import CameraSpec, mujoco_camera_to_base, mujoco_intrinsics
 from lerobot_curveflow.pointcloud.processor import DepthToPointsStep
+from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
+
+logger = logging.getLogger(__name__)
 
 TASKS = {"push": "FetchPush-v4", "pick_and_place": "FetchPickAndPlace-v4", "reach": "FetchReach-v4"}
 TASK_STRINGS = {
@@ -69,6 +82,7 @@ class FetchPointCloudEnv(gym.Env):
         sector: str = "all",
         noise_std: float = 0.0,
         drop_fraction: float = 0.0,
+        blackout: bool = False,
         perturb_every: int = 2,
         perturb_phase: int = 1,
         render_mode: str | None = "rgb_array",
@@ -86,6 +100,7 @@ class FetchPointCloudEnv(gym.Env):
         self.sector = sector
         self.noise_std = float(noise_std)
         self.drop_fraction = float(drop_fraction)
+        self.blackout = bool(blackout)
         self.perturb_every = max(int(perturb_every), 1)
         self.perturb_phase = int(perturb_phase)
         self.render_mode = render_mode
@@ -112,6 +127,14 @@ class FetchPointCloudEnv(gym.Env):
         self._step_count = 0
         self._last_raw: dict[str, Any] = {}
         self.last_depth: np.ndarray | None = None
+        self._last_cloud: np.ndarray | None = None
+        self._empty_streak = 0
+        self._episode_empty = 0
+        self._reset_empty = False
+        self._frames = 0
+        self._episodes = 0
+        self._frame_faults = {"empty_view": 0, "render_failed": 0, "nonfinite_pixels": 0}
+        self._faults_logged = False
 
         spaces = {
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64),
@@ -217,26 +240,79 @@ class FetchPointCloudEnv(gym.Env):
         self._mj.mj_forward(self.model, self.data)
 
     # ---------- gym API ----------
+    def _render_depth_or_none(self) -> np.ndarray | None:
+        """The depth image; after a renderer error, one retry with a new renderer, then None (logged)."""
+        for attempt in (0, 1):
+            try:
+                return self.render_depth()
+            except Exception as e:  # a renderer hiccup (e.g. a lost EGL context) must not end the run
+                self._frame_faults["render_failed"] += attempt
+                logger.warning(
+                    "curveflow_fetch: depth render failed (%s: %s)%s",
+                    type(e).__name__,
+                    e,
+                    "; retrying with a new renderer" if attempt == 0 else "; this frame has no view",
+                )
+                if self._depth_renderer is not None:
+                    try:
+                        self._depth_renderer.close()
+                    except Exception:  # already broken
+                        pass
+                self._depth_renderer = None
+        return None
+
+    def _points_from_view(self, state: np.ndarray) -> np.ndarray:
+        """The frame's cloud (N, 3); never raises on a bad frame (see "Bad frames" in the module docstring)."""
+        depth = self._render_depth_or_none()
+        if depth is not None and self.blackout and self._perturbed_frame():
+            depth = np.zeros_like(depth)
+        self.last_depth = depth
+        cloud = None
+        if depth is not None:
+            nonfinite = int(np.size(depth) - np.count_nonzero(np.isfinite(depth)))
+            if nonfinite:
+                self._frame_faults["nonfinite_pixels"] += nonfinite
+                depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)  # holes
+            key = self._points_step.camera_keys[0]
+            try:
+                cloud = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
+            except EmptyPointCloudError:
+                cloud = None
+        if cloud is not None:
+            self._last_cloud = cloud
+            self._empty_streak = 0
+            return cloud
+        self._episode_empty += 1
+        if self._episode_empty == 1:  # once per episode; close() logs the totals
+            logger.warning(
+                "curveflow_fetch: no point inside the crop box at step %d of the episode (%s); the observation "
+                "repeats the %s until the view returns (counted in info['empty_view_frames'])",
+                self._step_count,
+                "render failed" if depth is None else "nothing in view",
+                "last valid cloud" if self._last_cloud is not None else "gripper position",
+            )
+        self._empty_streak += 1
+        if self._last_cloud is not None:
+            return self._last_cloud
+        return np.repeat(state[None, 0:3], self.num_points, axis=0).astype(np.float32)
+
     def _observe(self) -> dict[str, np.ndarray]:
         raw = self._env._get_obs()
         self._last_raw = raw
         o = raw["observation"]
         fingers = o[9:11] if self._env.has_object else o[3:5]  # Reach's vector has no object block
         state = np.concatenate([o[0:3], raw["desired_goal"], fingers]).astype(np.float64)
-        depth = self.render_depth()
-        self.last_depth = depth
-        key = self._points_step.camera_keys[0]
-        points = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
-        points = self._perturb(points)
+        points = self._perturb(self._points_from_view(state))
         out = {"agent_pos": state, "points": points.astype(np.float32)}
         if self.has_object:
             out["environment_state"] = np.concatenate([o[3:6], o[11:14]]).astype(np.float64)
         return out
 
+    def _perturbed_frame(self) -> bool:
+        return self._step_count % self.perturb_every == self.perturb_phase % self.perturb_every
+
     def _perturb(self, points: np.ndarray) -> np.ndarray:
-        if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or (
-            self._step_count % self.perturb_every != self.perturb_phase % self.perturb_every
-        ):
+        if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or not self._perturbed_frame():
             return points
         rng = self.np_random
         if self.drop_fraction > 0.0:
@@ -250,12 +326,33 @@ class FetchPointCloudEnv(gym.Env):
         """The underlying Fetch observation dict (object pose etc.), for scripted experts only."""
         return self._last_raw
 
+    def _info(self, success: bool) -> dict[str, Any]:
+        return {
+            "is_success": success,
+            "empty_view": self._empty_streak > 0,
+            "empty_view_frames": self._episode_empty,
+        }
+
+    @property
+    def frame_faults(self) -> dict[str, int]:
+        """Counts over this env's life: frames, empty views, failed renders, NaN/inf depth pixels.
+
+        Frames and episodes count episodes that took at least one step (a vector env's automatic reset
+        after the last step is not an episode); renders and pixels count every observation.
+        """
+        return {"frames": self._frames, "episodes": self._episodes, **self._frame_faults}
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._env.reset(seed=seed)
         self._apply_sector()
         self._step_count = 0
-        return self._observe(), {"is_success": False}
+        self._last_cloud = None
+        self._empty_streak = 0
+        self._episode_empty = 0
+        obs = self._observe()
+        self._reset_empty = self._empty_streak > 0
+        return obs, self._info(False)
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -263,11 +360,32 @@ class FetchPointCloudEnv(gym.Env):
             raise ValueError(f"action must be a finite (4,) vector, got shape {action.shape}")
         _, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
         self._step_count += 1
+        if self._step_count == 1:  # the episode's first step: its reset frame counts now
+            self._episodes += 1
+            self._frames += 1
+            self._frame_faults["empty_view"] += int(self._reset_empty)
         obs = self._observe()
+        self._frames += 1
+        self._frame_faults["empty_view"] += int(self._empty_streak > 0)
         success = bool(info.get("is_success", 0.0) > 0.5)
-        return obs, float(reward), False, False, {"is_success": success}
+        return obs, float(reward), False, False, self._info(success)
 
     def close(self):
+        faults = self.frame_faults
+        if faults["frames"] and not self._faults_logged:
+            self._faults_logged = True
+            bad = any(faults[k] for k in self._frame_faults)
+            logger.log(
+                logging.WARNING if bad else logging.INFO,
+                "curveflow_fetch (%s): %d of %d frames in %d episode(s) had no point inside the crop box "
+                "(observation = last valid cloud); %d failed depth render(s); %d NaN/inf depth pixel(s)",
+                self.task,
+                faults["empty_view"],
+                faults["frames"],
+                faults["episodes"],
+                faults["render_failed"],
+                faults["nonfinite_pixels"],
+            )
         for r in (self._depth_renderer, self._rgb_renderer):
             if r is not None:
                 r.close()

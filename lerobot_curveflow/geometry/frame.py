@@ -63,7 +63,9 @@ class CanonicalFrame:
     def points_from_canonical(self, points_cn: Tensor) -> Tensor:
         """Exact inverse of :meth:`points_to_canonical`: ``R (scale x) + o``."""
         flat = points_cn.reshape(self.batch_size, -1, 3) * self.scale
-        out = flat @ self.rotation.to(points_cn.dtype).transpose(-1, -2) + self.origin.to(points_cn.dtype).unsqueeze(1)
+        out = flat @ self.rotation.to(points_cn.dtype).transpose(-1, -2) + self.origin.to(
+            points_cn.dtype
+        ).unsqueeze(1)
         return out.reshape(points_cn.shape)
 
     # --- layout vectors (state, actions) -------------------------------------------------------------

@@ -131,3 +131,43 @@ def position_mask(layout: Sequence[LayoutSlice], *, dtype: torch.dtype = torch.b
         if sl.kind == "position":
             mask[sl.start : sl.stop] = True
     return mask.to(dtype)
+
+
+HOLD_ACTIONS = ("auto", "zero", "state")
+
+
+def resolve_hold_action(
+    hold: str, *, state_layout: Sequence[str], action_layout: Sequence[str], state_dim: int, action_dim: int
+) -> str:
+    """Which action keeps the robot where it is (sent on a frame without a view): "zero" or "state".
+
+    "zero": every component 0, for delta actions (Fetch: delta xyz and a relative gripper command).
+    "state": the first ``action_dim`` values of the latest state, for absolute targets whose state starts
+    with the same quantities (Kinova: tool pose and gripper opening). "auto" picks "state" when the state
+    layout starts with the action layout and the action holds a position or rotation6d slice (absolute
+    pose targets), "zero" when the action holds neither, and raises otherwise (say which).
+    """
+    if hold not in HOLD_ACTIONS:
+        raise ValueError(f"hold_action must be one of {HOLD_ACTIONS}, got {hold!r}")
+    state = parse_layout(state_layout, size=state_dim, name="state_layout")
+    action = parse_layout(action_layout, size=action_dim, name="action_layout")
+    prefix = len(state) >= len(action) and all(
+        (s.kind, s.size) == (a.kind, a.size) for s, a in zip(state, action, strict=False)
+    )
+    absolute = any(a.kind in ("position", "rotation6d") for a in action)
+    if hold == "state" and not prefix:
+        raise ValueError(
+            f"hold_action='state' needs the state layout {list(state_layout)} to start with the action "
+            f"layout {list(action_layout)}"
+        )
+    if hold != "auto":
+        return hold
+    if absolute and prefix:
+        return "state"
+    if not absolute:
+        return "zero"
+    raise ValueError(
+        f"hold_action='auto' cannot tell how to hold: the action layout {list(action_layout)} has absolute "
+        f"targets but the state layout {list(state_layout)} does not start with it; set hold_action "
+        "('zero' or 'state')"
+    )

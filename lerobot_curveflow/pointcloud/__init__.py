@@ -9,10 +9,11 @@ from .depth import (
     mujoco_camera_to_base,
     mujoco_intrinsics,
 )
-from .sampling import fps_numpy, fps_torch, sample_fixed, sample_fixed_ragged
+from .sampling import EmptyPointCloudError, fps_numpy, fps_torch, sample_fixed, sample_fixed_ragged
 
 __all__ = [
     "CameraSpec",
+    "EmptyPointCloudError",
     "backproject",
     "backproject_valid",
     "crop_mask",

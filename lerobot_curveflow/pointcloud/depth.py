@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 _OPENCV_FROM_MUJOCO = np.diag([1.0, -1.0, -1.0])
+NONFINITE_MODES = ("error", "invalid")
 
 
 @dataclass
@@ -62,6 +63,10 @@ class CameraSpec:
             raise ValueError(f"Camera '{self.key}': fx, fy and depth_scale must be positive")
         if self.height <= 0 or self.width <= 0:
             raise ValueError(f"Camera '{self.key}': height/width must be positive")
+        if not 0.0 <= self.min_depth < self.max_depth:
+            raise ValueError(
+                f"Camera '{self.key}': need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,17 +94,26 @@ def mujoco_camera_to_base(*, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.n
     return T
 
 
-def _check_depth(depth: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
-    """Depth (B, H, W) in metres as float32/float64, after the shape and finiteness checks."""
+def _check_depth(depth: torch.Tensor, camera: CameraSpec, *, nonfinite: str = "error") -> torch.Tensor:
+    """Depth (B, H, W) in metres as float32/float64, after the shape and finiteness checks.
+
+    nonfinite: "error" raises on a NaN/inf pixel (naming the camera key); "invalid" sets such pixels to 0,
+    which every camera treats as a hole (min_depth >= 0), as sensors that mark holes with NaN intend.
+    """
     if depth.ndim != 3 or tuple(depth.shape[-2:]) != (camera.height, camera.width):
         raise ValueError(
             f"'{camera.key}': expected depth of shape (B, {camera.height}, {camera.width}), "
             f"got {tuple(depth.shape)}"
         )
-    if not torch.isfinite(depth).all():
-        raise ValueError(f"'{camera.key}': depth contains NaN or inf values")
+    if nonfinite not in NONFINITE_MODES:
+        raise ValueError(f"nonfinite must be one of {NONFINITE_MODES}, got '{nonfinite}'")
     dtype = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
-    return depth.to(dtype) * camera.depth_scale
+    depth = depth.to(dtype)
+    if depth.is_floating_point() and not torch.isfinite(depth).all():
+        if nonfinite == "error":
+            raise ValueError(f"'{camera.key}': depth contains NaN or inf values")
+        depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+    return depth * camera.depth_scale
 
 
 def _pixels_to_base(*, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
@@ -116,12 +130,15 @@ def _pixels_to_base(*, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, camera
     )
 
 
-def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+def backproject(
+    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Back-project depth (B, H, W) in stored units to base-frame points (B, H*W, 3) and a validity mask (B, H*W).
 
-    Raises on NaN/inf depth (naming the camera key); invalid pixels (holes, far plane) are masked out.
+    NaN/inf depth raises (naming the camera key) or, with nonfinite="invalid", counts as a hole; invalid
+    pixels (holes, far plane) are masked out.
     """
-    d = _check_depth(depth, camera)
+    d = _check_depth(depth, camera, nonfinite=nonfinite)
     B, H, W = d.shape
     v, u = torch.meshgrid(
         torch.arange(H, device=d.device, dtype=d.dtype),
@@ -134,13 +151,15 @@ def backproject(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tenso
     return points, valid
 
 
-def backproject_valid(*, depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+def backproject_valid(
+    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Base-frame points (M, 3) of only the valid pixels of depth (B, H, W), and each one's image index (M,).
 
     The same points as `backproject(...)[0][valid]`, bit for bit, in the same order (image, then row-major
     pixel), without computing the invalid pixels: cheaper when most of an image is masked or far.
     """
-    d = _check_depth(depth, camera)
+    d = _check_depth(depth, camera, nonfinite=nonfinite)
     B, H, W = d.shape
     flat = d.reshape(B, H * W)
     image, pixel = torch.nonzero((flat > camera.min_depth) & (flat < camera.max_depth), as_tuple=True)

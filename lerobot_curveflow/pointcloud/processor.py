@@ -25,7 +25,15 @@ from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRe
 from .depth import CameraSpec, backproject, backproject_valid, crop_mask
 from .sampling import sample_fixed, sample_fixed_ragged
 
+
+class EmptyViewError(RuntimeError):
+    """Live frames had no point in the crop box for ``max_empty_frames`` in a row (raised by the policy)."""
+
+
 POINTS_KEY = "observation.points"
+# (*lead,) bool: which clouds of the batch had no point after the depth range and crop.
+POINTS_EMPTY_KEY = "observation.points_empty"
+ON_EMPTY = ("mark", "error")
 DATASET_POINTCLOUD_META = "meta/curveflow_pointcloud.json"
 STEP_NAME = "curveflow_depth_to_points"
 
@@ -40,6 +48,11 @@ class DepthToPointsStep(ObservationProcessorStep):
     plane_z: support-plane height; points with z <= plane_z are removed (None: keep).
     If no camera key is in the observation but `points_key` is, the observation passes through unchanged.
     drop_depth: remove the depth keys from the observation after conversion.
+    on_empty: what a cloud with no point after the depth range and crop does (a covered camera, everything
+        outside the box). "mark" (live frames): it becomes its row's last valid cloud (zeros if none yet),
+        ``observation.points_empty`` (*lead,) bool marks it, and NaN/inf depth pixels count as holes; the
+        policy then holds at inference (and stops after ``max_empty_frames`` in a row) and refuses marked
+        samples in training. "error": raise :class:`EmptyPointCloudError`, as collection does.
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -49,6 +62,7 @@ class DepthToPointsStep(ObservationProcessorStep):
     num_points: int = 512
     points_key: str = POINTS_KEY
     drop_depth: bool = True
+    on_empty: str = "mark"
 
     def __post_init__(self):
         if not self.cameras:
@@ -58,6 +72,9 @@ class DepthToPointsStep(ObservationProcessorStep):
         self.cameras = [s.to_dict() for s in specs]
         if self.num_points <= 0:
             raise ValueError(f"{STEP_NAME}: num_points must be positive, got {self.num_points}")
+        if self.on_empty not in ON_EMPTY:
+            raise ValueError(f"{STEP_NAME}: on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
+        self.reset()
         for name in ("crop_min", "crop_max"):
             box = getattr(self, name)
             if box is not None:
@@ -75,7 +92,23 @@ class DepthToPointsStep(ObservationProcessorStep):
         On the CPU only the valid pixels are back-projected and cropped (ragged, with each point's cloud
         index); on a GPU the dense images go to the vectorised FPS. Both crop the same points; the FPS start
         differs (see `sampling.fps_numpy`), so the two paths sample different, equally valid subsets.
+        Raises :class:`EmptyPointCloudError` (naming the camera keys) when a cloud has no point and
+        ValueError on NaN/inf depth: what collection and training want.
         """
+        points, _ = self._fuse_and_sample(depths, allow_empty=False, nonfinite="error")
+        return points
+
+    def points_and_empty(self, depths: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like `points_from_depth`, for live frames: (points (*lead, N, 3), empty (*lead,) bool).
+
+        A cloud with no point after the depth range and crop is all zeros with ``empty`` True instead of an
+        error; NaN/inf depth pixels count as holes.
+        """
+        return self._fuse_and_sample(depths, allow_empty=True, nonfinite="invalid")
+
+    def _fuse_and_sample(
+        self, depths: dict[str, torch.Tensor], *, allow_empty: bool, nonfinite: str
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         lead: tuple[int, ...] | None = None
         device: torch.device | None = None
         all_pts, all_index = (
@@ -103,7 +136,8 @@ class DepthToPointsStep(ObservationProcessorStep):
             elif d.device != device:
                 raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
-            pts, index = (backproject_valid if device.type == "cpu" else backproject)(depth=d, camera=spec)
+            backproject_fn = backproject_valid if device.type == "cpu" else backproject
+            pts, index = backproject_fn(depth=d, camera=spec, nonfinite=nonfinite)
             keep = crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
             if device.type == "cpu":
                 pts, index = pts[keep], index[keep]
@@ -112,18 +146,41 @@ class DepthToPointsStep(ObservationProcessorStep):
             all_pts.append(pts)
             all_index.append(index)
         key = ",".join(self.camera_keys)
+        num_clouds = math.prod(lead)
         if device.type == "cpu":
             pts, cloud = torch.cat(all_pts), torch.cat(all_index)
             if len(all_pts) > 1:  # one cloud's points together, each camera's in its own order (stable)
                 order = torch.sort(cloud, stable=True).indices
                 pts, cloud = pts[order], cloud[order]
-            out = sample_fixed_ragged(
-                points=pts, cloud=cloud, num_clouds=math.prod(lead), num_points=self.num_points, key=key
-            )
+            empty = torch.bincount(cloud, minlength=num_clouds) == 0
         else:
             pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_index, dim=1)
-            out = sample_fixed(points=pts, valid=valid, num_points=self.num_points, key=key)
-        return out.to(torch.float32).reshape(*lead, self.num_points, 3)
+            empty = ~valid.any(dim=1)
+        out = torch.zeros(num_clouds, self.num_points, 3, dtype=pts.dtype, device=pts.device)
+        full = ~empty
+        if allow_empty and not bool(full.any()):
+            pass  # nothing to sample: every cloud is empty
+        elif device.type == "cpu":
+            if allow_empty and bool(empty.any()):  # renumber the non-empty clouds 0, 1, ...
+                cloud = (torch.cumsum(full, 0) - 1)[cloud]
+            out[full if allow_empty else slice(None)] = sample_fixed_ragged(
+                points=pts,
+                cloud=cloud,
+                num_clouds=int(full.sum()) if allow_empty else num_clouds,
+                num_points=self.num_points,
+                key=key,
+            )
+        else:
+            rows = full if allow_empty else slice(None)
+            out[rows] = sample_fixed(points=pts[rows], valid=valid[rows], num_points=self.num_points, key=key)
+        return (
+            out.to(torch.float32).reshape(*lead, self.num_points, 3),
+            empty.to(device).reshape(lead),
+        )
+
+    def reset(self) -> None:
+        """Forget the last valid clouds (a new episode or rollout)."""
+        self._last_points = None
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         present = [k for k in self.camera_keys if k in observation]
@@ -138,12 +195,33 @@ class DepthToPointsStep(ObservationProcessorStep):
         if missing:
             raise KeyError(f"{STEP_NAME}: depth key(s) {missing} missing from the observation")
         observation = dict(observation)
+        depths = {k: observation[k] for k in present}
         device = torch.as_tensor(observation[present[0]]).device
-        observation[self.points_key] = self.points_from_depth({k: observation[k] for k in present}).to(device)
+        if self.on_empty == "error":
+            points = self.points_from_depth(depths)
+            empty = torch.zeros(points.shape[:-2], dtype=torch.bool)
+        else:
+            points, empty = self.points_and_empty(depths)
+            points = self._fill_empty(points, empty)
+        observation[self.points_key] = points.to(device)
+        observation[POINTS_EMPTY_KEY] = empty.to(device)
         if self.drop_depth:
             for k in present:
                 observation.pop(k)
         return observation
+
+    def _fill_empty(self, points: torch.Tensor, empty: torch.Tensor) -> torch.Tensor:
+        """Each empty cloud (*lead, N, 3) becomes the last valid cloud of its row (zeros if none yet).
+
+        The filled cloud keeps the batch's shape and the policy's observation window real; the policy
+        itself acts on the mark, not on the filled cloud (it holds).
+        """
+        if self._last_points is None or self._last_points.shape != points.shape:
+            self._last_points = torch.zeros_like(points)
+        last = self._last_points.to(points.device)
+        points = torch.where(empty[..., None, None].to(points.device), last, points)
+        self._last_points = points.detach().clone()
+        return points
 
     def _resample_points(self, observation: dict[str, Any]) -> dict[str, Any]:
         """A cloud given directly (e.g. by the env) with another N is brought to ``num_points``.
@@ -176,6 +254,7 @@ class DepthToPointsStep(ObservationProcessorStep):
             "num_points": self.num_points,
             "points_key": self.points_key,
             "drop_depth": self.drop_depth,
+            "on_empty": self.on_empty,
         }
 
     def transform_features(

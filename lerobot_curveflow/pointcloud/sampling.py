@@ -14,6 +14,26 @@ import numpy as np
 import torch
 
 
+class EmptyPointCloudError(ValueError):
+    """A cloud has no valid point after the depth range and the crop (the message names the key)."""
+
+    def __init__(self, message: str, *, key: str, empty: list[int]):
+        super().__init__(message)
+        self.key = key
+        self.empty = empty
+
+
+def _raise_if_empty(counts: torch.Tensor, key: str) -> None:
+    """Raise :class:`EmptyPointCloudError` naming ``key`` when any of the (B,) per-cloud counts is 0."""
+    empty = torch.nonzero(counts == 0).flatten().tolist()
+    if empty:
+        raise EmptyPointCloudError(
+            f"'{key}': no valid point after depth range and crop in cloud(s) {empty} of the batch",
+            key=key,
+            empty=empty,
+        )
+
+
 def cyclic_pad_indices(*, num_valid: int, num_points: int) -> np.ndarray:
     """Indices (num_points,) 0, 1, ..., num_valid - 1, 0, 1, ... that pad a list of num_valid entries."""
     if num_valid <= 0:
@@ -72,19 +92,14 @@ def sample_fixed(
     """Fixed-size clouds (B, num_points, 3) from points (B, P, 3) with validity mask (B, P).
 
     CPU tensors use fpsample per cloud; CUDA tensors use the vectorised torch FPS. Raises, naming `key`,
-    when a cloud has no valid point.
+    when a cloud has no valid point (:class:`EmptyPointCloudError`).
     """
     if points.ndim != 3 or points.shape[-1] != 3 or valid.shape != points.shape[:2]:
         raise ValueError(
             f"'{key}': expected points (B, P, 3) and mask (B, P), got {tuple(points.shape)}, "
             f"{tuple(valid.shape)}"
         )
-    n_valid = valid.sum(dim=1)
-    empty = torch.nonzero(n_valid == 0).flatten().tolist()
-    if empty:
-        raise ValueError(
-            f"'{key}': no valid point after depth range and crop in cloud(s) {empty} of the batch"
-        )
+    _raise_if_empty(valid.sum(dim=1), key)
     if points.device.type == "cpu":
         out = torch.empty(points.shape[0], num_points, 3, dtype=points.dtype)
         pts_np = points.detach().numpy()
@@ -112,11 +127,7 @@ def sample_fixed_ragged(
             f"{tuple(cloud.shape)}"
         )
     counts = torch.bincount(cloud, minlength=num_clouds)
-    empty = torch.nonzero(counts == 0).flatten().tolist()
-    if empty:
-        raise ValueError(
-            f"'{key}': no valid point after depth range and crop in cloud(s) {empty} of the batch"
-        )
+    _raise_if_empty(counts, key)
     pts_np = points.detach().numpy()
     out = torch.empty(num_clouds, num_points, 3, dtype=points.dtype)
     start = 0

@@ -272,8 +272,12 @@ def test_environment_state_is_the_blocks_pose(tiny):
         obs, _ = env.reset(seed=0)
         for t in range(5):
             row = ds.hf_dataset[t]
-            want = np.concatenate([env.privileged_obs()["observation"][3:6], env.privileged_obs()["observation"][11:14]])
-            np.testing.assert_array_equal(row["observation.environment_state"].numpy(), want.astype(np.float32))
+            want = np.concatenate(
+                [env.privileged_obs()["observation"][3:6], env.privileged_obs()["observation"][11:14]]
+            )
+            np.testing.assert_array_equal(
+                row["observation.environment_state"].numpy(), want.astype(np.float32)
+            )
             np.testing.assert_array_equal(obs["environment_state"], want)
             obs, *_ = env.step(row["action"].numpy())
     finally:

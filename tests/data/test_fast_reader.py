@@ -76,7 +76,9 @@ def test_datasets_without_curveflow_depth_keep_their_keys(tmp_path, restore):
     root = tmp_path / "points"
     make_tiny_dataset(root, layout="points", episodes=1, max_steps=6)
     ds = LeRobotDataset(
-        "local/x", root=root, delta_timestamps={"observation.points": [-1 / FPS, 0.0], "action": [0.0, 1 / FPS]}
+        "local/x",
+        root=root,
+        delta_timestamps={"observation.points": [-1 / FPS, 0.0], "action": [0.0, 1 / FPS]},
     )
     stock = [ds[i] for i in range(len(ds))]
     fast_reader.install()

@@ -27,7 +27,8 @@ def _cube_surface_error(e: FetchPointCloudEnv, points: np.ndarray) -> tuple[int,
 
 def test_spaces_and_observation(env):
     obs, info = env.reset(seed=3)
-    assert env.observation_space.contains(obs) and info == {"is_success": False}
+    assert env.observation_space.contains(obs)
+    assert info == {"is_success": False, "empty_view": False, "empty_view_frames": 0}
     assert obs["points"].shape == (256, 3) and obs["points"].dtype == np.float32
     raw = env.privileged_obs()
     np.testing.assert_allclose(obs["agent_pos"][:3], raw["observation"][:3])
@@ -177,3 +178,87 @@ def test_mocap_crosshair_is_not_in_the_depth(env):
     on_line = [np.linalg.norm(np.delete(rel, k, axis=1), axis=1) < 0.006 for k in (0, 1)]
     assert far.sum() > 100
     assert not np.any(far & np.any(on_line, axis=0))
+
+
+def _run_to_time_limit(e, *, steps=None):
+    """Zero actions until the TimeLimit ends the episode; returns (observations, infos)."""
+    obs, info = e.reset(seed=4)
+    observations, infos = [obs], [info]
+    while True:
+        obs, _, terminated, truncated, info = e.step(np.zeros(4))
+        observations.append(obs)
+        infos.append(info)
+        if terminated or truncated:
+            return observations, infos
+
+
+def test_a_blinded_camera_does_not_end_the_episode(caplog):
+    e = make_fetch_env(task="push", num_points=64, max_episode_steps=12)
+    inner = e.unwrapped
+    render = inner.render_depth
+    inner.render_depth = lambda: render() * (0.0 if inner._step_count >= 5 else 1.0)  # camera covered at 5
+    try:
+        with caplog.at_level("WARNING"):
+            observations, infos = _run_to_time_limit(e)
+            e.close()
+        assert len(observations) == 13  # ran to its time limit
+        assert [i["empty_view"] for i in infos] == [False] * 5 + [True] * 8
+        assert infos[-1]["empty_view_frames"] == 8
+        for obs in observations[5:]:  # the last valid cloud, not a made-up one
+            np.testing.assert_array_equal(obs["points"], observations[4]["points"])
+        assert inner.frame_faults["empty_view"] == 8 and inner.frame_faults["frames"] == 13
+        assert sum("no point inside the crop box at step 5" in r.message for r in caplog.records) == 1
+        assert any("8 of 13 frames in 1 episode(s)" in r.message for r in caplog.records)  # close()
+    finally:
+        e.close()
+
+
+def test_nothing_in_the_crop_from_the_first_frame_gives_the_gripper_cloud():
+    e = make_fetch_env(task="push", num_points=32, max_episode_steps=4)
+    step = e.unwrapped._points_step
+    step.crop_min, step.crop_max = [0.0, 0.0, 5.0], [1.0, 1.0, 6.0]  # a box above everything
+    try:
+        observations, infos = _run_to_time_limit(e)
+        assert len(observations) == 5 and infos[-1]["empty_view_frames"] == 5
+        grip = observations[0]["agent_pos"][:3].astype(np.float32)
+        np.testing.assert_array_equal(observations[0]["points"], np.repeat(grip[None], 32, axis=0))
+    finally:
+        e.close()
+
+
+def test_render_failures_and_nan_depth_are_survived():
+    e = make_fetch_env(task="push", num_points=64, max_episode_steps=6)
+    inner = e.unwrapped
+    render = inner.render_depth
+    calls = {"n": 0}
+
+    def flaky():
+        calls["n"] += 1
+        if calls["n"] == 3:  # one hiccup: the retry with a new renderer succeeds
+            raise RuntimeError("EGL context lost")
+        if inner._step_count >= 4:  # then the renderer is gone for good
+            raise RuntimeError("EGL context lost")
+        depth = render()
+        depth[:40, :40] = np.nan  # a NaN block: holes
+        return depth
+
+    inner.render_depth = flaky
+    try:
+        observations, infos = _run_to_time_limit(e)
+        assert len(observations) == 7
+        assert [i["empty_view"] for i in infos] == [False] * 4 + [True] * 3
+        assert all(np.isfinite(o["points"]).all() for o in observations)
+        faults = inner.frame_faults
+        assert faults["render_failed"] == 3 and faults["empty_view"] == 3
+        assert faults["nonfinite_pixels"] == 4 * 40 * 40
+    finally:
+        e.close()
+
+
+def test_blackout_variant_blinds_one_frame_in_two():
+    e = make_fetch_env(task="push", num_points=64, max_episode_steps=6, blackout=True)
+    try:
+        _, infos = _run_to_time_limit(e)
+        assert [i["empty_view"] for i in infos] == [False, True, False, True, False, True, False]
+    finally:
+        e.close()

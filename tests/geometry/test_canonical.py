@@ -181,7 +181,9 @@ def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episod
                 rot = enc.canonical_frame(pts, state).rotation
             per_seed.append(float(_step_angles(rot).median()))
             if name == "policy":
-                torch.testing.assert_close(rot[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(len(rot), 3))
+                torch.testing.assert_close(
+                    rot[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(len(rot), 3)
+                )
         medians[name] = per_seed
     assert max(medians["policy"]) < min(medians["paper"]), medians
 

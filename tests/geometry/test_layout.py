@@ -113,3 +113,21 @@ def test_float32_supported():
     rot = random_rotation(2, dtype=torch.float32)
     y = to_canonical(x, sl, rotation=rot, origin=torch.randn(2, 3))
     assert y.dtype == torch.float32
+
+
+def test_hold_action_follows_the_layouts():
+    from lerobot_curveflow.geometry.layout import resolve_hold_action
+
+    fetch = dict(state_layout=["position:3", "position:3", "scalar:2"], state_dim=8)
+    kinova = dict(state_layout=["position:3", "rotation6d:6", "scalar:1", "scalar:7"], state_dim=17)
+    pose = dict(action_layout=["position:3", "rotation6d:6", "scalar:1"], action_dim=10)
+    delta = dict(action_layout=["vector:3", "scalar:1"], action_dim=4)
+    assert resolve_hold_action("auto", **fetch, **delta) == "zero"
+    assert resolve_hold_action("auto", **kinova, **pose) == "state"
+    assert resolve_hold_action("zero", **kinova, **pose) == "zero"
+    with pytest.raises(ValueError, match="cannot tell how to hold"):  # absolute targets, state elsewhere
+        resolve_hold_action("auto", state_layout=["scalar:7", "position:3"], state_dim=10, **pose)
+    with pytest.raises(ValueError, match="start with the action layout"):
+        resolve_hold_action("state", **fetch, **delta)
+    with pytest.raises(ValueError, match="hold_action must be one of"):
+        resolve_hold_action("stop", **fetch, **delta)

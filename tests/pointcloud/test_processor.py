@@ -7,11 +7,13 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.processor.pipeline import DataProcessorPipeline, ProcessorStepRegistry
 
 from lerobot_curveflow.pointcloud.processor import (
+    POINTS_EMPTY_KEY,
     STEP_NAME,
     DepthToPointsStep,
     depth_to_points_step_from_dataset_meta,
     write_pointcloud_meta,
 )
+from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
 
 H, W = 16, 20
 
@@ -145,9 +147,11 @@ def test_no_valid_pixel_and_wrong_shape_and_nan_raise_naming_key():
         "observation.images.b_depth": torch.zeros(1, 1, H, W),
     }
     with pytest.raises(
-        ValueError, match="observation.images.a_depth,observation.images.b_depth': no valid point"
+        EmptyPointCloudError, match="observation.images.a_depth,observation.images.b_depth': no valid point"
     ):
-        _step().observation(zeros)
+        _step(on_empty="error").observation(zeros)
+    with pytest.raises(EmptyPointCloudError, match="no valid point"):  # collection and datasets
+        _step().points_from_depth(zeros)
     with pytest.raises(ValueError, match="'observation.images.a_depth': expected depth"):
         _step().observation(
             {
@@ -158,7 +162,9 @@ def test_no_valid_pixel_and_wrong_shape_and_nan_raise_naming_key():
     nan = _depth(1)
     nan[0, 0, 2, 2] = float("nan")
     with pytest.raises(ValueError, match="'observation.images.b_depth': depth contains NaN"):
-        _step().observation({"observation.images.a_depth": _depth(1), "observation.images.b_depth": nan})
+        _step(on_empty="error").observation(
+            {"observation.images.a_depth": _depth(1), "observation.images.b_depth": nan}
+        )
     with pytest.raises(ValueError, match="missing"):
         DepthToPointsStep(cameras=[{k: v for k, v in _cam("x", 0).items() if k != "cx"}])
 
@@ -194,3 +200,52 @@ def test_dataset_meta_round_trip(tmp_path):
     write_pointcloud_meta(root=tmp_path, step=step)
     back = depth_to_points_step_from_dataset_meta(tmp_path, num_points=64)
     assert back.num_points == 64 and back.cameras == step.cameras and back.crop_min == step.crop_min
+
+
+def _obs(a: torch.Tensor, b: torch.Tensor) -> dict:
+    return {"observation.images.a_depth": a, "observation.images.b_depth": b}
+
+
+def test_an_empty_view_is_marked_and_filled_with_the_last_valid_cloud():
+    step = _step()
+    blind = torch.zeros(1, 1, H, W)
+    first = step.observation(_obs(_depth(1), _depth(1)))
+    assert first[POINTS_EMPTY_KEY].tolist() == [False]
+    for _ in range(3):
+        out = step.observation(_obs(blind, blind))
+        assert out[POINTS_EMPTY_KEY].tolist() == [True]
+        assert torch.equal(out["observation.points"], first["observation.points"])
+    back = step.observation(_obs(_depth(1), _depth(1)))
+    assert not back[POINTS_EMPTY_KEY].any()
+    assert not torch.equal(back["observation.points"], first["observation.points"])
+    step.reset()  # a new rollout: no cloud to repeat, zeros (still marked)
+    out = step.observation(_obs(blind, blind))
+    assert out[POINTS_EMPTY_KEY].all() and not out["observation.points"].any()
+
+
+def test_in_a_batch_only_the_empty_clouds_change_and_the_others_are_sampled_as_alone():
+    step = _step()
+    a, b = _depth(3), _depth(3)
+    a[1], b[1] = 0.0, 0.0
+    out = step.observation(_obs(a, b))
+    assert out[POINTS_EMPTY_KEY].tolist() == [False, True, False]
+    for i in (0, 2):
+        alone = step.points_from_depth(_obs(a[i : i + 1], b[i : i + 1]))[0]
+        assert torch.equal(out["observation.points"][i], alone)
+    assert not out["observation.points"][1].any()  # no earlier cloud for that row
+
+
+def test_nan_depth_pixels_are_holes_on_live_frames():
+    a, b = _depth(1), _depth(1)
+    b[0, 0, 3:9, 4:12] = float("nan")
+    b[0, 0, 0, 0] = float("inf")
+    holes = b.clone()
+    holes[~torch.isfinite(holes)] = 0.0
+    out = _step().observation(_obs(a, b))
+    assert torch.equal(out["observation.points"], _step().points_from_depth(_obs(a, holes)))
+    assert not out[POINTS_EMPTY_KEY].any() and torch.isfinite(out["observation.points"]).all()
+
+
+def test_on_empty_is_checked():
+    with pytest.raises(ValueError, match="on_empty must be one of"):
+        _step(on_empty="hold")

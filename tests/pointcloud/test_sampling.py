@@ -120,4 +120,3 @@ def test_fps_numpy_is_exact_greedy_fps_from_its_first_index():
     idx = fps_numpy(points=pts, num_points=40)
     assert idx.tolist() == _naive_fps(pts, 40, start=int(idx[0]))
     assert fps_numpy(points=pts, num_points=16).tolist() == idx[:16].tolist()
-

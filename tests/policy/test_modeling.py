@@ -123,6 +123,66 @@ def test_select_action_uses_queues():
     assert len(calls) == 3
 
 
+def test_select_action_holds_on_empty_views_and_replans_after():
+    policy = CurveFlowPolicy(make_config()).eval()
+    obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
+    hold = torch.full((2, ACT), 0.25)
+    policy.select_action(obs)
+    window = [q.clone() for q in policy._queues["observation.points"]]
+    blind = {**obs, "observation.points_empty": torch.tensor([True, True]), "observation.hold_action": hold}
+    assert torch.equal(policy.select_action(blind), hold)
+    # All rows empty: the window keeps the real frames and the queued actions are dropped (replan next).
+    assert all(torch.equal(a, b) for a, b in zip(policy._queues["observation.points"], window, strict=True))
+    assert len(policy._queues["action"]) == 0
+    g = torch.Generator().manual_seed(0)
+    part = {**blind, "observation.points_empty": torch.tensor([False, True])}
+    mixed = policy.select_action(part, generator=g)
+    assert torch.equal(mixed[1], hold[1]) and not torch.equal(mixed[0], hold[0])
+    assert len(policy._queues["action"]) == 0
+    with pytest.raises(KeyError, match="observation.hold_action"):
+        policy.select_action({**obs, "observation.points_empty": torch.tensor([True, False])})
+    # Unmarked frames (all False) take the normal path: a chunk is queued.
+    policy.select_action({**obs, "observation.points_empty": torch.tensor([False, False])})
+    assert len(policy._queues["action"]) == policy.config.n_action_steps - 1
+
+
+def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(caplog):
+    from lerobot_curveflow.pointcloud.processor import EmptyViewError
+
+    policy = CurveFlowPolicy(make_config(max_empty_frames=3)).eval()
+    obs = {k: v[:, -1] for k, v in make_batch(b=1).items() if k != "action"}
+    blind = {
+        **obs,
+        "observation.points_empty": torch.tensor([True]),
+        "observation.hold_action": torch.zeros(1, ACT),
+    }
+    seen = {**obs, "observation.points_empty": torch.tensor([False])}
+    with caplog.at_level("WARNING"):
+        for frames in ([blind, blind, seen], [blind, blind, seen]):  # streaks of 2 < 3, each logged once
+            for f in frames:
+                policy.select_action(f)
+    assert sum("no point inside the crop box" in r.message for r in caplog.records) == 2
+    policy.select_action(blind)
+    policy.select_action(blind)
+    with pytest.raises(EmptyViewError, match="for 3 consecutive frames"):
+        policy.select_action(blind)
+    policy.reset()  # a new episode starts a new count
+    policy.select_action(blind)
+    first = CurveFlowPolicy(make_config(max_empty_frames=0)).eval()
+    with pytest.raises(EmptyViewError, match="for 1 consecutive"):
+        first.select_action(blind)
+
+
+def test_training_refuses_empty_views():
+    policy = CurveFlowPolicy(make_config())
+    batch = {
+        **make_batch(b=3),
+        "observation.points_empty": torch.tensor([[False, False], [False, True], [False, False]]),
+    }
+    with pytest.raises(ValueError, match=r"'observation.points_empty': sample\(s\) \[1\]"):
+        policy.forward(batch)
+
+
 def test_ema_decay_ramps_to_its_setting_over_the_warmup():
     """decay_n = ema_decay * min(1, n / ema_warmup_steps): exact values on a weight moved by 1 per step."""
     policy = CurveFlowPolicy(make_config(use_ema=True, ema_warmup_steps=4, ema_decay=0.8))

@@ -107,3 +107,32 @@ def test_pipelines_round_trip_and_reload(tmp_path):
     # lerobot-train --resume and lerobot-eval --policy.path address LeRobot's steps by name.
     names = [type(s).__name__ for s in pre2.steps]
     assert "NormalizerProcessorStep" in names and "DeviceProcessorStep" in names
+
+
+@pytest.mark.parametrize(
+    "layouts, hold",
+    [
+        ((["position:3", "position:3", "scalar:2"], ["vector:3", "scalar:1"]), "zero"),  # Fetch: deltas
+        ((["position:3", "scalar:1", "scalar:4"], ["position:3", "scalar:1"]), "state"),  # absolute targets
+    ],
+)
+def test_hold_action_is_added_for_empty_views_and_unnormalises_to_the_raw_hold(layouts, hold):
+    from lerobot.lerobot_types import TransitionKey
+
+    from lerobot_curveflow.configuration_curveflow import OBS_HOLD_ACTION
+    from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
+
+    gen = torch.Generator().manual_seed(3)
+    state_layout, action_layout = layouts
+    common = dict(
+        state_layout=state_layout, action_layout=action_layout, state_dim=8, action_dim=4, stats=_stats(gen)
+    )
+    norm, unnorm = CurveFlowNormalizerStep(**common), CurveFlowNormalizerStep(**common, inverse=True)
+    state = torch.randn(2, 8, generator=gen)
+    obs = {"observation.state": state, POINTS_EMPTY_KEY: torch.tensor([False, False])}
+    assert OBS_HOLD_ACTION not in norm({TransitionKey.OBSERVATION: obs})[TransitionKey.OBSERVATION]
+    obs[POINTS_EMPTY_KEY] = torch.tensor([True, False])
+    out = norm({TransitionKey.OBSERVATION: obs})[TransitionKey.OBSERVATION]
+    raw = unnorm({TransitionKey.ACTION: out[OBS_HOLD_ACTION]})[TransitionKey.ACTION]
+    expected = torch.zeros(2, 4) if hold == "zero" else state[:, :4]
+    torch.testing.assert_close(raw, expected, atol=1e-6, rtol=0)

@@ -105,6 +105,7 @@ class KinovaTwin(ArmBackend):
         self.connected = False
         self.fault: str | None = None
         self.connection_lost = False
+        self.camera_blind = False
         self.stopped = True
         self.layout: SortLayout | None = None
         self._target_pos = np.zeros(3)
@@ -199,6 +200,8 @@ class KinovaTwin(ArmBackend):
         depth_m[(depth_m >= cam.max_depth_m) | ~np.isfinite(depth_m)] = 0.0
         depth = np.round(depth_m / cam.depth_scale)
         depth = np.clip(depth, 0, np.iinfo(np.uint16).max).astype(np.uint16)[..., None]
+        if self.camera_blind:  # covered lens: black image, no valid depth pixel
+            rgb, depth = np.zeros_like(rgb), np.zeros_like(depth)
         return rgb, depth
 
     def command_pose(
@@ -300,6 +303,10 @@ class KinovaTwin(ArmBackend):
 
     def restore_connection(self) -> None:
         self.connection_lost = False
+
+    def blind_camera(self, blind: bool = True) -> None:
+        """Cover the camera (True) or uncover it: every frame meanwhile has no valid depth."""
+        self.camera_blind = bool(blind)
 
 
 __all__ = ["DOWN_ROTATION", "InverseKinematics", "KinovaTwin", "axis_angle_matrix"]

@@ -1,0 +1,122 @@
+"""A covered camera during a rollout on the twin: the policy holds the arm, then the run stops clearly.
+
+The loop is LeRobot's own inference path as `lerobot-rollout` runs it (SyncInferenceEngine: dataset frame
+-> preprocessor -> select_action -> postprocessor), on the synchronous twin, with a small untrained
+CurveFlow whose preprocessor is built from this robot's camera like a trained checkpoint's.
+"""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.rollout.inference.sync import SyncInferenceEngine
+from lerobot.utils.constants import OBS_STR
+from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dicts, hw_to_dataset_features
+
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, EmptyViewError, write_pointcloud_meta
+from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
+from lerobot_curveflow.robots.kinova_gen3.collect import CROP_MAX, CROP_MIN, PLANE_Z
+from lerobot_curveflow.robots.kinova_gen3.kinova_gen3 import (
+    ACTION_KEYS,
+    ACTION_LAYOUT,
+    STATE_KEYS,
+    STATE_LAYOUT,
+)
+
+MAX_EMPTY = 4
+
+
+def _engine(robot, tmp_path):
+    cam = robot.config.camera
+    depth_key = f"observation.images.{cam.name}_depth"
+    spec = {**robot.depth_to_points_camera_spec(), "key": depth_key, "depth_scale": 1e-3}
+    step = DepthToPointsStep(
+        cameras=[spec], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), plane_z=PLANE_Z, num_points=64
+    )
+    write_pointcloud_meta(root=tmp_path, step=step)  # what the collector writes next to the dataset
+    config = CurveFlowConfig(
+        device="cpu",
+        input_features={
+            depth_key: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),))},
+        state_layout=list(STATE_LAYOUT),
+        action_layout=list(ACTION_LAYOUT),
+        num_points=64,
+        down_dims=(16, 32),
+        horizon=8,
+        n_action_steps=4,
+        drop_n_last_frames=3,
+        time_embed_dim=16,
+        dp3_channels=(16, 32),
+        dp3_out_channels=16,
+        num_inference_steps=2,
+        use_ema=False,
+        max_empty_frames=MAX_EMPTY,
+    )
+    config._runtime_dataset_meta = tmp_path
+    policy = CurveFlowPolicy(config).eval()
+    pre, post = make_curveflow_pre_post_processors(config)
+    obs_hw = {k: v for k, v in robot.observation_features.items() if k != cam.name}  # depth + state
+    features = combine_feature_dicts(
+        hw_to_dataset_features(robot.action_features, "action"), hw_to_dataset_features(obs_hw, OBS_STR)
+    )
+    engine = SyncInferenceEngine(
+        policy=policy,
+        preprocessor=pre,
+        postprocessor=post,
+        dataset_features=features,
+        ordered_action_keys=list(ACTION_KEYS),
+        task="",
+        device="cpu",
+        robot_type=robot.name,
+    )
+    engine.reset()
+    return engine, features
+
+
+def _tick(robot, engine, features):
+    """One control period as lerobot-rollout runs it: observe, infer, send; returns (sent, position)."""
+    obs = robot.get_observation()
+    action = engine.get_action(build_dataset_frame(features, obs, prefix=OBS_STR))
+    sent = robot.send_action({k: float(action[i]) for i, k in enumerate(ACTION_KEYS)})
+    return sent, np.array([obs[k] for k in ("ee.x.pos", "ee.y.pos", "ee.z.pos")])
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, tmp_path, caplog):
+    torch.manual_seed(0)
+    robot = make_twin_robot()
+    engine, features = _engine(robot, tmp_path)
+    for _ in range(3):  # a few real frames
+        _tick(robot, engine, features)
+    robot.backend.blind_camera()
+    with caplog.at_level("WARNING"):
+        for _ in range(MAX_EMPTY - 1):  # held: the command is the arm's own pose and gripper
+            obs = robot.get_observation()
+            sent, _ = _tick(robot, engine, features)
+            for k in ACTION_KEYS:
+                assert sent[k] == pytest.approx(obs[k], abs=2e-3), k
+        assert sum("no point inside the crop box" in r.message for r in caplog.records) == 1  # once per streak
+        with pytest.raises(EmptyViewError, match=rf"{MAX_EMPTY} consecutive frames"):
+            _tick(robot, engine, features)
+    # lerobot-rollout's `finally` tears down: the arm is stopped and the session closed.
+    robot.disconnect()
+    assert not robot.is_connected
+
+
+def test_the_view_returning_ends_the_hold(make_twin_robot, tmp_path):
+    torch.manual_seed(0)
+    robot = make_twin_robot()
+    engine, features = _engine(robot, tmp_path)
+    _tick(robot, engine, features)
+    robot.backend.blind_camera()
+    for _ in range(MAX_EMPTY - 1):
+        _tick(robot, engine, features)
+    robot.backend.blind_camera(False)
+    for _ in range(2 * MAX_EMPTY):  # the streak restarts: no stop however long the run
+        _tick(robot, engine, features)
+        robot.backend.blind_camera(not robot.backend.camera_blind)
