@@ -33,6 +33,16 @@ to 0 on most of [0, 1] (a "trivial", piecewise-constant path). This parameterisa
 
 Within these bounds the curvature regulariser (eq. 23) is the paper's guard against twisting. Note that
 eq. 23 vanishes for any g_a = g_b (a straight path with non-uniform speed): it penalises bending only.
+
+What a learnable a(t), b(t) can and cannot do. Because a and b depend on t only, the marginal velocity
+fields of two such schedules are one field seen through a change of time (matching b/a) and a scaling
+(Lipman et al. 2024, "Flow Matching Guide and Code", on changing the scheduler): integrated exactly, both
+ODEs carry the same noise to the same sample. A learned schedule therefore cannot move trajectories away
+from low-density regions in continuous time; what it changes is the learning problem (which z_t the
+network sees at which t, with which target scale) and, at a fixed NFE, the discretisation, like a learned
+time grid. ``tests/flow/test_schedule_equivalence.py`` checks this on a Gaussian mixture with the exact
+velocity (``mixture.py``): endpoints of a strongly curved and the linear schedule agree to RK4's
+tolerance, and their 2-step Euler samples do not.
 """
 
 from __future__ import annotations
