@@ -26,8 +26,9 @@ from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 OBS_POINTS = "observation.points"
 OBS_STATE = "observation.state"
 ACTION = "action"
-# (B, A): the normalised action that holds the robot, added by the preprocessor for frames without a view.
-OBS_HOLD_ACTION = "observation.hold_action"
+# (B, A): normalised candidate hold actions, added by the preprocessor to batches with a frame without a view.
+OBS_HOLD_ZERO = "observation.hold_zero"
+OBS_HOLD_STATE = "observation.hold_state"
 
 # Fetch benchmark: state = gripper position, goal position, two finger joints; action = world-frame
 # delta xyz + gripper command.
@@ -81,9 +82,10 @@ class CurveFlowConfig(PreTrainedConfig):
             preprocessor) makes ``select_action`` return ``hold_action``; this many in a row raise
             ``EmptyViewError``, which ends a rollout (0 or 1: the first one does). In training a marked
             sample is an error.
-        hold_action: the action that holds the robot: "zero" (delta actions), "state" (absolute targets:
-            the first action_dim values of the state) or "auto" (from the layouts, see
-            ``geometry.layout.resolve_hold_action``).
+        hold_action: the action that holds the robot: "zero" (delta actions), "last" (absolute targets:
+            the last action again; before the first, the state's first action_dim values) or "auto" (from
+            the layouts; ``geometry.layout.resolve_hold_action``). Read at inference, so it can be set
+            when a checkpoint is loaded (``--policy.hold_action``).
     """
 
     # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
@@ -114,7 +116,7 @@ class CurveFlowConfig(PreTrainedConfig):
     canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1
     max_empty_frames: int = 10
-    hold_action: str = "auto"  # "auto" | "zero" | "state"
+    hold_action: str = "auto"  # "auto" | "zero" | "last"
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
     encoder_type: str = "dp3"  # "dp3" (learned Push faster per minute on 2 CPU cores) | "equivariant"
@@ -255,7 +257,7 @@ class CurveFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"'{OBS_POINTS}' must have shape (N, 3); the feature has shape {tuple(inputs[OBS_POINTS].shape)}."
             )
-        # Layouts must add up to the feature sizes (raises naming both numbers) and say how to hold.
+        # Layouts must add up to the feature sizes (raises naming both numbers).
         resolve_hold_action(
             self.hold_action,
             state_layout=self.state_layout,

@@ -26,14 +26,15 @@ from torch import Tensor, nn
 from lerobot_curveflow import hub
 from lerobot_curveflow.configuration_curveflow import (
     ACTION,
-    OBS_HOLD_ACTION,
+    OBS_HOLD_STATE,
+    OBS_HOLD_ZERO,
     OBS_POINTS,
     OBS_STATE,
     CurveFlowConfig,
 )
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
-from lerobot_curveflow.geometry.layout import parse_layout
+from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY, EmptyViewError
 
 logger = logging.getLogger(__name__)
@@ -148,6 +149,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
         state_dim = int(config.input_features[OBS_STATE].shape[-1])
         action_dim = int(config.output_features[ACTION].shape[-1])
         self.model = CurveFlowModel(config, state_dim=state_dim, action_dim=action_dim)
+        self._hold_mode = resolve_hold_action(
+            config.hold_action,
+            state_layout=config.state_layout,
+            action_layout=config.action_layout,
+            state_dim=state_dim,
+            action_dim=action_dim,
+        )
         if config.use_ema:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
             self.register_buffer("ema_num_updates", torch.zeros((), dtype=torch.long))
@@ -174,6 +182,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
         self._empty_streak: Tensor | None = None  # (B,) consecutive frames without a view
+        self._last_action: Tensor | None = None  # (B, A) the last action returned, for hold_action="last"
 
     def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key."""
@@ -278,18 +287,28 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
         empty = _empty_rows(batch)
         if empty is not None:
-            self._count_empty_views(empty)
+            if self._count_empty_views(empty):  # a streak ended: the window restarts from this frame
+                for key in (OBS_POINTS, OBS_STATE):
+                    self._queues[key].clear()
             if bool(empty.any()):
-                return self._hold(batch, empty, noise=noise, generator=generator)
+                action = self._hold(batch, empty, noise=noise, generator=generator)
+                self._last_action = action.clone()
+                return action
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
             chunk = self.predict_action_chunk(batch, noise=noise, generator=generator)
             start = self.config.n_obs_steps - 1
             self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
-        return self._queues[ACTION].popleft()
+        action = self._queues[ACTION].popleft()
+        if empty is not None:  # only live frames from the depth step need the last action (holding)
+            self._last_action = action.clone()
+        return action
 
-    def _count_empty_views(self, empty: Tensor) -> None:
-        """Streaks of (B,) ``empty`` frames per row: log when one starts or ends; raise at max_empty_frames."""
+    def _count_empty_views(self, empty: Tensor) -> bool:
+        """Streaks of (B,) ``empty`` frames per row: log when one starts or ends; raise at max_empty_frames.
+
+        Returns whether a streak ended with this frame.
+        """
         empty = empty.cpu()
         streak = self._empty_streak
         if streak is None or streak.shape != empty.shape:
@@ -301,20 +320,49 @@ class CurveFlowPolicy(PreTrainedPolicy):
         streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
         self._empty_streak = streak
         limit = self.config.max_empty_frames
-        if bool(started.any()) and limit > 0:
+        if bool(started.any()) and limit > 1:
             logger.warning(
-                "curveflow: no point inside the crop box in frame(s) of row(s) %s: the policy holds (sends "
-                "its hold action) until the view returns, and stops after %d such frames in a row "
+                "curveflow: no point inside the crop box in frame(s) of row(s) %s: the policy holds (hold "
+                "action '%s') until the view returns, and stops when %d frames in a row have had none "
                 "(--policy.max_empty_frames)",
                 torch.nonzero(started).flatten().tolist(),
+                self._hold_mode,
                 limit,
             )
         if int(streak.max()) >= max(limit, 1):
             raise EmptyViewError(
                 f"'{POINTS_EMPTY_KEY}': no point inside the crop box for {int(streak.max())} consecutive "
-                f"frames (max_empty_frames={limit}); stopping. Check the camera (covered, unplugged, pointed "
+                f"frame(s) (max_empty_frames={limit}); stopping. Check the camera (covered, unplugged, pointed "
                 "away) and the crop box of the 'curveflow_depth_to_points' step (policy_preprocessor.json)."
             )
+        return bool(ended.any())
+
+    def _hold_actions(self, batch: dict[str, Tensor], empty: Tensor) -> Tensor:
+        """The normalised hold action (B, A) of each row (``config.hold_action``, resolved from the layouts)."""
+        rows = torch.nonzero(empty).flatten().tolist()
+        if self._hold_mode is None:
+            raise EmptyViewError(
+                f"'{POINTS_EMPTY_KEY}': frame(s) {rows} have no point inside the crop box and the policy "
+                f"cannot tell how to hold this robot from its layouts (action {list(self.config.action_layout)}, "
+                f"state {list(self.config.state_layout)}); stopping. Set --policy.hold_action=zero (delta "
+                "actions) or last (absolute targets)."
+            )
+        needed = OBS_HOLD_ZERO if self._hold_mode == "zero" else OBS_HOLD_STATE
+        last = self._last_action
+        have_last = self._hold_mode == "last" and last is not None and last.shape[0] == empty.shape[0]
+        if needed not in batch and not have_last:
+            raise EmptyViewError(
+                f"'{POINTS_EMPTY_KEY}' marks frame(s) {rows} as empty but '{needed}' is missing"
+                + (
+                    ": run the batch through the policy's preprocessor."
+                    if self._hold_mode == "zero"
+                    else " (the state does not start with the action's quantities) and no action was sent "
+                    "yet; stopping."
+                )
+            )
+        if have_last:
+            return last
+        return batch[needed]
 
     def _hold(
         self,
@@ -326,17 +374,12 @@ class CurveFlowPolicy(PreTrainedPolicy):
     ) -> Tensor:
         """An action (B, A) for a batch in which the (B,) ``empty`` frames had no point in the crop.
 
-        Those rows get the preprocessor's hold action (no motion built from a cloud that was not seen). If
-        every row is empty the observation window keeps the last real frames; otherwise the others act on
-        a fresh chunk (their window takes this frame, whose empty clouds the preprocessor filled with the
-        last valid ones). The action queue is cleared either way, so the next frame replans.
+        Those rows get their hold action (no motion built from a cloud that was not seen). If every row is
+        empty the observation window keeps the last real frames; otherwise the others act on a fresh chunk
+        (their window takes this frame, whose empty clouds the preprocessor filled with the last valid
+        ones). The action queue is cleared either way, so the next frame replans.
         """
-        if OBS_HOLD_ACTION not in batch:
-            raise KeyError(
-                f"'{POINTS_EMPTY_KEY}' marks frame(s) {torch.nonzero(empty).flatten().tolist()} as empty but "
-                f"'{OBS_HOLD_ACTION}' is missing: run the batch through the policy's preprocessor."
-            )
-        hold = batch[OBS_HOLD_ACTION]
+        hold = self._hold_actions(batch, empty)
         self._queues[ACTION].clear()
         if bool(empty.all()):
             return hold

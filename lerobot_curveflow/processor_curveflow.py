@@ -36,8 +36,14 @@ from lerobot.processor import (
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-from lerobot_curveflow.configuration_curveflow import ACTION, OBS_HOLD_ACTION, OBS_STATE, CurveFlowConfig
-from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
+from lerobot_curveflow.configuration_curveflow import (
+    ACTION,
+    OBS_HOLD_STATE,
+    OBS_HOLD_ZERO,
+    OBS_STATE,
+    CurveFlowConfig,
+)
+from lerobot_curveflow.geometry.layout import parse_layout, state_starts_with_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 
 
@@ -93,15 +99,13 @@ class CurveFlowNormalizerStep(ProcessorStep):
     stats: dict[str, dict[str, Any]] | None = None
     eps: float = 1e-4
     inverse: bool = False  # True: the unnormalizer of the postprocessor (acts on the action only)
-    hold_action: str = "auto"  # see geometry.layout.resolve_hold_action
 
     def __post_init__(self) -> None:
-        self._hold = resolve_hold_action(
-            self.hold_action,
-            state_layout=self.state_layout,
-            action_layout=self.action_layout,
-            state_dim=self.state_dim,
-            action_dim=self.action_dim,
+        self._state_starts_with_action = bool(self.state_layout and self.action_layout) and (
+            state_starts_with_action(
+                parse_layout(self.state_layout, size=self.state_dim, name="state_layout"),
+                parse_layout(self.action_layout, size=self.action_dim, name="action_layout"),
+            )
         )
         stats = self.stats or {}
         self._state = dict(
@@ -141,7 +145,6 @@ class CurveFlowNormalizerStep(ProcessorStep):
             "action_dim": self.action_dim,
             "eps": self.eps,
             "inverse": self.inverse,
-            "hold_action": self.hold_action,
         }
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -171,18 +174,19 @@ class CurveFlowNormalizerStep(ProcessorStep):
         _check_last_dim(action, self.action_dim, ACTION)
         return self._apply(action, "action", inverse=True)
 
-    def hold(self, state: torch.Tensor) -> torch.Tensor:
-        """The normalised action (B, A) that keeps the robot where it is, from the raw state (B, [m,] S).
+    def holds(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Normalised candidate hold actions (B, A) from the raw state (B, [m,] S), for the policy to pick.
 
-        "zero": the action 0 (deltas); "state": the latest state's first A values (absolute targets).
+        ``observation.hold_zero``: the action 0 (deltas). ``observation.hold_state``: the latest state's
+        first A values, when the state starts with the action's quantities (absolute targets).
         """
         _check_last_dim(state, self.state_dim, OBS_STATE)
         latest = state if state.ndim <= 2 else state[:, -1]
-        if self._hold == "zero":
-            raw = torch.zeros(*latest.shape[:-1], self.action_dim, dtype=latest.dtype, device=latest.device)
-        else:
-            raw = latest[..., : self.action_dim]
-        return self.normalize_action(raw)
+        zero = torch.zeros(*latest.shape[:-1], self.action_dim, dtype=latest.dtype, device=latest.device)
+        out = {OBS_HOLD_ZERO: self.normalize_action(zero)}
+        if self._state_starts_with_action:
+            out[OBS_HOLD_STATE] = self.normalize_action(latest[..., : self.action_dim])
+        return out
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         transition = transition.copy()
@@ -197,7 +201,7 @@ class CurveFlowNormalizerStep(ProcessorStep):
             state = torch.as_tensor(observation[OBS_STATE])
             empty = observation.get(POINTS_EMPTY_KEY)
             if empty is not None and bool(torch.as_tensor(empty).any()):
-                observation[OBS_HOLD_ACTION] = self.hold(state)
+                observation.update(self.holds(state))
             observation[OBS_STATE] = self.normalize_state(state)
             transition[TransitionKey.OBSERVATION] = observation
         if isinstance(action, torch.Tensor):
@@ -232,7 +236,6 @@ def make_curveflow_pre_post_processors(
         action_dim=action_dim,
         stats=dataset_stats,
         eps=config.scalar_norm_eps,
-        hold_action=config.hold_action,
     )
     features = {**config.input_features, **config.output_features}
     input_steps: list[ProcessorStep] = [

@@ -166,6 +166,7 @@ def collect(
         sector=sector,
         camera_orbit_deg=camera_orbit_deg,
         render_mode=None,
+        bad_frames="error",  # a demo frame with no point in the crop is an error naming the camera key
     )
     expert = make_expert(task)
     # The dataset is read back in millimetres (LeRobot's default depth_output_unit).

@@ -18,7 +18,8 @@ one frame out of every `perturb_every` (with a window of 2 frames and perturb_ev
 policy sees holds exactly one perturbed frame, as in the paper's Table III); `blackout` makes the camera
 see nothing (depth all 0) on those frames, a fault test for the bad-frame handling below.
 
-Bad frames never end an episode. A frame with no point inside the crop box (the block pushed off the
+Bad frames never end an episode (``bad_frames="repeat"``, the default; the collector uses "error",
+which raises naming the camera key). A frame with no point inside the crop box (the block pushed off the
 table and the gripper out of the box, or a failed render: one retry with a new renderer first) repeats
 the episode's last valid cloud, or, on the first frame, a cloud of N copies of the gripper position;
 NaN/inf depth pixels count as holes. `info` carries `empty_view` (this frame) and `empty_view_frames`
@@ -53,6 +54,7 @@ CROP_MIN = (1.0, 0.35, 0.405)
 CROP_MAX = (1.65, 1.15, 1.0)
 SECTORS = {"all": (0.0, 360.0), "train": (0.0, 180.0), "test": (180.0, 360.0)}
 MAX_EPISODE_STEPS = 50
+BAD_FRAMES = ("repeat", "error")  # evaluation survives bad frames; collection refuses them
 ENV_STATE_NAMES = ["object_x", "object_y", "object_z", "object_rx", "object_ry", "object_rz"]
 STATE_NAMES = ["grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "finger_r", "finger_l"]
 
@@ -83,6 +85,7 @@ class FetchPointCloudEnv(gym.Env):
         noise_std: float = 0.0,
         drop_fraction: float = 0.0,
         blackout: bool = False,
+        bad_frames: str = "repeat",
         perturb_every: int = 2,
         perturb_phase: int = 1,
         render_mode: str | None = "rgb_array",
@@ -90,6 +93,9 @@ class FetchPointCloudEnv(gym.Env):
     ):
         if sector not in SECTORS:
             raise ValueError(f"sector must be one of {sorted(SECTORS)}, got '{sector}'")
+        if bad_frames not in BAD_FRAMES:
+            raise ValueError(f"bad_frames must be one of {BAD_FRAMES}, got '{bad_frames}'")
+        self.bad_frames = bad_frames
         if not 0.0 <= drop_fraction < 1.0 or noise_std < 0:
             raise ValueError("drop_fraction must be in [0, 1) and noise_std >= 0")
         self.task = task
@@ -133,7 +139,7 @@ class FetchPointCloudEnv(gym.Env):
         self._reset_empty = False
         self._frames = 0
         self._episodes = 0
-        self._frame_faults = {"empty_view": 0, "render_failed": 0, "nonfinite_pixels": 0}
+        self._frame_faults = {"empty_view": 0, "render_retries": 0, "render_failed": 0, "nonfinite_pixels": 0}
         self._faults_logged = False
 
         spaces = {
@@ -242,11 +248,13 @@ class FetchPointCloudEnv(gym.Env):
     # ---------- gym API ----------
     def _render_depth_or_none(self) -> np.ndarray | None:
         """The depth image; after a renderer error, one retry with a new renderer, then None (logged)."""
+        if self.bad_frames == "error":
+            return self.render_depth()
         for attempt in (0, 1):
             try:
                 return self.render_depth()
             except Exception as e:  # a renderer hiccup (e.g. a lost EGL context) must not end the run
-                self._frame_faults["render_failed"] += attempt
+                self._frame_faults["render_retries" if attempt == 0 else "render_failed"] += 1
                 logger.warning(
                     "curveflow_fetch: depth render failed (%s: %s)%s",
                     type(e).__name__,
@@ -268,12 +276,15 @@ class FetchPointCloudEnv(gym.Env):
             depth = np.zeros_like(depth)
         self.last_depth = depth
         cloud = None
+        key = self._points_step.camera_keys[0]
+        if self.bad_frames == "error":  # collection: the step raises, naming the camera key
+            return self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
         if depth is not None:
             nonfinite = int(np.size(depth) - np.count_nonzero(np.isfinite(depth)))
             if nonfinite:
                 self._frame_faults["nonfinite_pixels"] += nonfinite
                 depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)  # holes
-            key = self._points_step.camera_keys[0]
+                self.last_depth = depth
             try:
                 cloud = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
             except EmptyPointCloudError:
@@ -378,11 +389,13 @@ class FetchPointCloudEnv(gym.Env):
             logger.log(
                 logging.WARNING if bad else logging.INFO,
                 "curveflow_fetch (%s): %d of %d frames in %d episode(s) had no point inside the crop box "
-                "(observation = last valid cloud); %d failed depth render(s); %d NaN/inf depth pixel(s)",
+                "(observation = last valid cloud); %d depth render(s) retried, %d failed; %d NaN/inf depth "
+                "pixel(s)",
                 self.task,
                 faults["empty_view"],
                 faults["frames"],
                 faults["episodes"],
+                faults["render_retries"],
                 faults["render_failed"],
                 faults["nonfinite_pixels"],
             )

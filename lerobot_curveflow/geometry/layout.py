@@ -133,41 +133,40 @@ def position_mask(layout: Sequence[LayoutSlice], *, dtype: torch.dtype = torch.b
     return mask.to(dtype)
 
 
-HOLD_ACTIONS = ("auto", "zero", "state")
+HOLD_ACTIONS = ("auto", "zero", "last")
+
+
+def state_starts_with_action(state: Sequence[LayoutSlice], action: Sequence[LayoutSlice]) -> bool:
+    """Whether the state's first slices are the action's (same kinds and sizes): its first A values are
+    then the quantities the action sets (Kinova: tool pose and gripper)."""
+    return len(state) >= len(action) and all(
+        (s.kind, s.size) == (a.kind, a.size) for s, a in zip(state, action, strict=False)
+    )
 
 
 def resolve_hold_action(
     hold: str, *, state_layout: Sequence[str], action_layout: Sequence[str], state_dim: int, action_dim: int
-) -> str:
-    """Which action keeps the robot where it is (sent on a frame without a view): "zero" or "state".
+) -> str | None:
+    """How the policy holds the robot on a frame without a view: "zero", "last" or None (it cannot).
 
-    "zero": every component 0, for delta actions (Fetch: delta xyz and a relative gripper command).
-    "state": the first ``action_dim`` values of the latest state, for absolute targets whose state starts
-    with the same quantities (Kinova: tool pose and gripper opening). "auto" picks "state" when the state
-    layout starts with the action layout and the action holds a position or rotation6d slice (absolute
-    pose targets), "zero" when the action holds neither, and raises otherwise (say which).
+    "zero": every action component 0, for delta actions (Fetch: delta xyz, relative gripper command).
+    "last": the row's last action again, for absolute targets (the arm stays at its last target and the
+    gripper keeps its command); before the first action, the state's first A values when the state starts
+    with the action's quantities. "auto" picks "zero" when the action has vector slices and no absolute
+    (position, rotation6d) slice, "last" when it has absolute slices and the state starts with them, and
+    None otherwise (e.g. scalar joint targets, absolute or relative: which is not in the layout); with
+    None an empty view stops the run at once and the error says to set ``hold_action``.
     """
     if hold not in HOLD_ACTIONS:
         raise ValueError(f"hold_action must be one of {HOLD_ACTIONS}, got {hold!r}")
     state = parse_layout(state_layout, size=state_dim, name="state_layout")
     action = parse_layout(action_layout, size=action_dim, name="action_layout")
-    prefix = len(state) >= len(action) and all(
-        (s.kind, s.size) == (a.kind, a.size) for s, a in zip(state, action, strict=False)
-    )
-    absolute = any(a.kind in ("position", "rotation6d") for a in action)
-    if hold == "state" and not prefix:
-        raise ValueError(
-            f"hold_action='state' needs the state layout {list(state_layout)} to start with the action "
-            f"layout {list(action_layout)}"
-        )
     if hold != "auto":
         return hold
-    if absolute and prefix:
-        return "state"
-    if not absolute:
+    kinds = {a.kind for a in action}
+    absolute = bool(kinds & {"position", "rotation6d"})
+    if not absolute and "vector" in kinds:
         return "zero"
-    raise ValueError(
-        f"hold_action='auto' cannot tell how to hold: the action layout {list(action_layout)} has absolute "
-        f"targets but the state layout {list(state_layout)} does not start with it; set hold_action "
-        "('zero' or 'state')"
-    )
+    if absolute and state_starts_with_action(state, action):
+        return "last"
+    return None

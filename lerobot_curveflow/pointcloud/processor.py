@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.lerobot_types import TransitionKey
 from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRegistry
 
 from .depth import CameraSpec, backproject, backproject_valid, crop_mask
@@ -48,11 +49,12 @@ class DepthToPointsStep(ObservationProcessorStep):
     plane_z: support-plane height; points with z <= plane_z are removed (None: keep).
     If no camera key is in the observation but `points_key` is, the observation passes through unchanged.
     drop_depth: remove the depth keys from the observation after conversion.
-    on_empty: what a cloud with no point after the depth range and crop does (a covered camera, everything
-        outside the box). "mark" (live frames): it becomes its row's last valid cloud (zeros if none yet),
-        ``observation.points_empty`` (*lead,) bool marks it, and NaN/inf depth pixels count as holes; the
-        policy then holds at inference (and stops after ``max_empty_frames`` in a row) and refuses marked
-        samples in training. "error": raise :class:`EmptyPointCloudError`, as collection does.
+    on_empty: what a live frame's cloud with no point after the depth range and crop does (a covered
+        camera, everything outside the box). "mark": it becomes its row's last valid cloud (zeros if none
+        yet), ``observation.points_empty`` (*lead,) bool marks it, and NaN/inf depth pixels count as holes;
+        the policy then holds (and stops after ``max_empty_frames`` in a row). "error": raise
+        :class:`EmptyPointCloudError`. Dataset samples (a transition with an action: training) and
+        ``points_from_depth`` (collection) always raise, naming the camera keys.
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -197,7 +199,7 @@ class DepthToPointsStep(ObservationProcessorStep):
         observation = dict(observation)
         depths = {k: observation[k] for k in present}
         device = torch.as_tensor(observation[present[0]]).device
-        if self.on_empty == "error":
+        if self.on_empty == "error" or self._is_dataset_sample():
             points = self.points_from_depth(depths)
             empty = torch.zeros(points.shape[:-2], dtype=torch.bool)
         else:
@@ -209,6 +211,12 @@ class DepthToPointsStep(ObservationProcessorStep):
             for k in present:
                 observation.pop(k)
         return observation
+
+    def _is_dataset_sample(self) -> bool:
+        """Whether the transition being processed carries an action: a dataset sample (training), not a
+        live frame. Dataset samples keep the strict rule (an empty cloud or NaN depth raises, naming the key)."""
+        transition = self._current_transition
+        return transition is not None and transition.get(TransitionKey.ACTION) is not None
 
     def _fill_empty(self, points: torch.Tensor, empty: torch.Tensor) -> torch.Tensor:
         """Each empty cloud (*lead, N, 3) becomes the last valid cloud of its row (zeros if none yet).
@@ -269,10 +277,15 @@ class DepthToPointsStep(ObservationProcessorStep):
 
 
 def write_pointcloud_meta(*, root: str | Path, step: DepthToPointsStep) -> Path:
-    """Write the step's config to `<root>/meta/curveflow_pointcloud.json` (read back by the function below)."""
+    """Write the step's config to `<root>/meta/curveflow_pointcloud.json` (read back by the function below).
+
+    What a live frame without a view does (``on_empty``) is the policy's choice, not the dataset's: it is
+    left out, so that datasets stay readable by versions without it.
+    """
     path = Path(root) / DATASET_POINTCLOUD_META
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"step": STEP_NAME, "config": step.get_config()}, indent=2))
+    config = {k: v for k, v in step.get_config().items() if k != "on_empty"}
+    path.write_text(json.dumps({"step": STEP_NAME, "config": config}, indent=2))
     return path
 
 

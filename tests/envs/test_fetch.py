@@ -180,7 +180,7 @@ def test_mocap_crosshair_is_not_in_the_depth(env):
     assert not np.any(far & np.any(on_line, axis=0))
 
 
-def _run_to_time_limit(e, *, steps=None):
+def _run_to_time_limit(e):
     """Zero actions until the TimeLimit ends the episode; returns (observations, infos)."""
     obs, info = e.reset(seed=4)
     observations, infos = [obs], [info]
@@ -249,7 +249,7 @@ def test_render_failures_and_nan_depth_are_survived():
         assert [i["empty_view"] for i in infos] == [False] * 4 + [True] * 3
         assert all(np.isfinite(o["points"]).all() for o in observations)
         faults = inner.frame_faults
-        assert faults["render_failed"] == 3 and faults["empty_view"] == 3
+        assert faults["render_failed"] == 3 and faults["render_retries"] == 4 and faults["empty_view"] == 3
         assert faults["nonfinite_pixels"] == 4 * 40 * 40
     finally:
         e.close()
@@ -262,3 +262,19 @@ def test_blackout_variant_blinds_one_frame_in_two():
         assert [i["empty_view"] for i in infos] == [False, True, False, True, False, True, False]
     finally:
         e.close()
+
+
+def test_collection_mode_refuses_an_empty_crop_naming_the_camera():
+    from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
+
+    e = FetchPointCloudEnv(task="push", num_points=32, bad_frames="error")
+    e._points_step.crop_min, e._points_step.crop_max = [0.0, 0.0, 5.0], [1.0, 1.0, 6.0]
+    try:
+        with pytest.raises(
+            EmptyPointCloudError, match="'observation.images.external_camera_0_depth': no valid"
+        ):
+            e.reset(seed=0)
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="bad_frames must be one of"):
+        FetchPointCloudEnv(task="push", bad_frames="skip")

@@ -122,12 +122,13 @@ def test_hold_action_follows_the_layouts():
     kinova = dict(state_layout=["position:3", "rotation6d:6", "scalar:1", "scalar:7"], state_dim=17)
     pose = dict(action_layout=["position:3", "rotation6d:6", "scalar:1"], action_dim=10)
     delta = dict(action_layout=["vector:3", "scalar:1"], action_dim=4)
+    joints = dict(state_layout=["scalar:6"], state_dim=6, action_layout=["scalar:6"], action_dim=6)
     assert resolve_hold_action("auto", **fetch, **delta) == "zero"
-    assert resolve_hold_action("auto", **kinova, **pose) == "state"
-    assert resolve_hold_action("zero", **kinova, **pose) == "zero"
-    with pytest.raises(ValueError, match="cannot tell how to hold"):  # absolute targets, state elsewhere
-        resolve_hold_action("auto", state_layout=["scalar:7", "position:3"], state_dim=10, **pose)
-    with pytest.raises(ValueError, match="start with the action layout"):
-        resolve_hold_action("state", **fetch, **delta)
+    assert resolve_hold_action("auto", **kinova, **pose) == "last"
+    assert resolve_hold_action("zero", **kinova, **pose) == "zero"  # an explicit choice wins
+    # Joint targets: absolute or relative is not in the layout, so there is no safe guess.
+    assert resolve_hold_action("auto", **joints) is None
+    assert resolve_hold_action("last", **joints) == "last"
+    assert resolve_hold_action("auto", state_layout=["scalar:7", "position:3"], state_dim=10, **pose) is None
     with pytest.raises(ValueError, match="hold_action must be one of"):
-        resolve_hold_action("stop", **fetch, **delta)
+        resolve_hold_action("state", **fetch, **delta)

@@ -249,3 +249,23 @@ def test_nan_depth_pixels_are_holes_on_live_frames():
 def test_on_empty_is_checked():
     with pytest.raises(ValueError, match="on_empty must be one of"):
         _step(on_empty="hold")
+
+
+def test_dataset_samples_keep_the_strict_rule_and_the_dataset_meta_leaves_on_empty_out(tmp_path):
+    """A transition with an action is a training sample: an empty cloud or NaN depth raises, naming the key."""
+    from lerobot.lerobot_types import TransitionKey
+
+    step = _step()
+    blind = torch.zeros(2, 2, 1, H, W)
+    sample = {TransitionKey.OBSERVATION: _obs(blind, blind), TransitionKey.ACTION: torch.zeros(2, 8, 4)}
+    with pytest.raises(EmptyPointCloudError, match="observation.images.a_depth,observation.images.b_depth'"):
+        step(sample)
+    nan = _depth(2, 2)
+    nan[0, 1, 0, 3, 3] = float("nan")
+    sample[TransitionKey.OBSERVATION] = _obs(_depth(2, 2), nan)
+    with pytest.raises(ValueError, match="'observation.images.b_depth': depth contains NaN"):
+        step(sample)
+    live = step({TransitionKey.OBSERVATION: _obs(blind[:, 0], blind[:, 0])})[TransitionKey.OBSERVATION]
+    assert live[POINTS_EMPTY_KEY].all()  # the same step on live frames marks instead
+    write_pointcloud_meta(root=tmp_path, step=step)
+    assert "on_empty" not in (tmp_path / "meta" / "curveflow_pointcloud.json").read_text()

@@ -7,6 +7,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+from lerobot_curveflow.pointcloud.processor import EmptyViewError
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 
 N, STATE, ACT = 64, 8, 4
@@ -129,7 +130,7 @@ def test_select_action_holds_on_empty_views_and_replans_after():
     hold = torch.full((2, ACT), 0.25)
     policy.select_action(obs)
     window = [q.clone() for q in policy._queues["observation.points"]]
-    blind = {**obs, "observation.points_empty": torch.tensor([True, True]), "observation.hold_action": hold}
+    blind = {**obs, "observation.points_empty": torch.tensor([True, True]), "observation.hold_zero": hold}
     assert torch.equal(policy.select_action(blind), hold)
     # All rows empty: the window keeps the real frames and the queued actions are dropped (replan next).
     assert all(torch.equal(a, b) for a, b in zip(policy._queues["observation.points"], window, strict=True))
@@ -139,7 +140,7 @@ def test_select_action_holds_on_empty_views_and_replans_after():
     mixed = policy.select_action(part, generator=g)
     assert torch.equal(mixed[1], hold[1]) and not torch.equal(mixed[0], hold[0])
     assert len(policy._queues["action"]) == 0
-    with pytest.raises(KeyError, match="observation.hold_action"):
+    with pytest.raises(EmptyViewError, match="observation.hold_zero"):
         policy.select_action({**obs, "observation.points_empty": torch.tensor([True, False])})
     # Unmarked frames (all False) take the normal path: a chunk is queued.
     policy.select_action({**obs, "observation.points_empty": torch.tensor([False, False])})
@@ -147,14 +148,12 @@ def test_select_action_holds_on_empty_views_and_replans_after():
 
 
 def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(caplog):
-    from lerobot_curveflow.pointcloud.processor import EmptyViewError
-
     policy = CurveFlowPolicy(make_config(max_empty_frames=3)).eval()
     obs = {k: v[:, -1] for k, v in make_batch(b=1).items() if k != "action"}
     blind = {
         **obs,
         "observation.points_empty": torch.tensor([True]),
-        "observation.hold_action": torch.zeros(1, ACT),
+        "observation.hold_zero": torch.zeros(1, ACT),
     }
     seen = {**obs, "observation.points_empty": torch.tensor([False])}
     with caplog.at_level("WARNING"):
@@ -164,13 +163,49 @@ def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(ca
     assert sum("no point inside the crop box" in r.message for r in caplog.records) == 2
     policy.select_action(blind)
     policy.select_action(blind)
-    with pytest.raises(EmptyViewError, match="for 3 consecutive frames"):
+    with pytest.raises(EmptyViewError, match="for 3 consecutive frame"):
         policy.select_action(blind)
     policy.reset()  # a new episode starts a new count
     policy.select_action(blind)
     first = CurveFlowPolicy(make_config(max_empty_frames=0)).eval()
-    with pytest.raises(EmptyViewError, match="for 1 consecutive"):
+    with pytest.raises(EmptyViewError, match="for 1 consecutive frame"):
         first.select_action(blind)
+
+
+def test_hold_last_repeats_the_last_action_and_the_window_restarts_after_a_streak():
+    policy = CurveFlowPolicy(
+        make_config(
+            action_layout=["position:3", "scalar:1"], state_layout=["position:3", "scalar:1", "scalar:4"]
+        )
+    ).eval()
+    assert policy._hold_mode == "last"
+    obs = {k: v[:, -1] for k, v in make_batch(b=1).items() if k != "action"}
+    seen = {**obs, "observation.points_empty": torch.tensor([False])}
+    state_hold = torch.full((1, ACT), 0.5)
+    blind = {**obs, "observation.points_empty": torch.tensor([True]), "observation.hold_state": state_hold}
+    assert torch.equal(policy.select_action(blind), state_hold)  # nothing sent yet: the state's values
+    policy.reset()
+    sent = policy.select_action(seen)
+    assert torch.equal(policy.select_action(blind), sent)  # then the last action, however long
+    assert torch.equal(policy.select_action(blind), sent)
+    policy.select_action(seen)  # the view is back: the window holds only this frame
+    assert all(len(policy._queues[k]) == policy.config.n_obs_steps for k in ("observation.points",))
+    assert all(torch.equal(q, obs["observation.points"]) for q in policy._queues["observation.points"])
+    # The choice is read at inference: a loaded policy can be told to send zeros instead.
+    zero = CurveFlowPolicy(
+        make_config(
+            action_layout=["position:3", "scalar:1"],
+            state_layout=["position:3", "scalar:1", "scalar:4"],
+            hold_action="zero",
+        )
+    ).eval()
+    z = torch.zeros(1, ACT)
+    assert torch.equal(zero.select_action({**blind, "observation.hold_zero": z}), z)
+    unsure = CurveFlowPolicy(
+        make_config(action_layout=["scalar:4"], state_layout=["position:3", "scalar:5"])
+    ).eval()
+    with pytest.raises(EmptyViewError, match="--policy.hold_action"):
+        unsure.select_action({**blind, "observation.hold_zero": z})
 
 
 def test_training_refuses_empty_views():

@@ -110,16 +110,16 @@ def test_pipelines_round_trip_and_reload(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "layouts, hold",
+    "layouts, prefix",
     [
-        ((["position:3", "position:3", "scalar:2"], ["vector:3", "scalar:1"]), "zero"),  # Fetch: deltas
-        ((["position:3", "scalar:1", "scalar:4"], ["position:3", "scalar:1"]), "state"),  # absolute targets
+        ((["position:3", "position:3", "scalar:2"], ["vector:3", "scalar:1"]), False),  # Fetch: deltas
+        ((["position:3", "scalar:1", "scalar:4"], ["position:3", "scalar:1"]), True),  # absolute targets
     ],
 )
-def test_hold_action_is_added_for_empty_views_and_unnormalises_to_the_raw_hold(layouts, hold):
+def test_hold_candidates_are_added_for_empty_views_and_unnormalise_to_the_raw_holds(layouts, prefix):
     from lerobot.lerobot_types import TransitionKey
 
-    from lerobot_curveflow.configuration_curveflow import OBS_HOLD_ACTION
+    from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, OBS_HOLD_ZERO
     from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 
     gen = torch.Generator().manual_seed(3)
@@ -130,9 +130,14 @@ def test_hold_action_is_added_for_empty_views_and_unnormalises_to_the_raw_hold(l
     norm, unnorm = CurveFlowNormalizerStep(**common), CurveFlowNormalizerStep(**common, inverse=True)
     state = torch.randn(2, 8, generator=gen)
     obs = {"observation.state": state, POINTS_EMPTY_KEY: torch.tensor([False, False])}
-    assert OBS_HOLD_ACTION not in norm({TransitionKey.OBSERVATION: obs})[TransitionKey.OBSERVATION]
+    assert OBS_HOLD_ZERO not in norm({TransitionKey.OBSERVATION: obs})[TransitionKey.OBSERVATION]
     obs[POINTS_EMPTY_KEY] = torch.tensor([True, False])
     out = norm({TransitionKey.OBSERVATION: obs})[TransitionKey.OBSERVATION]
-    raw = unnorm({TransitionKey.ACTION: out[OBS_HOLD_ACTION]})[TransitionKey.ACTION]
-    expected = torch.zeros(2, 4) if hold == "zero" else state[:, :4]
-    torch.testing.assert_close(raw, expected, atol=1e-6, rtol=0)
+
+    def raw(key):
+        return unnorm({TransitionKey.ACTION: out[key]})[TransitionKey.ACTION]
+
+    torch.testing.assert_close(raw(OBS_HOLD_ZERO), torch.zeros(2, 4), atol=1e-6, rtol=0)
+    assert (OBS_HOLD_STATE in out) == prefix
+    if prefix:
+        torch.testing.assert_close(raw(OBS_HOLD_STATE), state[:, :4], atol=1e-6, rtol=0)

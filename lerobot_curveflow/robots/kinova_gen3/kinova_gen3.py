@@ -71,6 +71,8 @@ class KinovaGen3(Robot):
         self.safety_events: list[str] = []
         self.commands_sent = 0
         self.commands_clamped = 0
+        self.camera_failures = 0
+        self._camera_ok = True
         self._supervisor: threading.Thread | None = None
         self._stop_supervisor = threading.Event()
 
@@ -221,7 +223,7 @@ class KinovaGen3(Robot):
             try:
                 backend.tick()
                 state = backend.read_state()
-                rgb, depth = backend.read_camera()
+                rgb, depth = self._read_camera(backend)
             except KinovaGen3Error as e:
                 raise self._fail(e) from e
         obs: dict[str, Any] = {}
@@ -236,6 +238,29 @@ class KinovaGen3(Robot):
         obs[cam.name] = rgb
         obs[f"{cam.name}_depth"] = depth
         return obs
+
+    def _read_camera(self, backend: ArmBackend) -> tuple[np.ndarray, np.ndarray]:
+        """RGB and depth; a failed camera read (timeout, dropped frame) gives a blank frame instead.
+
+        A blank frame has no valid depth, so the policy's preprocessor marks it and the policy holds
+        (and stops after ``--policy.max_empty_frames`` in a row); arm errors stay fatal.
+        """
+        try:
+            rgb, depth = backend.read_camera()
+        except KinovaGen3Error:
+            raise
+        except Exception as e:  # the camera, not the arm
+            cam = self.config.camera
+            self.camera_failures += 1
+            if self.camera_failures == 1 or self._camera_ok:
+                logger.warning("kinova_gen3: camera read failed (%s: %s): blank frame", type(e).__name__, e)
+            self._camera_ok = False
+            return (
+                np.zeros((cam.height, cam.width, 3), dtype=np.uint8),
+                np.zeros((cam.height, cam.width, 1), dtype=np.uint16),
+            )
+        self._camera_ok = True
+        return rgb, depth
 
     def _parse_action(self, action: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
         missing = [k for k in ACTION_KEYS if k not in action]

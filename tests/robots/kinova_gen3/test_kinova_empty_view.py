@@ -5,7 +5,6 @@ The loop is LeRobot's own inference path as `lerobot-rollout` runs it (SyncInfer
 CurveFlow whose preprocessor is built from this robot's camera like a trained checkpoint's.
 """
 
-import numpy as np
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -79,11 +78,11 @@ def _engine(robot, tmp_path):
 
 
 def _tick(robot, engine, features):
-    """One control period as lerobot-rollout runs it: observe, infer, send; returns (sent, position)."""
+    """One control period as lerobot-rollout runs it: observe, infer, send; returns (policy action, sent)."""
     obs = robot.get_observation()
     action = engine.get_action(build_dataset_frame(features, obs, prefix=OBS_STR))
     sent = robot.send_action({k: float(action[i]) for i, k in enumerate(ACTION_KEYS)})
-    return sent, np.array([obs[k] for k in ("ee.x.pos", "ee.y.pos", "ee.z.pos")])
+    return action, sent
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -92,31 +91,46 @@ def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, 
     robot = make_twin_robot()
     engine, features = _engine(robot, tmp_path)
     for _ in range(3):  # a few real frames
-        _tick(robot, engine, features)
+        last, _ = _tick(robot, engine, features)
     robot.backend.blind_camera()
     with caplog.at_level("WARNING"):
-        for _ in range(MAX_EMPTY - 1):  # held: the command is the arm's own pose and gripper
-            obs = robot.get_observation()
-            sent, _ = _tick(robot, engine, features)
-            for k in ACTION_KEYS:
-                assert sent[k] == pytest.approx(obs[k], abs=2e-3), k
-        assert sum("no point inside the crop box" in r.message for r in caplog.records) == 1  # once per streak
-        with pytest.raises(EmptyViewError, match=rf"{MAX_EMPTY} consecutive frames"):
+        for _ in range(MAX_EMPTY - 1):  # held: the last target and gripper command again, nothing new
+            action, sent = _tick(robot, engine, features)
+            assert torch.equal(action, last)
+        assert (
+            sum("no point inside the crop box" in r.message for r in caplog.records) == 1
+        )  # once per streak
+        with pytest.raises(EmptyViewError, match=rf"{MAX_EMPTY} consecutive frame"):
             _tick(robot, engine, features)
-    # lerobot-rollout's `finally` tears down: the arm is stopped and the session closed.
-    robot.disconnect()
-    assert not robot.is_connected
 
 
-def test_the_view_returning_ends_the_hold(make_twin_robot, tmp_path):
+def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(make_twin_robot, tmp_path):
     torch.manual_seed(0)
     robot = make_twin_robot()
     engine, features = _engine(robot, tmp_path)
-    _tick(robot, engine, features)
+    last, _ = _tick(robot, engine, features)
     robot.backend.blind_camera()
     for _ in range(MAX_EMPTY - 1):
-        _tick(robot, engine, features)
+        assert torch.equal(_tick(robot, engine, features)[0], last)
     robot.backend.blind_camera(False)
-    for _ in range(2 * MAX_EMPTY):  # the streak restarts: no stop however long the run
-        _tick(robot, engine, features)
+    actions = []
+    for _ in range(2 * MAX_EMPTY):  # streaks restart: no stop however long the run
+        actions.append(_tick(robot, engine, features)[0])
         robot.backend.blind_camera(not robot.backend.camera_blind)
+    assert not torch.equal(actions[0], last)  # a fresh action from the returned view
+    for i in range(1, len(actions), 2):  # every blind frame repeats the action before it
+        assert torch.equal(actions[i], actions[i - 1])
+
+
+def test_a_failed_camera_read_is_a_blank_frame_not_a_crash(make_twin_robot, tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    robot = make_twin_robot()
+    engine, features = _engine(robot, tmp_path)
+    last, _ = _tick(robot, engine, features)
+
+    def timeout():
+        raise TimeoutError("RealSense frame did not arrive")
+
+    monkeypatch.setattr(robot.backend, "read_camera", timeout)
+    assert torch.equal(_tick(robot, engine, features)[0], last)  # held
+    assert robot.camera_failures == 1 and robot.is_connected
