@@ -19,6 +19,7 @@ from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
+from lerobot_curveflow.flow.head import OBJECTIVES
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS, CANONICAL_NETWORKS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
@@ -75,6 +76,9 @@ class CurveFlowConfig(PreTrainedConfig):
         flow_schedule: "curved" (learnable a(t), b(t), eq. 20-21) or "linear" (rectified flow, eq. 6).
         curvature_weight: lambda of eq. 23/25.
         num_inference_steps / solver: the ODE sampler (NFE and method).
+        head_objective: "velocity" (eq. 24, the paper) or "mean_velocity" (the network learns the average
+            velocity over [r, t], MeanFlow, ``flow/meanflow.py``: sample with num_inference_steps 1 or 2;
+            the schedule and eq. 23 compose with it). mean_fraction: share of each batch with r < t.
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
             ema_warmup_steps updates.
@@ -82,10 +86,10 @@ class CurveFlowConfig(PreTrainedConfig):
             preprocessor) makes ``select_action`` return ``hold_action``; this many in a row raise
             ``EmptyViewError``, which ends a rollout (0 or 1: the first one does). In training a marked
             sample is an error.
-        hold_action: the action that holds the robot: "zero" (delta actions), "last" (absolute targets:
-            the last action again; before the first, the state's first action_dim values) or "auto" (from
-            the layouts; ``geometry.layout.resolve_hold_action``). Read at inference, so it can be set
-            when a checkpoint is loaded (``--policy.hold_action``).
+        hold_action: the action that holds the robot: "zero" (delta actions), "pose" (absolute targets:
+            the measured pose, the gripper as last commanded) or "auto" (from the layouts;
+            ``geometry.layout.resolve_hold_action``). Read at inference, so it can be set when a checkpoint
+            is loaded (``--policy.hold_action``).
     """
 
     # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
@@ -116,7 +120,7 @@ class CurveFlowConfig(PreTrainedConfig):
     canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1
     max_empty_frames: int = 10
-    hold_action: str = "auto"  # "auto" | "zero" | "last"
+    hold_action: str = "auto"  # "auto" | "zero" | "pose"
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
     encoder_type: str = "dp3"  # "dp3" (learned Push faster per minute on 2 CPU cores) | "equivariant"
@@ -144,6 +148,8 @@ class CurveFlowConfig(PreTrainedConfig):
     time_sampling: str = "uniform"
     num_inference_steps: int = 10
     solver: str = "euler"
+    head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow, one-step sampling)
+    mean_fraction: float = 0.25
     down_dims: tuple[int, ...] = (256, 512, 1024)
     kernel_size: int = 5
     n_groups: int = 8
@@ -174,6 +180,7 @@ class CurveFlowConfig(PreTrainedConfig):
             "encoder_type": ENCODER_TYPES,
             "flow_schedule": ("curved", "linear"),
             "hold_action": HOLD_ACTIONS,
+            "head_objective": OBJECTIVES,
             "solver": ("euler", "midpoint", "heun", "rk4"),
         }
         for name, allowed in choices.items():

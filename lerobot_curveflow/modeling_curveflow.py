@@ -105,6 +105,8 @@ class CurveFlowModel(nn.Module):
             kernel_size=config.kernel_size,
             n_groups=config.n_groups,
             time_embed_dim=config.time_embed_dim,
+            objective=config.head_objective,
+            mean_fraction=config.mean_fraction,
         )
 
     def compute_loss(
@@ -156,6 +158,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
             state_dim=state_dim,
             action_dim=action_dim,
         )
+        if config.depth_features and self._hold_mode is None:
+            logger.warning(
+                "curveflow: the layouts (action %s, state %s) do not say how to hold the robot, so a live "
+                "frame without a view will stop the run at once; set --policy.hold_action (zero | pose)",
+                list(config.action_layout),
+                list(config.state_layout),
+            )
         if config.use_ema:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
             self.register_buffer("ema_num_updates", torch.zeros((), dtype=torch.long))
@@ -182,7 +191,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
         self._empty_streak: Tensor | None = None  # (B,) consecutive frames without a view
-        self._last_action: Tensor | None = None  # (B, A) the last action returned, for hold_action="last"
+        self._last_action: Tensor | None = None  # (B, A) the last action returned (hold_action="pose")
 
     def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key."""
@@ -320,7 +329,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
         streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
         self._empty_streak = streak
         limit = self.config.max_empty_frames
-        if bool(started.any()) and limit > 1:
+        if bool(started.any()) and limit > 1 and self._hold_mode is not None:
             logger.warning(
                 "curveflow: no point inside the crop box in frame(s) of row(s) %s: the policy holds (hold "
                 "action '%s') until the view returns, and stops when %d frames in a row have had none "
@@ -338,31 +347,33 @@ class CurveFlowPolicy(PreTrainedPolicy):
         return bool(ended.any())
 
     def _hold_actions(self, batch: dict[str, Tensor], empty: Tensor) -> Tensor:
-        """The normalised hold action (B, A) of each row (``config.hold_action``, resolved from the layouts)."""
+        """The normalised hold action (B, A) of each row (``config.hold_action``, resolved from the layouts).
+
+        "zero": the preprocessor's normalised 0. "pose": the preprocessor's state values (the measured
+        pose), with the scalar slices (gripper) taken from the row's last action when there is one.
+        """
         rows = torch.nonzero(empty).flatten().tolist()
         if self._hold_mode is None:
             raise EmptyViewError(
                 f"'{POINTS_EMPTY_KEY}': frame(s) {rows} have no point inside the crop box and the policy "
                 f"cannot tell how to hold this robot from its layouts (action {list(self.config.action_layout)}, "
                 f"state {list(self.config.state_layout)}); stopping. Set --policy.hold_action=zero (delta "
-                "actions) or last (absolute targets)."
+                "actions) or pose (absolute targets)."
             )
         needed = OBS_HOLD_ZERO if self._hold_mode == "zero" else OBS_HOLD_STATE
-        last = self._last_action
-        have_last = self._hold_mode == "last" and last is not None and last.shape[0] == empty.shape[0]
-        if needed not in batch and not have_last:
+        if needed not in batch:
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}' marks frame(s) {rows} as empty but '{needed}' is missing"
-                + (
-                    ": run the batch through the policy's preprocessor."
-                    if self._hold_mode == "zero"
-                    else " (the state does not start with the action's quantities) and no action was sent "
-                    "yet; stopping."
-                )
+                f"'{POINTS_EMPTY_KEY}' marks frame(s) {rows} as empty but '{needed}' is missing: run the batch "
+                "through the policy's preprocessor."
             )
-        if have_last:
-            return last
-        return batch[needed]
+        hold = batch[needed]
+        last = self._last_action
+        if self._hold_mode == "pose" and last is not None and last.shape == hold.shape:
+            hold = hold.clone()
+            for part in self.model.action_slices:
+                if part.kind == "scalar":
+                    hold[:, part.start : part.stop] = last[:, part.start : part.stop].to(hold)
+        return hold
 
     def _hold(
         self,

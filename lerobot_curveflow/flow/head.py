@@ -12,10 +12,13 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.flow.curvature import curvature_regulariser
+from lerobot_curveflow.flow.meanflow import mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import CurvedSchedule, make_schedule
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
+
+OBJECTIVES = ("velocity", "mean_velocity")
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
@@ -39,6 +42,10 @@ class CurveFlowHead(nn.Module):
         curvature_method: "finite_difference" (paper) or "analytic" derivatives on the same grid.
         time_sampling: "uniform" | "stratified" | "logit_normal" training times.
         num_inference_steps, solver: default solver steps and method for ``sample``.
+        objective: "velocity" (eq. 24: the network is v(z, t)) or "mean_velocity" (MeanFlow: the network is
+            the average velocity u(z, r, t), see ``meanflow.py``; one or two steps sample well).
+        mean_fraction: share of each batch trained on r < t with the mean-velocity objective (the rest has
+            r = t, which is eq. 24).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
     """
@@ -61,6 +68,8 @@ class CurveFlowHead(nn.Module):
         n_groups: int = 8,
         time_embed_dim: int = 128,
         time_scale: float = 100.0,
+        objective: str = "velocity",
+        mean_fraction: float = 0.25,
         **schedule_options,
     ):
         super().__init__()
@@ -72,6 +81,12 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"unknown solver {solver!r}; expected one of {tuple(EVALUATIONS_PER_STEP)}")
         if curvature_method not in ("finite_difference", "analytic"):
             raise ValueError(f"unknown curvature_method {curvature_method!r}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
+        if not 0.0 <= mean_fraction <= 1.0:
+            raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
+        self.objective = objective
+        self.mean_fraction = float(mean_fraction)
         self.action_dim = action_dim
         self.horizon = horizon
         self.cond_dim = cond_dim
@@ -91,6 +106,7 @@ class CurveFlowHead(nn.Module):
             n_groups=n_groups,
             time_embed_dim=time_embed_dim,
             time_scale=time_scale,
+            interval_input=objective == "mean_velocity",
         )
         self.unet.check_horizon(horizon)
 
@@ -145,10 +161,28 @@ class CurveFlowHead(nn.Module):
         ).to(actions.device)
         eps = torch.randn(actions.shape, generator=generator, device=draw, dtype=actions.dtype)
         eps = eps.to(actions.device)
+        if self.objective == "mean_velocity":
+            other = sample_time(
+                batch, method=self.time_sampling, generator=generator, device=draw, dtype=actions.dtype
+            ).to(actions.device)
+            coin = torch.rand(batch, generator=generator, device=draw, dtype=actions.dtype).to(actions.device)
+            t, r = sample_interval(t, other, coin, mean_fraction=self.mean_fraction)
         s = self.schedule.derivatives(t)
         z_t = interpolate(actions, eps, s.a, s.b)
         target = target_velocity(actions, eps, s.a_dot, s.b_dot)
-        pred = self.unet(z_t, t, cond)
+        if self.objective == "velocity":
+            pred = self.unet(z_t, t, cond)
+        else:
+            pred = self.unet(z_t, t, cond, t - r)
+            rows = torch.nonzero(r < t).flatten()  # rows with r = t keep eq. 24's target (correction 0)
+            if rows.numel():
+                cond_r, r_r = cond.detach()[rows], r[rows]
+
+                def u_fn(z: Tensor, time: Tensor) -> Tensor:
+                    return self.unet(z, time, cond_r, time - r_r)
+
+                target = target.clone()
+                target[rows] = mean_velocity_target(u_fn, z_t.detach()[rows], t[rows], r_r, target[rows])
         flow = (pred - target).square().mean(dim=(1, 2))
         curv = self.curvature_loss()
         if reduction == "mean":
@@ -184,6 +218,8 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
         else:
             _check_finite(noise, "noise")
+        if self.objective == "mean_velocity":
+            return self._sample_mean_velocity(cond, noise, num_steps, return_trajectory)
         times = evaluation_times(num_steps, method)
         film = self.unet.precompute_film(cond, torch.tensor(times, dtype=cond.dtype, device=cond.device))
         lookup = {t: f for t, f in zip(times, film, strict=True)}
@@ -194,3 +230,19 @@ class CurveFlowHead(nn.Module):
         return integrate(
             velocity, noise, num_steps=num_steps, method=method, return_trajectory=return_trajectory
         )
+
+    def _sample_mean_velocity(
+        self, cond: Tensor, noise: Tensor, num_steps: int, return_trajectory: bool
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """num_steps jumps z_r = z_t - (t - r) u(z_t, r, t) on the uniform grid from t = 1 to 0 (NFE = steps)."""
+        if not isinstance(num_steps, int) or num_steps < 1:
+            raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+        grid = torch.linspace(1.0, 0.0, num_steps + 1, dtype=cond.dtype, device=cond.device)
+        grid[-1] = 0.0
+        film = self.unet.precompute_film(cond, grid[:-1], grid[:-1] - grid[1:])
+        z = noise
+        states = [z]
+        for k in range(num_steps):
+            z = z - (grid[k] - grid[k + 1]) * self.unet.forward_with_film(z, film[k])
+            states.append(z)
+        return (z, torch.stack(states)) if return_trajectory else z

@@ -95,6 +95,8 @@ class ConditionalUnet1d(nn.Module):
         n_groups: GroupNorm groups (must divide every width).
         time_embed_dim: width of the flow-time embedding.
         time_scale: t in [0, 1] is multiplied by this before the sinusoidal features.
+        interval_input: also take an interval t - r (the average-velocity head, ``meanflow.py``), embedded
+            like t and added to t's embedding.
     """
 
     def __init__(
@@ -107,6 +109,7 @@ class ConditionalUnet1d(nn.Module):
         n_groups: int = 8,
         time_embed_dim: int = 128,
         time_scale: float = 100.0,
+        interval_input: bool = False,
     ):
         super().__init__()
         down_dims = tuple(int(d) for d in down_dims)
@@ -131,6 +134,16 @@ class ConditionalUnet1d(nn.Module):
             nn.Linear(time_embed_dim, 4 * time_embed_dim),
             nn.Mish(),
             nn.Linear(4 * time_embed_dim, time_embed_dim),
+        )
+        self.interval_embedding = (
+            nn.Sequential(
+                SinusoidalTimeEmbedding(dim=time_embed_dim, scale=time_scale),
+                nn.Linear(time_embed_dim, 4 * time_embed_dim),
+                nn.Mish(),
+                nn.Linear(4 * time_embed_dim, time_embed_dim),
+            )
+            if interval_input
+            else None
         )
 
         def block(c_in: int, c_out: int) -> ConditionalResidualBlock1d:
@@ -178,19 +191,31 @@ class ConditionalUnet1d(nn.Module):
         """Condition part of every block's FiLM; cond (B, C) -> list of (B, 2 C_i)."""
         return [b.film_cond(cond) for b in self._blocks]
 
-    def film_time_terms(self, t: Tensor) -> list[Tensor]:
-        """Time part of every block's FiLM (bias included); t (T,) -> list of (T, 2 C_i)."""
+    def _check_interval(self, interval: Tensor | None) -> None:
+        if (interval is None) != (self.interval_embedding is None):
+            raise ValueError(
+                "this U-Net takes an interval t - r" if interval is None else "this U-Net takes no interval"
+            )
+
+    def film_time_terms(self, t: Tensor, interval: Tensor | None = None) -> list[Tensor]:
+        """Time part of every block's FiLM (bias included); t (T,) [, interval (T,)] -> list of (T, 2 C_i)."""
+        self._check_interval(interval)
         emb = self.time_embedding(t)
+        if interval is not None:
+            emb = emb + self.interval_embedding(interval)
         return [b.film_time(emb) for b in self._blocks]
 
-    def film(self, t: Tensor, cond: Tensor) -> list[Tensor]:
-        """Per-sample FiLM parameters; t (B,), cond (B, C) -> list of (B, 2 C_i)."""
-        return [c + s for c, s in zip(self.film_cond_terms(cond), self.film_time_terms(t), strict=True)]
+    def film(self, t: Tensor, cond: Tensor, interval: Tensor | None = None) -> list[Tensor]:
+        """Per-sample FiLM parameters; t (B,), cond (B, C) [, interval (B,)] -> list of (B, 2 C_i)."""
+        time_terms = self.film_time_terms(t, interval)
+        return [c + s for c, s in zip(self.film_cond_terms(cond), time_terms, strict=True)]
 
-    def precompute_film(self, cond: Tensor, times: Tensor) -> list[list[Tensor]]:
+    def precompute_film(
+        self, cond: Tensor, times: Tensor, intervals: Tensor | None = None
+    ) -> list[list[Tensor]]:
         """FiLM parameters for each of T solver times shared by the batch; -> [T][block] (B, 2 C_i)."""
         cond_terms = self.film_cond_terms(cond)
-        time_terms = self.film_time_terms(times)
+        time_terms = self.film_time_terms(times, intervals)
         return [
             [c + s[k] for c, s in zip(cond_terms, time_terms, strict=True)] for k in range(times.shape[0])
         ]
@@ -221,8 +246,8 @@ class ConditionalUnet1d(nn.Module):
             h = b2(b1(h, next(films)), next(films))
         return self.final(h).transpose(1, 2)
 
-    def forward(self, x: Tensor, t: Tensor, cond: Tensor) -> Tensor:
-        """x (B, H, A), t (B,) or scalar, cond (B, C) -> velocity (B, H, A)."""
+    def forward(self, x: Tensor, t: Tensor, cond: Tensor, interval: Tensor | None = None) -> Tensor:
+        """x (B, H, A), t (B,) or scalar, cond (B, C) [, interval t - r (B,)] -> velocity (B, H, A)."""
         if x.ndim != 3 or x.shape[-1] != self.input_dim:
             raise ValueError(f"x must be (B, H, {self.input_dim}), got {tuple(x.shape)}")
         if cond.ndim != 2 or cond.shape != (x.shape[0], self.cond_dim):
@@ -232,4 +257,7 @@ class ConditionalUnet1d(nn.Module):
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
         if t.ndim == 0:
             t = t.expand(x.shape[0])
-        return self.forward_with_film(x, self.film(t, cond))
+        if interval is not None:
+            interval = torch.as_tensor(interval, dtype=x.dtype, device=x.device)
+            interval = interval.expand(x.shape[0]) if interval.ndim == 0 else interval
+        return self.forward_with_film(x, self.film(t, cond, interval))

@@ -133,7 +133,7 @@ def position_mask(layout: Sequence[LayoutSlice], *, dtype: torch.dtype = torch.b
     return mask.to(dtype)
 
 
-HOLD_ACTIONS = ("auto", "zero", "last")
+HOLD_ACTIONS = ("auto", "zero", "pose")
 
 
 def state_starts_with_action(state: Sequence[LayoutSlice], action: Sequence[LayoutSlice]) -> bool:
@@ -147,26 +147,39 @@ def state_starts_with_action(state: Sequence[LayoutSlice], action: Sequence[Layo
 def resolve_hold_action(
     hold: str, *, state_layout: Sequence[str], action_layout: Sequence[str], state_dim: int, action_dim: int
 ) -> str | None:
-    """How the policy holds the robot on a frame without a view: "zero", "last" or None (it cannot).
+    """How the policy holds the robot on a frame without a view: "zero", "pose" or None (it cannot).
 
-    "zero": every action component 0, for delta actions (Fetch: delta xyz, relative gripper command).
-    "last": the row's last action again, for absolute targets (the arm stays at its last target and the
-    gripper keeps its command); before the first action, the state's first A values when the state starts
-    with the action's quantities. "auto" picks "zero" when the action has vector slices and no absolute
-    (position, rotation6d) slice, "last" when it has absolute slices and the state starts with them, and
-    None otherwise (e.g. scalar joint targets, absolute or relative: which is not in the layout); with
-    None an empty view stops the run at once and the error says to set ``hold_action``.
+    "zero": every action component 0, for delta actions (Fetch: delta xyz, relative gripper command); not
+    for actions with absolute (position, rotation6d) slices, where 0 is a place.
+    "pose": the measured pose for the absolute slices (the state's first slices, which must be the
+    action's: Kinova tool pose) and the last command for the scalar slices (the gripper keeps squeezing);
+    before the first action, the state's scalars too. Not for actions with vector (delta) slices.
+    "auto" picks "zero" when the action has vector slices and no absolute slice, "pose" when it has
+    absolute slices and the state starts with them, and None otherwise (e.g. scalar joint targets:
+    absolute or relative is not in the layout); with None an empty view stops the run at once and the
+    error says to set ``hold_action``.
     """
     if hold not in HOLD_ACTIONS:
         raise ValueError(f"hold_action must be one of {HOLD_ACTIONS}, got {hold!r}")
     state = parse_layout(state_layout, size=state_dim, name="state_layout")
     action = parse_layout(action_layout, size=action_dim, name="action_layout")
-    if hold != "auto":
-        return hold
     kinds = {a.kind for a in action}
     absolute = bool(kinds & {"position", "rotation6d"})
+    prefix = state_starts_with_action(state, action)
+    if hold == "zero" and absolute:
+        raise ValueError(
+            f"hold_action='zero' would send position 0 / a degenerate rotation: the action layout "
+            f"{list(action_layout)} has absolute slices; use 'pose'"
+        )
+    if hold == "pose" and ("vector" in kinds or not prefix):
+        raise ValueError(
+            f"hold_action='pose' needs an action of absolute slices (no 'vector') that the state layout "
+            f"starts with; got action {list(action_layout)}, state {list(state_layout)}"
+        )
+    if hold != "auto":
+        return hold
     if not absolute and "vector" in kinds:
         return "zero"
-    if absolute and state_starts_with_action(state, action):
-        return "last"
+    if absolute and prefix and "vector" not in kinds:
+        return "pose"
     return None

@@ -14,6 +14,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot_curveflow.data.collect import (
     DEFAULT_LAYOUT,
     DEPTH_VIDEO_MAX_M,
+    collect,
     depth_video_encoder,
     make_tiny_dataset,
 )
@@ -282,3 +283,15 @@ def test_environment_state_is_the_blocks_pose(tiny):
             obs, *_ = env.step(row["action"].numpy())
     finally:
         env.close()
+
+
+def test_collection_refuses_a_frame_with_no_point_naming_the_camera(tmp_path, monkeypatch):
+    from lerobot_curveflow.envs.fetch import FetchPointCloudEnv
+    from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
+
+    render = FetchPointCloudEnv.render_depth
+    monkeypatch.setattr(
+        FetchPointCloudEnv, "render_depth", lambda self: render(self) * (self._step_count < 3)
+    )  # the camera is covered from the third frame on
+    with pytest.raises(EmptyPointCloudError, match="external_camera_0_depth': no valid point"):
+        collect(task="push", episodes=1, root=tmp_path / "d", num_points=32, layout="points", progress=False)

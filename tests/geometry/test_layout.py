@@ -124,11 +124,14 @@ def test_hold_action_follows_the_layouts():
     delta = dict(action_layout=["vector:3", "scalar:1"], action_dim=4)
     joints = dict(state_layout=["scalar:6"], state_dim=6, action_layout=["scalar:6"], action_dim=6)
     assert resolve_hold_action("auto", **fetch, **delta) == "zero"
-    assert resolve_hold_action("auto", **kinova, **pose) == "last"
-    assert resolve_hold_action("zero", **kinova, **pose) == "zero"  # an explicit choice wins
+    assert resolve_hold_action("auto", **kinova, **pose) == "pose"
     # Joint targets: absolute or relative is not in the layout, so there is no safe guess.
     assert resolve_hold_action("auto", **joints) is None
-    assert resolve_hold_action("last", **joints) == "last"
+    assert resolve_hold_action("zero", **joints) == "zero"  # an explicit choice wins where it is safe
     assert resolve_hold_action("auto", state_layout=["scalar:7", "position:3"], state_dim=10, **pose) is None
+    with pytest.raises(ValueError, match="would send position 0"):  # 0 is a place for absolute targets
+        resolve_hold_action("zero", **kinova, **pose)
+    with pytest.raises(ValueError, match="needs an action of absolute slices"):  # repeating deltas moves
+        resolve_hold_action("pose", **fetch, **delta)
     with pytest.raises(ValueError, match="hold_action must be one of"):
-        resolve_hold_action("state", **fetch, **delta)
+        resolve_hold_action("last", **fetch, **delta)

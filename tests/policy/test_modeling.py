@@ -172,40 +172,59 @@ def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(ca
         first.select_action(blind)
 
 
-def test_hold_last_repeats_the_last_action_and_the_window_restarts_after_a_streak():
-    policy = CurveFlowPolicy(
-        make_config(
-            action_layout=["position:3", "scalar:1"], state_layout=["position:3", "scalar:1", "scalar:4"]
-        )
-    ).eval()
-    assert policy._hold_mode == "last"
-    obs = {k: v[:, -1] for k, v in make_batch(b=1).items() if k != "action"}
-    seen = {**obs, "observation.points_empty": torch.tensor([False])}
-    state_hold = torch.full((1, ACT), 0.5)
-    blind = {**obs, "observation.points_empty": torch.tensor([True]), "observation.hold_state": state_hold}
+def test_hold_pose_keeps_the_measured_pose_and_the_last_gripper_command():
+    layouts = dict(
+        action_layout=["position:3", "scalar:1"], state_layout=["position:3", "scalar:1", "scalar:4"]
+    )
+    policy = CurveFlowPolicy(make_config(**layouts)).eval()
+    assert policy._hold_mode == "pose"
+    obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
+    seen = {**obs, "observation.points_empty": torch.tensor([False, False])}
+    state_hold = torch.tensor([[0.1, 0.2, 0.3, 0.9], [0.4, 0.5, 0.6, -0.9]])
+    blind = {
+        **obs,
+        "observation.points_empty": torch.tensor([True, True]),
+        "observation.hold_state": state_hold,
+    }
     assert torch.equal(policy.select_action(blind), state_hold)  # nothing sent yet: the state's values
     policy.reset()
     sent = policy.select_action(seen)
-    assert torch.equal(policy.select_action(blind), sent)  # then the last action, however long
-    assert torch.equal(policy.select_action(blind), sent)
-    policy.select_action(seen)  # the view is back: the window holds only this frame
-    assert all(len(policy._queues[k]) == policy.config.n_obs_steps for k in ("observation.points",))
-    assert all(torch.equal(q, obs["observation.points"]) for q in policy._queues["observation.points"])
-    # The choice is read at inference: a loaded policy can be told to send zeros instead.
-    zero = CurveFlowPolicy(
-        make_config(
-            action_layout=["position:3", "scalar:1"],
-            state_layout=["position:3", "scalar:1", "scalar:4"],
-            hold_action="zero",
-        )
-    ).eval()
-    z = torch.zeros(1, ACT)
-    assert torch.equal(zero.select_action({**blind, "observation.hold_zero": z}), z)
+    held = policy.select_action(blind)
+    assert torch.equal(held[:, :3], state_hold[:, :3])  # where the arm is, per row
+    assert torch.equal(held[:, 3], sent[:, 3])  # the gripper keeps its last command, per row
+    assert torch.equal(policy.select_action(blind), held)
+    policy.reset()  # a new episode forgets the last command
+    assert torch.equal(policy.select_action(blind), state_hold)
+    # The choice is read at inference: a policy whose layouts give no safe guess stops at once.
     unsure = CurveFlowPolicy(
         make_config(action_layout=["scalar:4"], state_layout=["position:3", "scalar:5"])
     ).eval()
     with pytest.raises(EmptyViewError, match="--policy.hold_action"):
-        unsure.select_action({**blind, "observation.hold_zero": z})
+        unsure.select_action({**blind, "observation.hold_zero": torch.zeros(2, ACT)})
+    told = CurveFlowPolicy(
+        make_config(action_layout=["scalar:4"], state_layout=["position:3", "scalar:5"], hold_action="zero")
+    ).eval()
+    z = torch.zeros(2, ACT)
+    assert torch.equal(told.select_action({**blind, "observation.hold_zero": z}), z)
+
+
+def test_the_window_restarts_from_the_frame_that_ends_a_streak():
+    policy = CurveFlowPolicy(make_config()).eval()
+    assert policy.config.n_obs_steps == 2
+    frames = make_batch(b=1, m=2)
+    before = {k: v[:, 0] for k, v in frames.items() if k != "action"}
+    after = {k: v[:, 1] for k, v in frames.items() if k != "action"}
+    mark = {"observation.points_empty": torch.tensor([False])}
+    policy.select_action({**before, **mark})
+    blind = {
+        **before,
+        "observation.points_empty": torch.tensor([True]),
+        "observation.hold_zero": torch.zeros(1, ACT),
+    }
+    policy.select_action(blind)
+    policy.select_action({**after, **mark})
+    window = list(policy._queues["observation.points"])
+    assert len(window) == 2 and all(torch.equal(q, after["observation.points"]) for q in window)
 
 
 def test_training_refuses_empty_views():
@@ -249,8 +268,13 @@ def test_scheduler_warms_up_as_configured_whatever_the_run_length():
         assert lrs[-1] < 1e-6 * steps / 400  # cosine to zero over the rest of the run
 
 
-def test_save_load_is_bit_exact(tmp_path):
-    policy = CurveFlowPolicy(make_config(use_ema=True)).eval()
+@pytest.mark.parametrize("objective", ["velocity", "mean_velocity"])
+def test_save_load_is_bit_exact(tmp_path, objective):
+    policy = CurveFlowPolicy(make_config(use_ema=True, head_objective=objective)).eval()
+    if objective == "mean_velocity":  # the one-step head's interval embedding is saved too
+        loss, _ = policy.forward(make_batch())
+        assert torch.isfinite(loss)
+        assert any("interval_embedding" in k for k in policy.state_dict())
     policy.update()
     policy.save_pretrained(tmp_path)
     assert (tmp_path / "README.md").is_file() and (tmp_path / "model.safetensors").is_file()

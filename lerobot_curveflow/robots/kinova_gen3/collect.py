@@ -116,6 +116,7 @@ def collect(
     )
     if config.backend != "twin" or config.twin_realtime:
         raise ValueError("the collector needs backend='twin' with twin_realtime=False")
+    config.camera_failure = "error"  # a demo frame must be a real view
     cam = config.camera
     depth_key = f"observation.images.{cam.name}_depth"
     ds = LeRobotDataset.create(

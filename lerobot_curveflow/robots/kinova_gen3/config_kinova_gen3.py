@@ -185,6 +185,10 @@ class KinovaGen3Config(RobotConfig):
     twin_timestep: float = 0.002
 
     camera: KinovaGen3CameraConfig = field(default_factory=KinovaGen3CameraConfig)
+    # A failed camera read once the camera has delivered a frame: "blank" (rollout: a frame without a view,
+    # which the policy holds on and stops after --policy.max_empty_frames) or "error" (collection).
+    # A camera that never delivered a frame since connect() is always an error.
+    camera_failure: str = "blank"
 
     def __post_init__(self):
         super().__post_init__()
@@ -192,6 +196,8 @@ class KinovaGen3Config(RobotConfig):
             raise ValueError(f"kinova_gen3 backend must be one of {BACKENDS}, got '{self.backend}'")
         if self.fps <= 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
+        if self.camera_failure not in ("blank", "error"):
+            raise ValueError(f"camera_failure must be 'blank' or 'error', got '{self.camera_failure}'")
         if len(self.home_joints_deg) != 7:
             raise ValueError(f"home_joints_deg needs 7 values, got {len(self.home_joints_deg)}")
         if self.backend == "twin":

@@ -73,6 +73,7 @@ class KinovaGen3(Robot):
         self.commands_clamped = 0
         self.camera_failures = 0
         self._camera_ok = True
+        self._camera_frames = 0  # frames read since connect()
         self._supervisor: threading.Thread | None = None
         self._stop_supervisor = threading.Event()
 
@@ -115,6 +116,7 @@ class KinovaGen3(Robot):
             if self.backend is None:
                 self.backend = make_backend(self.config)
             self.backend.connect()
+            self._camera_frames = 0
             self._connected = True
             self._error = None
             if self.config.home_on_connect:
@@ -143,11 +145,13 @@ class KinovaGen3(Robot):
                 self.backend.close()
             self._connected = False
         logger.info(
-            "%s disconnected (arm stopped): %d commands sent, %d clamped, %d safety events",
+            "%s disconnected (arm stopped): %d commands sent, %d clamped, %d safety events, %d failed camera "
+            "reads",
             self,
             self.commands_sent,
             self.commands_clamped,
             len(self.safety_events),
+            self.camera_failures,
         )
 
     # --- supervision ---
@@ -240,26 +244,33 @@ class KinovaGen3(Robot):
         return obs
 
     def _read_camera(self, backend: ArmBackend) -> tuple[np.ndarray, np.ndarray]:
-        """RGB and depth; a failed camera read (timeout, dropped frame) gives a blank frame instead.
+        """RGB and depth; with ``camera_failure="blank"`` a failed read (timeout, dropped frame) after the
+        camera has delivered a frame gives a blank frame instead.
 
-        A blank frame has no valid depth, so the policy's preprocessor marks it and the policy holds
-        (and stops after ``--policy.max_empty_frames`` in a row); arm errors stay fatal.
+        A blank frame has no valid depth, so the policy's preprocessor marks it and the policy holds (and
+        stops after ``--policy.max_empty_frames`` in a row). Arm errors, a camera that never delivered a
+        frame since connect() (misconfigured, no renderer) and ``camera_failure="error"`` stay fatal.
         """
         try:
             rgb, depth = backend.read_camera()
         except KinovaGen3Error:
             raise
         except Exception as e:  # the camera, not the arm
+            if self.config.camera_failure == "error" or not self._camera_frames:
+                raise
             cam = self.config.camera
             self.camera_failures += 1
-            if self.camera_failures == 1 or self._camera_ok:
+            if self._camera_ok:  # once per streak
                 logger.warning("kinova_gen3: camera read failed (%s: %s): blank frame", type(e).__name__, e)
             self._camera_ok = False
             return (
                 np.zeros((cam.height, cam.width, 3), dtype=np.uint8),
                 np.zeros((cam.height, cam.width, 1), dtype=np.uint16),
             )
+        if not self._camera_ok:
+            logger.info("kinova_gen3: camera back after a failed read")
         self._camera_ok = True
+        self._camera_frames += 1
         return rgb, depth
 
     def _parse_action(self, action: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:

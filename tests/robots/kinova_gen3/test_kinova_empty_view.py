@@ -85,6 +85,14 @@ def _tick(robot, engine, features):
     return action, sent
 
 
+POSE_KEYS = ACTION_KEYS[:-1]  # tool position and rotation6d; the last key is the gripper
+
+
+def _pose(robot):
+    obs = robot.get_observation()
+    return torch.tensor([obs[k] for k in POSE_KEYS])
+
+
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, tmp_path, caplog):
     torch.manual_seed(0)
@@ -93,44 +101,61 @@ def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, 
     for _ in range(3):  # a few real frames
         last, _ = _tick(robot, engine, features)
     robot.backend.blind_camera()
+    start = _pose(robot)
     with caplog.at_level("WARNING"):
-        for _ in range(MAX_EMPTY - 1):  # held: the last target and gripper command again, nothing new
+        for _ in range(MAX_EMPTY - 1):  # held: where the arm is, the gripper as last commanded
+            pose = _pose(robot)
             action, sent = _tick(robot, engine, features)
-            assert torch.equal(action, last)
+            torch.testing.assert_close(action[:-1], pose, atol=1e-4, rtol=0)
+            assert action[-1] == last[-1]
         assert (
             sum("no point inside the crop box" in r.message for r in caplog.records) == 1
         )  # once per streak
         with pytest.raises(EmptyViewError, match=rf"{MAX_EMPTY} consecutive frame"):
             _tick(robot, engine, features)
+    assert (_pose(robot)[:3] - start[:3]).norm() < 0.01  # the arm stayed (it was moving before)
 
 
 def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(make_twin_robot, tmp_path):
     torch.manual_seed(0)
     robot = make_twin_robot()
     engine, features = _engine(robot, tmp_path)
-    last, _ = _tick(robot, engine, features)
+    _tick(robot, engine, features)
     robot.backend.blind_camera()
     for _ in range(MAX_EMPTY - 1):
-        assert torch.equal(_tick(robot, engine, features)[0], last)
+        _tick(robot, engine, features)
     robot.backend.blind_camera(False)
     actions = []
     for _ in range(2 * MAX_EMPTY):  # streaks restart: no stop however long the run
-        actions.append(_tick(robot, engine, features)[0])
+        pose = _pose(robot)
+        actions.append((_tick(robot, engine, features)[0], pose))
         robot.backend.blind_camera(not robot.backend.camera_blind)
-    assert not torch.equal(actions[0], last)  # a fresh action from the returned view
-    for i in range(1, len(actions), 2):  # every blind frame repeats the action before it
-        assert torch.equal(actions[i], actions[i - 1])
+    for i, (action, pose) in enumerate(actions):
+        held = torch.allclose(action[:-1], pose, atol=1e-4)
+        assert held == (i % 2 == 1)  # seen frames get the policy's action, blind ones the hold
 
 
-def test_a_failed_camera_read_is_a_blank_frame_not_a_crash(make_twin_robot, tmp_path, monkeypatch):
+def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch):
     torch.manual_seed(0)
     robot = make_twin_robot()
-    engine, features = _engine(robot, tmp_path)
-    last, _ = _tick(robot, engine, features)
 
     def timeout():
         raise TimeoutError("RealSense frame did not arrive")
 
+    working = robot.backend.read_camera
     monkeypatch.setattr(robot.backend, "read_camera", timeout)
-    assert torch.equal(_tick(robot, engine, features)[0], last)  # held
+    with pytest.raises(TimeoutError):  # no frame since connect(): misconfigured, not a dropped frame
+        robot.get_observation()
+    monkeypatch.setattr(robot.backend, "read_camera", working)
+    engine, features = _engine(robot, tmp_path)
+    _tick(robot, engine, features)
+    monkeypatch.setattr(robot.backend, "read_camera", timeout)
+    before = torch.tensor(robot.backend.read_state().position, dtype=torch.float32)
+    action, _ = _tick(robot, engine, features)  # a blank frame: the policy holds where the arm is
     assert robot.camera_failures == 1 and robot.is_connected
+    torch.testing.assert_close(action[:3], before, atol=1e-4, rtol=0)
+    strict = make_twin_robot(camera_failure="error")  # what the collector uses
+    strict.get_observation()
+    monkeypatch.setattr(strict.backend, "read_camera", timeout)
+    with pytest.raises(TimeoutError):
+        strict.get_observation()

@@ -1,0 +1,135 @@
+"""The average-velocity (MeanFlow) objective: the identity, its JVP, one-step sampling, the head option."""
+
+import math
+
+import pytest
+import torch
+
+from lerobot_curveflow.flow.head import CurveFlowHead
+from lerobot_curveflow.flow.meanflow import mean_velocity_target, sample_interval, total_time_derivative
+from lerobot_curveflow.flow.unet import ConditionalUnet1d
+
+SMALL = dict(
+    action_dim=3, horizon=8, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16
+)
+
+
+def test_the_identity_is_exact_for_a_flow_with_known_average_velocity():
+    """dz/dt = k z (z(s) = z_t e^{k(s - t)}): u(z_t, r, t) = z_t (1 - e^{k(r - t)}) / (t - r) exactly."""
+    k = 1.7
+    z = torch.randn(5, 4, 3, dtype=torch.float64)
+    t = torch.rand(5, dtype=torch.float64) * 0.8 + 0.2
+    r = t * torch.rand(5, dtype=torch.float64) * 0.9
+
+    def u_exact(z_, t_, r_=r):
+        gap = (t_ - r_).reshape(-1, 1, 1)
+        return z_ * (1 - torch.exp(-k * gap)) / gap
+
+    target = mean_velocity_target(u_exact, z, t, r, k * z)
+    torch.testing.assert_close(target, u_exact(z, t), rtol=1e-12, atol=1e-12)
+    # and the one-step jump lands on the trajectory: z_r = z_t - (t - r) u
+    gap = (t - r).reshape(-1, 1, 1)
+    torch.testing.assert_close(z - gap * u_exact(z, t), z * torch.exp(-k * gap), rtol=1e-12, atol=1e-12)
+
+
+def test_the_total_derivative_of_the_unet_matches_central_differences():
+    torch.manual_seed(0)
+    unet = ConditionalUnet1d(
+        input_dim=3,
+        cond_dim=5,
+        down_dims=(16, 32),
+        kernel_size=3,
+        n_groups=4,
+        time_embed_dim=16,
+        interval_input=True,
+    ).double()
+    z = torch.randn(4, 8, 3, dtype=torch.float64)
+    v = torch.randn(4, 8, 3, dtype=torch.float64)
+    t = torch.tensor([0.9, 0.6, 0.4, 0.2], dtype=torch.float64)
+    r = t / 3
+    c = torch.randn(4, 5, dtype=torch.float64)
+
+    def u_fn(z_, t_):
+        return unet(z_, t_, c, t_ - r)
+
+    jvp = total_time_derivative(u_fn, z, t, v)
+    h = 1e-6
+    with torch.no_grad():
+        fd = (u_fn(z + h * v, t + h) - u_fn(z - h * v, t - h)) / (2 * h)
+    torch.testing.assert_close(jvp, fd, rtol=1e-5, atol=1e-7)
+    assert jvp.abs().max() > 1e-3  # not trivially zero
+
+
+def test_sample_interval_keeps_r_le_t_and_the_fraction():
+    g = torch.Generator().manual_seed(0)
+    t, other, coin = (torch.rand(20000, generator=g) for _ in range(3))
+    t2, r = sample_interval(t, other, coin, mean_fraction=0.25)
+    assert bool((r <= t2).all())
+    assert abs((r < t2).double().mean().item() - 0.25) < 0.01
+    keep = coin >= 0.25
+    assert torch.equal(t2[keep], t[keep]) and torch.equal(r[keep], t[keep])
+
+
+def test_one_step_sampling_is_the_jump_from_noise_and_is_deterministic_given_the_noise():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective="mean_velocity")
+    c = torch.randn(3, 5)
+    noise = torch.randn(3, 8, 3)
+    x = head.sample(c, num_steps=1, noise=noise)
+    with torch.no_grad():
+        expected = noise - head.unet(noise, torch.ones(3), c, torch.ones(3))
+    torch.testing.assert_close(x, expected, rtol=1e-6, atol=1e-6)
+    assert torch.equal(head.sample(c, num_steps=1, noise=noise), x)
+    assert not torch.equal(head.sample(c, num_steps=1, noise=torch.randn(3, 8, 3)), x)
+    two = head.sample(c, num_steps=2, noise=noise, return_trajectory=True)[1]
+    with torch.no_grad():
+        half = torch.full((3,), 0.5)
+        mid = noise - 0.5 * head.unet(noise, torch.ones(3), c, half)
+        end = mid - 0.5 * head.unet(mid, half, c, half)
+    torch.testing.assert_close(two[1], mid, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(two[2], end, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("schedule", ["linear", "curved"])
+def test_mean_velocity_training_lowers_the_loss_and_composes_with_the_schedule(schedule):
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective="mean_velocity", schedule=schedule, mean_fraction=0.5)
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(16, 8, 3, generator=g) * 0.5 + 1.0
+    c = torch.randn(16, 5, generator=g)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    losses = []
+    for i in range(40):
+        loss, terms = head.compute_loss(x, c, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        if schedule == "curved" and i == 0:  # the schedule gets gradients (through v and z_t)
+            grads = [p.grad for p in head.schedule.parameters()]
+            assert any(gr is not None and gr.abs().max() > 0 for gr in grads)
+            assert terms["curvature_loss"].ndim == 0
+    assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
+
+
+def test_at_r_equal_t_the_objective_is_eq_24():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective="mean_velocity", mean_fraction=0.0, schedule="linear")
+    x, c = torch.randn(4, 8, 3), torch.randn(4, 5)
+    g = torch.Generator().manual_seed(3)
+    loss, _ = head.compute_loss(x, c, generator=g)
+    g = torch.Generator().manual_seed(3)
+    t = torch.rand(4, generator=g)
+    eps = torch.randn(4, 8, 3, generator=g)
+    z = (1 - t).reshape(-1, 1, 1) * x + t.reshape(-1, 1, 1) * eps
+    pred = head.unet(z, t, c, torch.zeros(4))
+    torch.testing.assert_close(loss, (pred - (eps - x)).square().mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_unknown_objective_and_interval_mismatch_raise():
+    with pytest.raises(ValueError, match="unknown objective"):
+        CurveFlowHead(**SMALL, objective="shortcut")
+    unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16,), n_groups=4, time_embed_dim=16)
+    with pytest.raises(ValueError, match="takes no interval"):
+        unet(torch.randn(1, 8, 3), torch.ones(1), torch.randn(1, 5), torch.ones(1))
+    assert math.isfinite(float(unet(torch.randn(1, 8, 3), torch.ones(1), torch.randn(1, 5)).sum()))
