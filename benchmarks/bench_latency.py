@@ -12,10 +12,9 @@ Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20]``.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
+from bench_sampler import median_ms  # run as a script: benchmarks/ is on sys.path
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
@@ -50,17 +49,6 @@ def build(size: dict, objective: str, nfe: int):
     policy = CurveFlowPolicy(config).eval()
     pre, post = make_curveflow_pre_post_processors(config)
     return policy, pre, post, n
-
-
-def median_ms(fn, repeats: int) -> float:
-    fn()
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def main(argv: list[str] | None = None) -> None:
