@@ -225,7 +225,12 @@ class CurveFlowPolicy(PreTrainedPolicy):
             )
         _check_finite(points, OBS_POINTS)
         _check_finite(state, OBS_STATE)
-        return points, state
+        # numpy and gym hand out float64: compute in the policy's own dtype (float32 unless converted).
+        dtype = self._dtype()
+        return points.to(dtype), state.to(dtype)
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.model.parameters()).dtype
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Training loss (eq. 25) and a dict of plain floats (flow loss, curvature loss)."""
@@ -245,6 +250,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 f"'{ACTION}' must have shape (B, horizon={self.config.horizon}, A); got {tuple(actions.shape)}."
             )
         _check_finite(actions, ACTION)
+        actions = actions.to(self._dtype())
         generator = torch.Generator()
         generator.set_state(self.train_rng_state.cpu())
         draw = generator

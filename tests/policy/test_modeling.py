@@ -227,6 +227,19 @@ def test_the_window_restarts_from_the_frame_that_ends_a_streak():
     assert len(window) == 2 and all(torch.equal(q, after["observation.points"]) for q in window)
 
 
+def test_float64_inputs_run_in_the_policys_dtype():
+    """numpy/gym hand out float64; a float32 policy computes in float32 and gives the same actions."""
+    policy = CurveFlowPolicy(make_config()).eval()
+    batch = {k: v for k, v in make_batch().items() if k != "action"}
+    wide = {k: v.double() for k, v in batch.items()}
+    a = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    b = policy.predict_action_chunk(wide, generator=torch.Generator().manual_seed(0))
+    assert b.dtype == torch.float32
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    loss, _ = policy.forward({k: v.double() for k, v in make_batch().items()})
+    assert loss.dtype == torch.float32
+
+
 def test_training_refuses_empty_views():
     policy = CurveFlowPolicy(make_config())
     batch = {
