@@ -1,4 +1,5 @@
-"""2-D demonstration: linear rectified flow vs curvature-guided flow with and without eq. 23.
+"""2-D demonstration: linear rectified flow vs curvature-guided flow with and without eq. 23, the linear
+heads sampled on a time grid fitted to each NFE (``time_grid.py``), and the one-step mean-velocity head.
 
 Target: a label-conditioned mixture of isotropic Gaussians on a ring (label 0: 8 modes on radius 1.5,
 label 1: 3 modes on radius 1.0), std 0.1, so modes are separated by low-density gaps and the density is
@@ -25,6 +26,7 @@ from torch import Tensor
 
 from lerobot_curveflow.flow.curvature import curvature_regulariser
 from lerobot_curveflow.flow.head import CurveFlowHead
+from lerobot_curveflow.flow.time_grid import fit_time_grid
 
 MODE_STD = 0.1
 GAP_RADIUS = 3.0 * MODE_STD
@@ -94,7 +96,10 @@ VARIANTS = {
     "linear RF": dict(schedule="linear", curvature_weight=0.0),
     "curved, lambda=0": dict(schedule="curved", curvature_weight=0.0),
     "curved + reg": dict(schedule="curved"),  # lambda from --curvature-weight
+    "mean velocity (MeanFlow)": dict(schedule="linear", curvature_weight=0.0, objective="mean_velocity"),
 }
+# Evaluated on the trained "linear RF" heads with a time grid fitted to each NFE (``time_grid.py``).
+FITTED = "linear RF, grid fitted to NFE"
 
 
 def train_head(variant: dict, *, seed: int, args: argparse.Namespace) -> tuple[CurveFlowHead, list[float]]:
@@ -148,13 +153,28 @@ def schedule_summary(head: CurveFlowHead) -> dict[str, float]:
     return out
 
 
-def evaluate(head: CurveFlowHead, *, seed: int, n: int) -> dict[int, tuple[float, float]]:
+def fitted_grids(head: CurveFlowHead, *, seed: int, n: int = 512) -> dict[int, list[float]]:
+    """A time grid per NFE fitted to the head's own fine solve, on noise that evaluation does not use."""
+    g = torch.Generator().manual_seed(30_000 + seed)
+    labels = torch.arange(n) % len(RINGS)
+    cond = one_hot(labels)
+    noise = torch.randn(n, 1, 2, generator=g)
+    head.requires_grad_(False)
+    grids = {nfe: fit_time_grid(lambda z, t: head.unet(z, t, cond), noise, num_steps=nfe) for nfe in NFES}
+    head.requires_grad_(True)
+    return grids
+
+
+def evaluate(
+    head: CurveFlowHead, *, seed: int, n: int, grids: dict[int, list[float]] | None = None
+) -> dict[int, tuple[float, float]]:
     g = torch.Generator().manual_seed(20_000 + seed)
     labels = torch.arange(n) % len(RINGS)
     noise = torch.randn(n, 1, 2, generator=g)
     out = {}
     for nfe in NFES:
-        pts = head.sample(one_hot(labels), noise=noise, num_steps=nfe, method="euler")[:, 0]
+        grid = None if grids is None else grids[nfe]
+        pts = head.sample(one_hot(labels), noise=noise, num_steps=nfe, method="euler", grid=grid)[:, 0]
         out[nfe] = conditional_metrics(pts, labels, generator=g)
     return out
 
@@ -230,13 +250,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """Train the three variants over seeds, print the table, save results.json and the plot."""
+    """Train the variants over seeds (and fit the linear heads' time grids), print the table, save results."""
     args = parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     results: dict[str, dict] = {}
     last_heads: dict[str, CurveFlowHead] = {}
+    fitted: list[dict] = []
     for name, variant in VARIANTS.items():
         per_seed = []
         for seed in range(args.seeds):
@@ -253,7 +274,22 @@ def main(argv: list[str] | None = None) -> dict:
             print(
                 f"[{time.perf_counter() - t0:6.1f}s] {name} seed {seed}: final loss {per_seed[-1]['final_loss']:.4f}"
             )
+            if name == "linear RF":
+                grids = fitted_grids(head, seed=seed)
+                fitted.append(
+                    {
+                        "metrics": {
+                            str(k): v
+                            for k, v in evaluate(head, seed=seed, n=args.eval_samples, grids=grids).items()
+                        },
+                        "final_loss": per_seed[-1]["final_loss"],
+                        "schedule": per_seed[-1]["schedule"],
+                        "grids": {str(k): v for k, v in grids.items()},
+                    }
+                )
         results[name] = {"variant": {**variant}, "seeds": per_seed}
+        if name == "linear RF":
+            results[FITTED] = {"variant": {**variant, "grid": "fitted to NFE"}, "seeds": fitted}
 
     g = torch.Generator().manual_seed(123)
     labels = torch.arange(args.eval_samples) % len(RINGS)

@@ -15,7 +15,7 @@ from lerobot_curveflow.flow.curvature import curvature_regulariser
 from lerobot_curveflow.flow.meanflow import mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import CurvedSchedule, make_schedule
-from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate
+from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
 
 OBJECTIVES = ("velocity", "mean_velocity")
@@ -200,8 +200,12 @@ class CurveFlowHead(nn.Module):
         method: str | None = None,
         noise: Tensor | None = None,
         return_trajectory: bool = False,
+        grid: list[float] | None = None,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Action chunks (B, H, A) from cond (B, C), integrating from eps (t = 1) to t = 0.
+
+        ``grid``: num_steps + 1 step boundaries from 1 to 0 (e.g. fitted to the NFE, ``time_grid.py``);
+        default uniform.
 
         ``num_steps`` solver steps (NFE = steps x evaluations per step of ``method``). ``noise`` (B, H, A)
         replaces the draw from ``generator``. With ``return_trajectory`` also the states at the step
@@ -219,8 +223,8 @@ class CurveFlowHead(nn.Module):
         else:
             _check_finite(noise, "noise")
         if self.objective == "mean_velocity":
-            return self._sample_mean_velocity(cond, noise, num_steps, return_trajectory)
-        times = evaluation_times(num_steps, method)
+            return self._sample_mean_velocity(cond, noise, num_steps, return_trajectory, grid)
+        times = evaluation_times(num_steps, method, grid=grid)
         film = self.unet.precompute_film(cond, torch.tensor(times, dtype=cond.dtype, device=cond.device))
         lookup = {t: f for t, f in zip(times, film, strict=True)}
 
@@ -228,17 +232,22 @@ class CurveFlowHead(nn.Module):
             return self.unet.forward_with_film(z, lookup[t])
 
         return integrate(
-            velocity, noise, num_steps=num_steps, method=method, return_trajectory=return_trajectory
+            velocity,
+            noise,
+            num_steps=num_steps,
+            method=method,
+            return_trajectory=return_trajectory,
+            grid=grid,
         )
 
     def _sample_mean_velocity(
-        self, cond: Tensor, noise: Tensor, num_steps: int, return_trajectory: bool
+        self, cond: Tensor, noise: Tensor, num_steps: int, return_trajectory: bool, grid: list[float] | None
     ) -> Tensor | tuple[Tensor, Tensor]:
-        """num_steps jumps z_r = z_t - (t - r) u(z_t, r, t) on the uniform grid from t = 1 to 0 (NFE = steps)."""
+        """num_steps jumps z_r = z_t - (t - r) u(z_t, r, t) on the grid from t = 1 to 0 (NFE = steps)."""
         if not isinstance(num_steps, int) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
-        grid = torch.linspace(1.0, 0.0, num_steps + 1, dtype=cond.dtype, device=cond.device)
-        grid[-1] = 0.0
+        bounds = step_bounds(num_steps, 1.0, 0.0, grid)
+        grid = torch.tensor([b[0] for b in bounds] + [0.0], dtype=cond.dtype, device=cond.device)
         film = self.unet.precompute_film(cond, grid[:-1], grid[:-1] - grid[1:])
         z = noise
         states = [z]

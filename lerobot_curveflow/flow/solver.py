@@ -9,7 +9,7 @@ can precompute everything that depends on t only (e.g. FiLM time embeddings) bef
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -26,9 +26,21 @@ def _check(method: str, num_steps: int) -> None:
         raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
 
 
-def _step_bounds(num_steps: int, t_start: float, t_end: float) -> list[tuple[float, float]]:
-    """(t_k, t_{k+1}) per step on the uniform grid; the last step ends exactly at t_end."""
-    grid = [t_start + (t_end - t_start) * k / num_steps for k in range(num_steps)] + [t_end]
+def step_bounds(
+    num_steps: int, t_start: float, t_end: float, grid: Sequence[float] | None = None
+) -> list[tuple[float, float]]:
+    """(t_k, t_{k+1}) per step: on ``grid`` (num_steps + 1 times from t_start to t_end, e.g. one fitted to
+    the NFE, ``time_grid.py``) or the uniform grid; the last step ends exactly at t_end."""
+    if grid is None:
+        grid = [t_start + (t_end - t_start) * k / num_steps for k in range(num_steps)] + [t_end]
+    else:
+        grid = [float(x) for x in grid]
+        if len(grid) != num_steps + 1 or grid[0] != t_start or grid[-1] != t_end:
+            raise ValueError(
+                f"grid must hold num_steps + 1 = {num_steps + 1} times from {t_start} to {t_end}, got {grid}"
+            )
+        if any((b - a) * (t_end - t_start) <= 0 for a, b in zip(grid[:-1], grid[1:], strict=True)):
+            raise ValueError(f"grid must be strictly monotone from {t_start} to {t_end}, got {grid}")
     return list(zip(grid[:-1], grid[1:], strict=True))
 
 
@@ -42,11 +54,18 @@ def _stage_times(t0: float, t1: float, method: str) -> tuple[float, ...]:
     return (t0, 0.5 * (t0 + t1), t1)  # rk4: the midpoint time is used twice
 
 
-def evaluation_times(num_steps: int, method: str = "euler", *, t_start: float = 1.0, t_end: float = 0.0):
+def evaluation_times(
+    num_steps: int,
+    method: str = "euler",
+    *,
+    t_start: float = 1.0,
+    t_end: float = 0.0,
+    grid: Sequence[float] | None = None,
+):
     """Distinct times (in call order) at which ``integrate`` evaluates the velocity; list of floats."""
     _check(method, num_steps)
     seen: dict[float, None] = {}
-    for t0, t1 in _step_bounds(num_steps, t_start, t_end):
+    for t0, t1 in step_bounds(num_steps, t_start, t_end, grid):
         for s in _stage_times(t0, t1, method):
             seen.setdefault(s, None)
     return list(seen)
@@ -61,15 +80,17 @@ def integrate(
     t_start: float = 1.0,
     t_end: float = 0.0,
     return_trajectory: bool = False,
+    grid: Sequence[float] | None = None,
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Integrate dz/dt = velocity_fn(z, t) from t_start to t_end; x_init (B, ...) -> (B, ...).
 
-    With ``return_trajectory`` also returns the states at the step boundaries, (num_steps + 1, B, ...).
+    ``grid``: the num_steps + 1 step boundaries (default uniform). With ``return_trajectory`` also returns
+    the states at the step boundaries, (num_steps + 1, B, ...).
     """
     _check(method, num_steps)
     z = x_init
     states = [z] if return_trajectory else None
-    for t0, t1 in _step_bounds(num_steps, t_start, t_end):
+    for t0, t1 in step_bounds(num_steps, t_start, t_end, grid):
         h = t1 - t0
         times = _stage_times(t0, t1, method)
         if method == "euler":

@@ -45,4 +45,6 @@ def test_demo_runs_and_learns(tmp_path):
         m = res["seeds"][0]["metrics"]
         assert m["10"][0] < 0.5 * noise_sw, name
         assert m["10"][1] < 0.5 * noise_gap, name
-        assert m["10"][0] < m["1"][0], name
+        if "MeanFlow" not in name:  # the one-step head need not improve with more steps
+            assert m["10"][0] < m["1"][0], name
+    assert "linear RF, grid fitted to NFE" in out["results"]
