@@ -275,10 +275,10 @@ class FetchPointCloudEnv(gym.Env):
         if depth is not None and self.blackout and self._perturbed_frame():
             depth = np.zeros_like(depth)
         self.last_depth = depth
-        cloud = None
         key = self._points_step.camera_keys[0]
         if self.bad_frames == "error":  # collection: the step raises, naming the camera key
             return self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
+        cloud = None
         if depth is not None:
             nonfinite = int(np.size(depth) - np.count_nonzero(np.isfinite(depth)))
             if nonfinite:
@@ -288,7 +288,7 @@ class FetchPointCloudEnv(gym.Env):
             try:
                 cloud = self._points_step.points_from_depth({key: depth[None, None]})[0].numpy()
             except EmptyPointCloudError:
-                cloud = None
+                pass
         if cloud is not None:
             self._last_cloud = cloud
             self._empty_streak = 0

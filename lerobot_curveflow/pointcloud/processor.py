@@ -158,23 +158,20 @@ class DepthToPointsStep(ObservationProcessorStep):
         else:
             pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_index, dim=1)
             empty = ~valid.any(dim=1)
+        # Without allow_empty every cloud goes to the sampler, which raises (naming the keys) on an empty one.
+        rows = ~empty if allow_empty else torch.ones_like(empty)
         out = torch.zeros(num_clouds, self.num_points, 3, dtype=pts.dtype, device=pts.device)
-        full = ~empty
-        if allow_empty and not bool(full.any()):
-            pass  # nothing to sample: every cloud is empty
-        elif device.type == "cpu":
-            if allow_empty and bool(empty.any()):  # renumber the non-empty clouds 0, 1, ...
-                cloud = (torch.cumsum(full, 0) - 1)[cloud]
-            out[full if allow_empty else slice(None)] = sample_fixed_ragged(
-                points=pts,
-                cloud=cloud,
-                num_clouds=int(full.sum()) if allow_empty else num_clouds,
-                num_points=self.num_points,
-                key=key,
-            )
-        else:
-            rows = full if allow_empty else slice(None)
-            out[rows] = sample_fixed(points=pts[rows], valid=valid[rows], num_points=self.num_points, key=key)
+        if bool(rows.any()):
+            if device.type == "cpu":
+                if not bool(rows.all()):  # renumber the non-empty clouds 0, 1, ...
+                    cloud = (torch.cumsum(rows, 0) - 1)[cloud]
+                out[rows] = sample_fixed_ragged(
+                    points=pts, cloud=cloud, num_clouds=int(rows.sum()), num_points=self.num_points, key=key
+                )
+            else:
+                out[rows] = sample_fixed(
+                    points=pts[rows], valid=valid[rows], num_points=self.num_points, key=key
+                )
         return (
             out.to(torch.float32).reshape(*lead, self.num_points, 3),
             empty.to(device).reshape(lead),
