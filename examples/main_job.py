@@ -105,6 +105,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--output", type=Path, default=Path("outputs/main_job"))
     p.add_argument("--paper-size", action="store_true", help="the config's full-size defaults")
     p.add_argument("--keep", action="store_true", help="reuse an existing dataset in --output")
+    p.add_argument(
+        "--sector",
+        default="all",
+        choices=["all", "train", "test"],
+        help="directions of block and goal in the demos (train: a held-out-sector experiment)",
+    )
+    p.add_argument("--eval-sector", default=None, choices=["all", "train", "test"], help="default: --sector")
     p.add_argument("extra", nargs="*", help="more lerobot-train flags, e.g. --policy.flow_schedule=linear")
     args = p.parse_args(argv)
 
@@ -134,6 +141,7 @@ def main(argv: list[str] | None = None) -> None:
             overwrite=True,
             progress=True,
             num_points=num_points,
+            sector=args.sector,
         )
     timings["collect_s"] = time.perf_counter() - start
 
@@ -165,12 +173,14 @@ def main(argv: list[str] | None = None) -> None:
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
 
     # 3. Evaluation through lerobot-eval, and the do-nothing floor on the same seeds.
+    eval_sector = args.eval_sector or args.sector
     shutil.rmtree(eval_dir, ignore_errors=True)
     eval_cmd = [
         _bin("lerobot-eval"),
         f"--policy.path={checkpoint}",
         "--env.type=curveflow_fetch",
         f"--env.task={args.task}",
+        f"--env.sector={eval_sector}",
         f"--eval.n_episodes={args.eval_episodes}",
         "--eval.batch_size=1",
         f"--seed={args.seed}",
@@ -184,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     info = json.loads((eval_dir / "eval_info.json").read_text())
     success = float(info["overall"]["pc_success"])
     seeds = list(range(args.seed, args.seed + args.eval_episodes))
-    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=num_points)
+    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=num_points, sector=eval_sector)
 
     from lerobot_curveflow import hub
 
@@ -195,6 +205,8 @@ def main(argv: list[str] | None = None) -> None:
         "steps": args.steps,
         "batch_size": args.batch_size,
         "eval_episodes": args.eval_episodes,
+        "sector": args.sector,
+        "eval_sector": eval_sector,
         "success_rate_pct": success,
         "zero_action_success_pct": floor,
         **{k: round(v, 1) for k, v in timings.items()},
@@ -203,7 +215,7 @@ def main(argv: list[str] | None = None) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     print(
-        f"SUCCESS RATE ({args.task}, {args.eval_episodes} episodes, seeds {seeds[0]}-{seeds[-1]}): {success:.1f}% "
+        f"SUCCESS RATE ({args.task}{'' if eval_sector == 'all' else f', sector {eval_sector}'}, {args.eval_episodes} episodes, seeds {seeds[0]}-{seeds[-1]}): {success:.1f}% "
         f"(doing nothing: {floor:.1f}%)"
     )
 
