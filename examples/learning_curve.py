@@ -77,6 +77,14 @@ def curve(args: argparse.Namespace) -> None:
     log = Path(args.log) if args.log else run.parent / "train.log"
     minutes = minutes_at_steps(log)
     steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    if args.at_minutes:
+        # One checkpoint per requested minute mark: the last one saved at or before it.
+        chosen = []
+        for mark in args.at_minutes:
+            before = [s for s in steps if minutes.get(s, float("inf")) <= mark + 1e-9]
+            if before and before[-1] not in chosen:
+                chosen.append(before[-1])
+        steps = chosen
     seeds = list(range(args.seed, args.seed + args.episodes))
     floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=256)
     points = []
@@ -132,6 +140,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--out", default="results/learning_curve.json")
+    p.add_argument(
+        "--at-minutes",
+        type=lambda text: [float(x) for x in text.split(",")],
+        default=None,
+        help="evaluate only the last checkpoint at or before each of these training minutes, e.g. 5,10,20,40,60",
+    )
     p.add_argument("--plot", default=None, help="draw the curves of this JSON file instead")
     p.add_argument("--png", default="results/learning_curve.png")
     a, a.extra = p.parse_known_args(argv)  # anything else goes to lerobot-eval (e.g. --env.sector=test)
