@@ -34,17 +34,18 @@ from lerobot.processor import (
     UnnormalizerProcessorStep,
 )
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
-
-from lerobot_curveflow.configuration_curveflow import (
+from lerobot.utils.constants import (
     ACTION,
-    OBS_HOLD_STATE,
-    OBS_HOLD_ZERO,
     OBS_STATE,
-    CurveFlowConfig,
+    POLICY_POSTPROCESSOR_DEFAULT_NAME,
+    POLICY_PREPROCESSOR_DEFAULT_NAME,
 )
+
+from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, OBS_HOLD_ZERO, CurveFlowConfig
+from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.geometry.layout import parse_layout, state_starts_with_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
+from lerobot_curveflow.validation import check_finite
 
 
 def _to_tensor(value: Any) -> torch.Tensor:
@@ -90,7 +91,11 @@ def _check_last_dim(x: torch.Tensor, size: int, key: str) -> None:
 @ProcessorStepRegistry.register("curveflow_normalizer")
 @dataclass
 class CurveFlowNormalizerStep(ProcessorStep):
-    """Rotation-commuting normalisation of ``observation.state`` and ``action`` (see module docstring)."""
+    """Rotation-commuting normalisation of ``observation.state`` and ``action`` (see module docstring).
+
+    The forward step is where data enters the policy: it also checks that the points, the state and the
+    action are finite (``validation.check_finite``), on the CPU before the device step.
+    """
 
     state_layout: list[str] = field(default_factory=list)
     action_layout: list[str] = field(default_factory=list)
@@ -196,15 +201,19 @@ class CurveFlowNormalizerStep(ProcessorStep):
                 transition[TransitionKey.ACTION] = self.unnormalize_action(action)
             return transition
         observation = transition.get(TransitionKey.OBSERVATION)
+        if observation is not None and OBS_POINTS in observation:
+            check_finite(observation[OBS_POINTS], OBS_POINTS)
         if observation is not None and OBS_STATE in observation:
             observation = dict(observation)
             state = torch.as_tensor(observation[OBS_STATE])
+            check_finite(state, OBS_STATE)
             empty = observation.get(POINTS_EMPTY_KEY)
             if empty is not None and bool(torch.as_tensor(empty).any()):
                 observation.update(self.holds(state))
             observation[OBS_STATE] = self.normalize_state(state)
             transition[TransitionKey.OBSERVATION] = observation
         if isinstance(action, torch.Tensor):
+            check_finite(action, ACTION)
             transition[TransitionKey.ACTION] = self.normalize_action(action)
         return transition
 

@@ -29,13 +29,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.utils.constants import ACTION, OBS_STATE
 
+from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.pointcloud.processor import (
     DATASET_POINTCLOUD_META,
     depth_to_points_step_from_dataset_meta,
 )
+from lerobot_curveflow.validation import check_finite
 
-POINTS_KEYS = ("observation.points", "observation.points_flat")
+POINTS_KEYS = (OBS_POINTS, "observation.points_flat")
 FETCH_ACTION_SCALE = 0.05  # metres of mocap motion per unit of a Fetch action's xyz
 
 
@@ -106,7 +109,7 @@ def load_episode(
             f"episode {episode} is out of range: the dataset at {root} has episodes 0..{n_ep - 1}"
         )
     episode = int(episode)
-    for key in ("observation.state", "action"):
+    for key in (OBS_STATE, ACTION):
         if key not in meta.features:
             raise ValueError(f"dataset at {root} has no '{key}' feature (features: {sorted(meta.features)})")
     payload, state_layout, action_layout = _layouts(root)
@@ -130,8 +133,8 @@ def load_episode(
     frames = [ds[i] for i in range(len(ds))]
     if not frames:
         raise ValueError(f"episode {episode} of {root} has no frames")
-    state = torch.stack([f["observation.state"] for f in frames]).float().numpy()
-    action = torch.stack([f["action"] for f in frames]).float().numpy()
+    state = torch.stack([f[OBS_STATE] for f in frames]).float().numpy()
+    action = torch.stack([f[ACTION] for f in frames]).float().numpy()
     if points_key is not None:
         pts = torch.stack([f[points_key] for f in frames]).float().reshape(len(frames), -1, 3)
         source = points_key
@@ -139,8 +142,7 @@ def load_episode(
         depths = {k: torch.stack([f[k] for f in frames]) for k in step.camera_keys}
         pts = step.points_from_depth(depths)
         source = f"{', '.join(step.camera_keys)} -> {step.num_points} points"
-    if not torch.isfinite(pts).all():
-        raise ValueError(f"episode {episode}: the clouds from {source} contain NaN or inf")
+    check_finite(pts, points_key or OBS_POINTS, context=f"episode {episode}, clouds from {source}")
     return EpisodeClouds(
         episode=episode,
         points=pts.numpy(),
@@ -151,7 +153,7 @@ def load_episode(
         task=str(frames[0].get("task", "")),
         state_layout=state_layout,
         action_layout=action_layout,
-        action_names=list(meta.features["action"].get("names") or []),
+        action_names=list(meta.features[ACTION].get("names") or []),
     )
 
 

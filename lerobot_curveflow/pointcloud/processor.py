@@ -23,6 +23,9 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.lerobot_types import TransitionKey
 from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRegistry
 
+from lerobot_curveflow.constants import OBS_POINTS
+from lerobot_curveflow.validation import check_finite
+
 from .depth import CameraSpec, backproject, backproject_valid, crop_mask
 from .sampling import sample_fixed, sample_fixed_ragged
 
@@ -31,7 +34,6 @@ class EmptyViewError(RuntimeError):
     """Live frames had no point in the crop box for ``max_empty_frames`` in a row (raised by the policy)."""
 
 
-POINTS_KEY = "observation.points"
 # (*lead,) bool: which clouds of the batch had no point after the depth range and crop.
 POINTS_EMPTY_KEY = "observation.points_empty"
 ON_EMPTY = ("mark", "error")
@@ -62,7 +64,7 @@ class DepthToPointsStep(ObservationProcessorStep):
     crop_max: list[float] | None = None
     plane_z: float | None = None
     num_points: int = 512
-    points_key: str = POINTS_KEY
+    points_key: str = OBS_POINTS
     drop_depth: bool = True
     on_empty: str = "mark"
 
@@ -242,8 +244,7 @@ class DepthToPointsStep(ObservationProcessorStep):
             return observation
         lead, n = tuple(pts.shape[:-2]), pts.shape[-2]
         flat = pts.reshape(-1, n, 3)
-        if not torch.isfinite(flat).all():
-            raise ValueError(f"'{self.points_key}': the point cloud contains NaN or inf values")
+        check_finite(pts, self.points_key)
         valid = torch.ones(flat.shape[:2], dtype=torch.bool)
         out = sample_fixed(points=flat.cpu(), valid=valid, num_points=self.num_points, key=self.points_key)
         observation = dict(observation)

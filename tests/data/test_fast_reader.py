@@ -4,9 +4,10 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_curveflow.constants import OBS_POINTS as POINTS_KEY
 from lerobot_curveflow.data import fast_reader, opt_in
 from lerobot_curveflow.data.collect import make_tiny_dataset
-from lerobot_curveflow.pointcloud.processor import POINTS_KEY, depth_to_points_step_from_dataset_meta
+from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
 
 FPS = 25
 DEPTH = "observation.images.external_camera_0_depth"

@@ -12,6 +12,7 @@ from lerobot_curveflow.processor_curveflow import (
     layout_scales,
     make_curveflow_pre_post_processors,
 )
+from lerobot_curveflow.validation import NonFiniteError
 
 
 def _stats(gen):
@@ -141,3 +142,33 @@ def test_hold_candidates_are_added_for_empty_views_and_unnormalise_to_the_raw_ho
     assert (OBS_HOLD_STATE in out) == prefix
     if prefix:
         torch.testing.assert_close(raw(OBS_HOLD_STATE), state[:, :4], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("key", "index", "message"),
+    [
+        (
+            "observation.points",
+            (1, 5, 2),
+            r"'observation.points' contains 1 NaN and 0 inf values \(shape \(2, 64, 3\)\)",
+        ),
+        (
+            "observation.state",
+            (0, 3),
+            r"'observation.state' contains 1 NaN and 0 inf values \(shape \(2, 8\)\)",
+        ),
+        ("action", (1, 0), r"'action' contains 1 NaN and 0 inf values \(shape \(2, 4\)\)"),
+    ],
+)
+def test_the_preprocessor_rejects_non_finite_inputs_naming_the_key(key, index, message):
+    gen = torch.Generator().manual_seed(3)
+    pre, _ = make_curveflow_pre_post_processors(_config(), dataset_stats=_stats(gen))
+    batch = {
+        "observation.points": torch.randn(2, 64, 3, generator=gen),
+        "observation.state": torch.randn(2, 8, generator=gen),
+        "action": torch.randn(2, 4, generator=gen),
+    }
+    pre({k: v.clone() for k, v in batch.items()})  # finite: passes
+    batch[key][index] = float("nan")
+    with pytest.raises(NonFiniteError, match=message):
+        pre(batch)
