@@ -19,14 +19,18 @@ from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
+from lerobot_curveflow.constants import ACTION, OBS_POINTS, OBS_STATE
+from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
 from lerobot_curveflow.flow.head import OBJECTIVES
+from lerobot_curveflow.flow.path import TIME_SAMPLINGS
+from lerobot_curveflow.flow.schedule import SCHEDULES
+from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS, CANONICAL_NETWORKS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 
-OBS_POINTS = "observation.points"
-OBS_STATE = "observation.state"
-ACTION = "action"
+__all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
+
 # (B, A): normalised candidate hold actions, added by the preprocessor to batches with a frame without a view.
 OBS_HOLD_ZERO = "observation.hold_zero"
 OBS_HOLD_STATE = "observation.hold_state"
@@ -46,8 +50,13 @@ class CurveFlowConfig(PreTrainedConfig):
     ``curveflow_depth_to_points`` preprocessor step turns into it, and ``observation.state``.
     Output: ``action``.
 
-    Args (the ones most likely to change):
+    Args:
         n_obs_steps: observation window m (paper: 2).
+        drop_n_last_frames: frames at the end of each episode that training does not start a sample at
+            (horizon - n_action_steps - n_obs_steps + 1, as Diffusion Policy).
+        normalization_mapping: LeRobot's normalizer modes; all IDENTITY, because the rotation-commuting
+            ``curveflow_normalizer`` step does the normalisation (``processor_curveflow.py``).
+        num_points: N, points per cloud (the preprocessor resamples clouds of another size to it).
         horizon: length of the predicted action chunk (paper and DP3: 16).
         n_action_steps: actions executed per chunk (8).
         state_layout / action_layout: how each slice of the state / action transforms under SE(3):
@@ -73,12 +82,41 @@ class CurveFlowConfig(PreTrainedConfig):
             ~0.17 s, a transformer step ~0.7 s (results/README.md).
         encoder_point_coords: the transformer's scalar channel also gets the canonical coordinates, so that
             where the block is relative to gripper and goal survives pooling.
+        use_temporal: the transformer's temporal layers across the window (False: per-frame layers only).
+        encoder_scalar_dim / encoder_vector_dim: scalar and vector (VN) channels of the transformer.
+        encoder_num_layers / encoder_num_heads: its depth and attention heads.
+        encoder_k_neighbors / encoder_k_temporal: kNN graph sizes within a frame and across frames (the
+            first is also the ``"dgcnn"`` canonicaliser's k).
+        encoder_num_rbf / encoder_rbf_cutoff: radial basis of the edge lengths (cutoff in canonical units,
+            metres / position_scale).
+        encoder_feature_attention: the transformer's attention logits also get a query-key term on the
+            invariant scalars (False: the distance kernel and, across frames, the frame offset only).
+        encoder_temporal_consensus: the temporal branch aggregates the neighbours' raw features and moves
+            each point towards them (A (aggregate - own)) instead of attending over projected values
+            (``geometry/transformer.py``).
+        canonical_channels / canonical_layers: width and depth of the canonicaliser's VN network.
+        dp3_channels / dp3_out_channels: the DP3-style encoder's per-point MLP widths and output size.
         flow_schedule: "curved" (learnable a(t), b(t), eq. 20-21) or "linear" (rectified flow, eq. 6).
+        schedule_degree / schedule_max_warp / schedule_init_std: the curved schedule's Bernstein degree K
+            (>= 2), the bound s_max in (0, 0.5) on its warp |g(t) - t|, and the std of a random start of its
+            logits (0: start at the linear path); see ``flow/schedule.py``.
         curvature_weight: lambda of eq. 23/25.
+        curvature_grid_size / curvature_method: eq. 23 on the grid t_i = i / G; a', a'', b', b'' by
+            "finite_difference" (the paper) or "analytic" (the schedule's exact derivatives); see
+            ``flow/curvature.py``.
+        time_sampling: training times t: "uniform", "stratified" or "logit_normal" (``flow/path.py``).
         num_inference_steps / solver: the ODE sampler (NFE and method).
         head_objective: "velocity" (eq. 24, the paper) or "mean_velocity" (the network learns the average
             velocity over [r, t], MeanFlow, ``flow/meanflow.py``: sample with num_inference_steps 1 or 2;
-            the schedule and eq. 23 compose with it). mean_fraction: share of each batch with r < t.
+            the schedule and eq. 23 compose with it).
+        mean_fraction: share of each batch with r < t (head_objective="mean_velocity").
+        down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
+            (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
+        scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
+            stays nearly constant instead of being stretched to [-1, 1]).
+        optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm:
+            the AdamW preset (Diffusion Policy / DP3 values).
+        use_ema: keep an EMA of the weights and sample with it.
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
             ema_warmup_steps updates.
@@ -90,6 +128,8 @@ class CurveFlowConfig(PreTrainedConfig):
             the measured pose, the gripper as last commanded) or "auto" (from the layouts;
             ``geometry.layout.resolve_hold_action``). Read at inference, so it can be set when a checkpoint
             is loaded (``--policy.hold_action``).
+        input_features / output_features / device / use_amp / use_peft: LeRobot's ``PreTrainedConfig``.
+        push_to_hub / repo_id / private / tags / license / pretrained_path / pretrained_revision: the same.
     """
 
     # Observation window and action chunk (paper Section III-A; DP3 / Canonical Policy defaults).
@@ -143,8 +183,12 @@ class CurveFlowConfig(PreTrainedConfig):
 
     # Curvature-guided flow matching head (eqs. 20-25).
     flow_schedule: str = "curved"  # "curved" | "linear"
+    schedule_degree: int = 6
+    schedule_max_warp: float = 0.3
+    schedule_init_std: float = 0.0
     curvature_weight: float = 0.1
     curvature_grid_size: int = 64
+    curvature_method: str = "finite_difference"
     time_sampling: str = "uniform"
     num_inference_steps: int = 10
     solver: str = "euler"
@@ -178,14 +222,22 @@ class CurveFlowConfig(PreTrainedConfig):
             "canonical_origin": CANONICAL_ORIGINS,
             "canonical_network": CANONICAL_NETWORKS,
             "encoder_type": ENCODER_TYPES,
-            "flow_schedule": ("curved", "linear"),
+            "flow_schedule": SCHEDULES,
+            "curvature_method": CURVATURE_METHODS,
+            "time_sampling": TIME_SAMPLINGS,
             "hold_action": HOLD_ACTIONS,
             "head_objective": OBJECTIVES,
-            "solver": ("euler", "midpoint", "heun", "rk4"),
+            "solver": tuple(EVALUATIONS_PER_STEP),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.schedule_degree < 2:
+            raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
+        if not 0.0 < self.schedule_max_warp < 0.5:
+            raise ValueError(f"`schedule_max_warp` must be in (0, 0.5), got {self.schedule_max_warp}.")
+        if self.schedule_init_std < 0:
+            raise ValueError(f"`schedule_init_std` must be >= 0, got {self.schedule_init_std}.")
         if self.n_obs_steps < 1:
             raise ValueError(f"`n_obs_steps` must be >= 1, got {self.n_obs_steps}.")
         if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:

@@ -21,21 +21,17 @@ from pathlib import Path
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_curveflow import hub
-from lerobot_curveflow.configuration_curveflow import (
-    ACTION,
-    OBS_HOLD_STATE,
-    OBS_HOLD_ZERO,
-    OBS_POINTS,
-    OBS_STATE,
-    CurveFlowConfig,
-)
+from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, OBS_HOLD_ZERO, CurveFlowConfig
+from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY, EmptyViewError
+from lerobot_curveflow.validation import check_finite
 
 logger = logging.getLogger(__name__)
 
@@ -49,12 +45,6 @@ def _empty_rows(batch: dict[str, Tensor]) -> Tensor | None:
     return empty.reshape(empty.shape[0], -1).any(dim=1) if empty.ndim > 1 else empty.reshape(-1)
 
 
-def _check_finite(x: Tensor, key: str) -> None:
-    if not torch.isfinite(x).all():
-        bad = (~torch.isfinite(x)).sum().item()
-        raise ValueError(f"'{key}' contains {bad} NaN or inf values (shape {tuple(x.shape)}).")
-
-
 class CurveFlowModel(nn.Module):
     """Encoder + flow head, operating in the canonical frame. Everything here is differentiable."""
 
@@ -62,52 +52,8 @@ class CurveFlowModel(nn.Module):
         super().__init__()
         self.config = config
         self.action_slices = parse_layout(config.action_layout, size=action_dim, name="action_layout")
-        self.encoder = CurveFlowEncoder(
-            n_obs_steps=config.n_obs_steps,
-            state_dim=state_dim,
-            state_layout=config.state_layout,
-            encoder_type=config.encoder_type,
-            use_temporal=config.use_temporal,
-            use_canonical=config.use_canonical,
-            canonical_group=config.canonical_group,
-            canonical_origin=config.canonical_origin,
-            canonical_network=config.canonical_network,
-            canonical_window=config.canonical_window,
-            canonical_num_points=config.canonical_num_points,
-            position_scale=config.position_scale,
-            scalar_dim=config.encoder_scalar_dim,
-            vector_dim=config.encoder_vector_dim,
-            num_layers=config.encoder_num_layers,
-            num_heads=config.encoder_num_heads,
-            k_neighbors=config.encoder_k_neighbors,
-            k_temporal=config.encoder_k_temporal,
-            num_rbf=config.encoder_num_rbf,
-            rbf_cutoff=config.encoder_rbf_cutoff,
-            feature_attention=config.encoder_feature_attention,
-            temporal_consensus=config.encoder_temporal_consensus,
-            point_coords=config.encoder_point_coords,
-            canonical_channels=config.canonical_channels,
-            canonical_layers=config.canonical_layers,
-            dp3_channels=tuple(config.dp3_channels),
-            dp3_out_channels=config.dp3_out_channels,
-        )
-        self.head = CurveFlowHead(
-            action_dim=action_dim,
-            horizon=config.horizon,
-            cond_dim=self.encoder.out_dim,
-            schedule=config.flow_schedule,
-            curvature_weight=config.curvature_weight,
-            curvature_grid_size=config.curvature_grid_size,
-            time_sampling=config.time_sampling,
-            num_inference_steps=config.num_inference_steps,
-            solver=config.solver,
-            down_dims=tuple(config.down_dims),
-            kernel_size=config.kernel_size,
-            n_groups=config.n_groups,
-            time_embed_dim=config.time_embed_dim,
-            objective=config.head_objective,
-            mean_fraction=config.mean_fraction,
-        )
+        self.encoder = CurveFlowEncoder.from_config(config, state_dim=state_dim)
+        self.head = CurveFlowHead.from_config(config, action_dim=action_dim, cond_dim=self.encoder.out_dim)
 
     def compute_loss(
         self,
@@ -193,8 +139,11 @@ class CurveFlowPolicy(PreTrainedPolicy):
         self._empty_streak: Tensor | None = None  # (B,) consecutive frames without a view
         self._last_action: Tensor | None = None  # (B, A) the last action returned (hold_action="pose")
 
-    def _inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key."""
+    def _inputs(self, batch: dict[str, Tensor], *, check_values: bool = True) -> tuple[Tensor, Tensor]:
+        """Points (B, m, N, 3) and state (B, m, S) from a batch; errors name the key.
+
+        ``check_values=False`` skips the finite check, for windows of frames ``select_action`` has checked.
+        """
         for key in (OBS_POINTS, OBS_STATE):
             if key not in batch:
                 raise KeyError(
@@ -223,8 +172,9 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 f"'{OBS_STATE}' must have shape (B, {m}, S) matching '{OBS_POINTS}' {tuple(points.shape)}; "
                 f"got {tuple(state.shape)}."
             )
-        _check_finite(points, OBS_POINTS)
-        _check_finite(state, OBS_STATE)
+        if check_values:
+            check_finite(points, OBS_POINTS)
+            check_finite(state, OBS_STATE)
         # numpy and gym hand out float64: compute in the policy's own dtype (float32 unless converted).
         dtype = self._dtype()
         return points.to(dtype), state.to(dtype)
@@ -249,7 +199,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             raise ValueError(
                 f"'{ACTION}' must have shape (B, horizon={self.config.horizon}, A); got {tuple(actions.shape)}."
             )
-        _check_finite(actions, ACTION)
+        check_finite(actions, ACTION)
         actions = actions.to(self._dtype())
         generator = torch.Generator()
         generator.set_state(self.train_rng_state.cpu())
@@ -281,7 +231,9 @@ class CurveFlowPolicy(PreTrainedPolicy):
         queues_populated = len(self._queues[OBS_POINTS]) > 0
         if queues_populated:
             batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in (OBS_POINTS, OBS_STATE)}
-        points, state = self._inputs(batch)
+        points, state = self._inputs(batch, check_values=not queues_populated)
+        if noise is not None:
+            check_finite(noise, "noise")
         return self._inference_model().generate_actions(points, state, generator=generator, noise=noise)
 
     @torch.no_grad()
@@ -300,6 +252,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
         for key in (OBS_POINTS, OBS_STATE):
             if key not in batch:
                 raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
+            check_finite(batch[key], key)  # each frame as it arrives (the queued windows are not rechecked)
         empty = _empty_rows(batch)
         if empty is not None:
             if self._count_empty_views(empty):  # a streak ended: the window restarts from this frame

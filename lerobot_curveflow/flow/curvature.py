@@ -16,6 +16,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+# How a', a'', b', b'' are obtained on the grid (``--policy.curvature_method``).
+CURVATURE_METHODS = ("finite_difference", "analytic")
+
 
 def twist(a_dot: Tensor, b_dot: Tensor, a_ddot: Tensor, b_ddot: Tensor) -> Tensor:
     """a' b'' - b' a'', the integrand of eq. 23 before squaring; all shaped alike."""
@@ -84,7 +87,7 @@ def path_derivatives_on_grid(
         values = schedule.derivatives(t)
         a_dot, b_dot, a_ddot, b_ddot = values.a_dot, values.b_dot, values.a_ddot, values.b_ddot
     else:
-        raise ValueError(f"unknown curvature method {method!r}; expected 'finite_difference' or 'analytic'")
+        raise ValueError(f"unknown curvature method {method!r}; expected one of {CURVATURE_METHODS}")
     return t, a_dot, b_dot, a_ddot, b_ddot
 
 

@@ -8,15 +8,20 @@ Sampling (``sample``): integrate dz/dt = v(z, t, c) from eps at t = 1 to t = 0 w
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor, nn
 
-from lerobot_curveflow.flow.curvature import curvature_regulariser
+from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regulariser
 from lerobot_curveflow.flow.meanflow import mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
-from lerobot_curveflow.flow.schedule import CurvedSchedule, make_schedule
+from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
+
+if TYPE_CHECKING:
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
 OBJECTIVES = ("velocity", "mean_velocity")
 
@@ -24,11 +29,6 @@ OBJECTIVES = ("velocity", "mean_velocity")
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
     """Draw on the generator's device (so a CPU generator reproduces the same numbers anywhere)."""
     return generator.device if generator is not None else device
-
-
-def _check_finite(x: Tensor, name: str) -> None:
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or inf values")
 
 
 class CurveFlowHead(nn.Module):
@@ -79,8 +79,12 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"unknown time_sampling {time_sampling!r}; expected one of {TIME_SAMPLINGS}")
         if solver not in EVALUATIONS_PER_STEP:
             raise ValueError(f"unknown solver {solver!r}; expected one of {tuple(EVALUATIONS_PER_STEP)}")
-        if curvature_method not in ("finite_difference", "analytic"):
-            raise ValueError(f"unknown curvature_method {curvature_method!r}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {schedule!r}; expected one of {SCHEDULES}")
+        if curvature_method not in CURVATURE_METHODS:
+            raise ValueError(
+                f"unknown curvature_method {curvature_method!r}; expected one of {CURVATURE_METHODS}"
+            )
         if objective not in OBJECTIVES:
             raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
         if not 0.0 <= mean_fraction <= 1.0:
@@ -110,17 +114,41 @@ class CurveFlowHead(nn.Module):
         )
         self.unet.check_horizon(horizon)
 
-    # ---- checks -------------------------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: CurveFlowConfig, *, action_dim: int, cond_dim: int) -> CurveFlowHead:
+        """The head a ``CurveFlowConfig`` describes, for actions of size ``action_dim`` and a condition of
+        size ``cond_dim`` (the encoder's ``out_dim``)."""
+        return cls(
+            action_dim=action_dim,
+            horizon=config.horizon,
+            cond_dim=cond_dim,
+            schedule=config.flow_schedule,
+            curvature_weight=config.curvature_weight,
+            curvature_grid_size=config.curvature_grid_size,
+            curvature_method=config.curvature_method,
+            time_sampling=config.time_sampling,
+            num_inference_steps=config.num_inference_steps,
+            solver=config.solver,
+            down_dims=tuple(config.down_dims),
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+            time_embed_dim=config.time_embed_dim,
+            objective=config.head_objective,
+            mean_fraction=config.mean_fraction,
+            degree=config.schedule_degree,
+            max_warp=config.schedule_max_warp,
+            init_std=config.schedule_init_std,
+        )
+
+    # ---- checks (shapes only: values are checked once where data enters, ``validation.py``) -----------
     def _check_cond(self, cond: Tensor) -> None:
         if cond.ndim != 2 or cond.shape[1] != self.cond_dim:
             raise ValueError(f"cond must be (B, {self.cond_dim}), got {tuple(cond.shape)}")
-        _check_finite(cond, "cond")
 
     def _check_actions(self, actions: Tensor, cond: Tensor) -> None:
         expected = (cond.shape[0], self.horizon, self.action_dim)
         if actions.ndim != 3 or tuple(actions.shape) != expected:
             raise ValueError(f"actions must be (B, H, A) = {expected}, got {tuple(actions.shape)}")
-        _check_finite(actions, "actions")
 
     # ---- training -----------------------------------------------------------------------------------
     def curvature_loss(self) -> Tensor:
@@ -220,8 +248,6 @@ class CurveFlowHead(nn.Module):
             noise = torch.randn(shape, generator=generator, device=draw, dtype=cond.dtype).to(cond.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
-        else:
-            _check_finite(noise, "noise")
         if self.objective == "mean_velocity":
             return self._sample_mean_velocity(cond, noise, num_steps, return_trajectory, grid)
         times = evaluation_times(num_steps, method, grid=grid)

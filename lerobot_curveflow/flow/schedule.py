@@ -53,6 +53,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+SCHEDULES = ("curved", "linear")  # ``make_schedule`` names (``--policy.flow_schedule``)
+
 
 class ScheduleValues(NamedTuple):
     """a(t), b(t) and their exact first and second time derivatives, each shaped like t."""
@@ -179,4 +181,4 @@ def make_schedule(name: str, **options) -> CurvedSchedule:
     if name == "linear":
         options.pop("init_std", None)
         return CurvedSchedule(learnable=False, **options)
-    raise ValueError(f"unknown schedule {name!r}; expected 'curved' or 'linear'")
+    raise ValueError(f"unknown schedule {name!r}; expected one of {SCHEDULES}")

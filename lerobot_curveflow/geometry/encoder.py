@@ -21,15 +21,20 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
+from lerobot_curveflow.constants import OBS_POINTS, OBS_STATE
 from lerobot_curveflow.geometry.canonical import Canonicalizer
 from lerobot_curveflow.geometry.frame import CanonicalFrame
 from lerobot_curveflow.geometry.layout import parse_layout
 from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
+
+if TYPE_CHECKING:
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
 ENCODER_TYPES = ("equivariant", "dp3")
 CANONICAL_ORIGINS = ("state", "centroid")
@@ -68,13 +73,6 @@ class DP3Encoder(nn.Module):
 
     def forward(self, points: Tensor) -> Tensor:
         return self.proj(self.mlp(points).amax(dim=-2))
-
-
-def _check_finite(x: Tensor, name: str) -> None:
-    bad = ~torch.isfinite(x)
-    if bool(bad.any()):
-        n_nan, n_inf = int(torch.isnan(x).sum()), int(torch.isinf(x).sum())
-        raise ValueError(f"{name} contains {n_nan} NaN and {n_inf} inf values (shape {tuple(x.shape)})")
 
 
 def _subsample_by_distance(points: Tensor, origin: Tensor, k: int) -> Tensor:
@@ -177,20 +175,52 @@ class CurveFlowEncoder(nn.Module):
             per_frame = dp3_out_channels
         self.out_dim = n_obs_steps * (per_frame + state_dim)
 
+    @classmethod
+    def from_config(cls, config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
+        """The encoder a ``CurveFlowConfig`` describes, for a state of size ``state_dim``."""
+        return cls(
+            n_obs_steps=config.n_obs_steps,
+            state_dim=state_dim,
+            state_layout=config.state_layout,
+            encoder_type=config.encoder_type,
+            use_temporal=config.use_temporal,
+            use_canonical=config.use_canonical,
+            canonical_group=config.canonical_group,
+            canonical_origin=config.canonical_origin,
+            canonical_network=config.canonical_network,
+            canonical_window=config.canonical_window,
+            canonical_num_points=config.canonical_num_points,
+            position_scale=config.position_scale,
+            scalar_dim=config.encoder_scalar_dim,
+            vector_dim=config.encoder_vector_dim,
+            num_layers=config.encoder_num_layers,
+            num_heads=config.encoder_num_heads,
+            k_neighbors=config.encoder_k_neighbors,
+            k_temporal=config.encoder_k_temporal,
+            num_rbf=config.encoder_num_rbf,
+            rbf_cutoff=config.encoder_rbf_cutoff,
+            feature_attention=config.encoder_feature_attention,
+            temporal_consensus=config.encoder_temporal_consensus,
+            point_coords=config.encoder_point_coords,
+            canonical_channels=config.canonical_channels,
+            canonical_layers=config.canonical_layers,
+            dp3_channels=tuple(config.dp3_channels),
+            dp3_out_channels=config.dp3_out_channels,
+        )
+
     def _validate(self, points: Tensor, state: Tensor) -> None:
+        """Shape contracts only: values are checked once where data enters (``validation.py``)."""
         if points.dim() != 4 or points.shape[-1] != 3:
-            raise ValueError(f"observation.points must be (B, m, N, 3), got shape {tuple(points.shape)}")
+            raise ValueError(f"{OBS_POINTS} must be (B, m, N, 3), got shape {tuple(points.shape)}")
         b, m, n, _ = points.shape
         if m != self.n_obs_steps:
-            raise ValueError(f"observation.points has m={m} frames but n_obs_steps={self.n_obs_steps}")
+            raise ValueError(f"{OBS_POINTS} has m={m} frames but n_obs_steps={self.n_obs_steps}")
         if n == 0:
-            raise ValueError("observation.points is empty (N = 0 points per frame)")
+            raise ValueError(f"{OBS_POINTS} is empty (N = 0 points per frame)")
         if state.shape != (b, m, self.state_dim):
             raise ValueError(
-                f"observation.state must be (B, m, S) = ({b}, {m}, {self.state_dim}), got {tuple(state.shape)}"
+                f"{OBS_STATE} must be (B, m, S) = ({b}, {m}, {self.state_dim}), got {tuple(state.shape)}"
             )
-        _check_finite(points, "observation.points")
-        _check_finite(state, "observation.state")
 
     def canonical_frame(self, points: Tensor, state: Tensor, idx: Tensor | None = None) -> CanonicalFrame:
         """The window's frame from points (B, m, N, 3) and state (B, m, S) (base frame).

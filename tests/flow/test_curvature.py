@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from lerobot_curveflow.flow.curvature import (
+    CURVATURE_METHODS,
     curvature,
     curvature_profile,
     curvature_regulariser,
@@ -106,7 +107,16 @@ def test_bad_inputs_raise():
         time_grid(2)
     with pytest.raises(ValueError, match="a' = b' = 0"):
         curvature(torch.zeros(3), torch.zeros(3), torch.ones(3), torch.ones(3))
-    with pytest.raises(ValueError, match="unknown curvature method"):
+    with pytest.raises(
+        ValueError, match=r"unknown curvature method 'spline'.*\('finite_difference', 'analytic'\)"
+    ):
         curvature_regulariser(QuarterCircle(), method="spline")
     with pytest.raises(ValueError, match="derivatives"):
         curvature_regulariser(Parabola(), method="analytic")
+
+
+@pytest.mark.parametrize("method", CURVATURE_METHODS)
+def test_every_listed_method_is_accepted(method):
+    """The config validates ``curvature_method`` against this tuple, so each entry must run."""
+    reg = curvature_regulariser(CurvedSchedule(init_std=1.0), grid_size=16, method=method)
+    assert reg.ndim == 0 and float(reg.detach()) > 0

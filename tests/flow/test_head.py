@@ -124,14 +124,6 @@ def test_bad_inputs_raise():
         head.compute_loss(x[:, :4], c)
     with pytest.raises(ValueError, match="cond must be"):
         head.compute_loss(x, c[:, :3])
-    bad = x.clone()
-    bad[0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match="actions contains NaN"):
-        head.compute_loss(bad, c)
-    badc = c.clone()
-    badc[1, 2] = float("inf")
-    with pytest.raises(ValueError, match="cond contains NaN"):
-        head.sample(badc)
     with pytest.raises(ValueError, match="noise must be"):
         head.sample(c, noise=torch.zeros(6, 8, 4))
     with pytest.raises(ValueError, match="reduction"):
@@ -144,3 +136,50 @@ def test_bad_inputs_raise():
     ]:
         with pytest.raises(ValueError, match=match):
             make_head(**kw)
+    with pytest.raises(ValueError, match=r"curvature_method 'spline'.*\('finite_difference', 'analytic'\)"):
+        make_head(curvature_method="spline")
+
+
+def test_values_are_not_scanned_inside_the_head():
+    """Only shapes are checked here: NaN scans happen once where data enters (``validation.py``)."""
+    head = make_head()
+    x, c = batch()
+    bad = x.clone()
+    bad[0, 0, 0] = float("nan")
+    loss, _ = head.compute_loss(bad, c, reduction="none")
+    assert torch.isnan(loss[0]) and torch.isfinite(loss[1:]).all()
+    badc = c.clone()
+    badc[1, 2] = float("inf")
+    assert head.sample(badc, num_steps=1).shape == (6, 8, 3)
+
+
+def test_from_config_passes_every_head_field():
+    from types import SimpleNamespace
+
+    cfg = SimpleNamespace(
+        horizon=8, flow_schedule="curved", curvature_weight=0.3, curvature_grid_size=16,
+        curvature_method="analytic", time_sampling="stratified", num_inference_steps=4, solver="heun",
+        down_dims=[16, 32], kernel_size=3, n_groups=4, time_embed_dim=16, head_objective="mean_velocity",
+        mean_fraction=0.5, schedule_degree=4, schedule_max_warp=0.2, schedule_init_std=0.5,
+    )  # fmt: skip
+    head = CurveFlowHead.from_config(cfg, action_dim=3, cond_dim=5)
+    assert (head.horizon, head.action_dim, head.cond_dim) == (8, 3, 5)
+    assert (head.curvature_weight, head.curvature_grid_size, head.curvature_method) == (0.3, 16, "analytic")
+    assert (head.time_sampling, head.num_inference_steps, head.solver) == ("stratified", 4, "heun")
+    assert (head.objective, head.mean_fraction) == ("mean_velocity", 0.5)
+    assert head.schedule.learnable
+    for warp in (head.schedule.warp_a, head.schedule.warp_b):
+        assert (warp.degree, warp.max_warp) == (4, 0.2) and warp.logits.shape == (4,)
+        assert warp.logits.abs().sum() > 0  # init_std > 0: a random start, not the linear path
+    # The same numbers as the keyword constructor (same modules, same order, same initialisation).
+    torch.manual_seed(0)
+    a = CurveFlowHead.from_config(cfg, action_dim=3, cond_dim=5)
+    torch.manual_seed(0)
+    b = CurveFlowHead(
+        action_dim=3, horizon=8, cond_dim=5, curvature_weight=0.3, curvature_grid_size=16,
+        curvature_method="analytic", time_sampling="stratified", num_inference_steps=4, solver="heun",
+        down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16, objective="mean_velocity",
+        mean_fraction=0.5, degree=4, max_warp=0.2, init_std=0.5,
+    )  # fmt: skip
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)

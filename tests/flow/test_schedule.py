@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_curveflow.flow.schedule import CurvedSchedule, bernstein_basis, make_schedule
+from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, bernstein_basis, make_schedule
 
 
 def random_schedule(seed: int, *, degree: int = 6, max_warp: float = 0.3) -> CurvedSchedule:
@@ -111,5 +111,16 @@ def test_bad_options_raise(kwargs, match):
 
 
 def test_unknown_schedule_name_raises():
-    with pytest.raises(ValueError, match="unknown schedule"):
+    with pytest.raises(ValueError, match=r"unknown schedule 'cosine'.*\('curved', 'linear'\)"):
         make_schedule("cosine")
+
+
+@pytest.mark.parametrize("name", SCHEDULES)
+def test_make_schedule_options_reach_the_warps(name):
+    """degree, max_warp and init_std (``--policy.schedule_*``) set both warps; "linear" ignores init_std."""
+    torch.manual_seed(0)
+    s = make_schedule(name, degree=4, max_warp=0.2, init_std=1.0)
+    for warp in (s.warp_a, s.warp_b):
+        assert (warp.degree, warp.max_warp, warp.logits.shape) == (4, 0.2, (4,))
+        assert bool((warp.logits != 0).any()) == (name == "curved")
+    assert s.learnable == (name == "curved")

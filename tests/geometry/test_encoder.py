@@ -225,16 +225,49 @@ def test_bad_input_raises_named_errors():
         enc(pts[:, :, :0], state)
     with pytest.raises(ValueError, match="observation.state must be"):
         enc(pts, state[..., :7])
-    bad = pts.clone()
-    bad[0, 1, 3, 0] = float("nan")
-    bad[1, 0, 2, 1] = float("inf")
-    with pytest.raises(ValueError, match="observation.points contains 1 NaN and 1 inf"):
-        enc(bad, state)
-    bad_state = state.clone()
-    bad_state[0, 0, 0] = float("-inf")
-    with pytest.raises(ValueError, match="observation.state contains 0 NaN and 1 inf"):
-        enc(pts, bad_state)
     with pytest.raises(ValueError, match=r"state_layout.*7 != 8"):
         CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=["position:3", "scalar:4"])
     with pytest.raises(ValueError, match="encoder_type"):
         CurveFlowEncoder(n_obs_steps=2, state_dim=8, state_layout=FETCH, encoder_type="pointnet")
+
+
+def test_from_config_builds_what_the_keyword_constructor_builds():
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+    cfg = CurveFlowConfig(
+        device="cpu", encoder_type="equivariant", canonical_network="dgcnn", canonical_window=True,
+        canonical_num_points=12, canonical_origin="centroid", position_scale=0.25, encoder_scalar_dim=8,
+        encoder_vector_dim=4, encoder_num_layers=1, encoder_k_neighbors=6, encoder_k_temporal=3,
+        encoder_num_rbf=5, encoder_rbf_cutoff=2.0, encoder_point_coords=False, canonical_channels=4,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    enc = CurveFlowEncoder.from_config(cfg, state_dim=8)
+    torch.manual_seed(0)
+    ref = CurveFlowEncoder(
+        n_obs_steps=2, state_dim=8, state_layout=FETCH, encoder_type="equivariant", canonical_group="so2",
+        canonical_origin="centroid", canonical_network="dgcnn", canonical_window=True, canonical_num_points=12,
+        position_scale=0.25, scalar_dim=8, vector_dim=4, num_layers=1, num_heads=2, k_neighbors=6,
+        k_temporal=3, num_rbf=5, rbf_cutoff=2.0, point_coords=False, canonical_channels=4, canonical_layers=2,
+    )  # fmt: skip
+    assert (enc.canonical_origin, enc.canonical_window, enc.canonical_num_points) == ("centroid", True, 12)
+    assert enc.position_scale == 0.25 and enc.out_dim == ref.out_dim
+    a, b = enc.state_dict(), ref.state_dict()
+    assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+    pts, state = _inputs(2, 20, FETCH, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(
+        enc.float()(pts.float(), state.float()).cond, ref.float()(pts.float(), state.float()).cond
+    )
+    dp3 = CurveFlowEncoder.from_config(
+        CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12), state_dim=8
+    )
+    assert dp3.backbone.out_channels == 12 and dp3.backbone.mlp[3].out_features == 16
+
+
+def test_values_are_not_scanned_inside_the_encoder():
+    """Only shapes are checked here: NaN scans happen once where data enters (``validation.py``)."""
+    enc = _enc(FETCH, 8)
+    pts, state = _inputs(2, 20, FETCH, torch.Generator().manual_seed(0))
+    bad_state = state.clone()
+    bad_state[0, 0, 7] = float("nan")  # a scalar slice of the older frame: only row 0's cond is NaN
+    cond = enc(pts, bad_state).cond
+    assert torch.isnan(cond[0]).any() and torch.isfinite(cond[1]).all()

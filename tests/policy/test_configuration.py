@@ -1,12 +1,21 @@
 """CurveFlowConfig: registration, defaults from the paper, LeRobot hooks and feature validation."""
 
+import dataclasses
+import json
+import re
+from pathlib import Path
+
 import pytest
+import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
+from lerobot_curveflow.flow.path import TIME_SAMPLINGS
+from lerobot_curveflow.flow.schedule import SCHEDULES
 
 
 def _features(points=(512, 3), state=(8,), action=(4,)):
@@ -82,3 +91,133 @@ def test_layout_sizes_must_add_up():
     cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
     with pytest.raises(ValueError, match=r"action_layout.*(4.*7|7.*4)"):
         cfg.validate_features()
+
+
+# --- wiring: every field documented, choices validated, new fields reach their modules -------------------
+
+PINNED_CONFIG = Path(__file__).parent / "pinned" / "checkpoint"
+NEW_FIELDS = {  # field: (default, a non-default value)
+    "schedule_degree": (6, 4),
+    "schedule_max_warp": (0.3, 0.2),
+    "schedule_init_std": (0.0, 0.5),
+    "curvature_method": ("finite_difference", "analytic"),
+}
+
+
+def _documented(doc: str) -> set[str]:
+    """Names of the entries of a Google-style ``Args:`` section (``a / b: ...`` documents a and b)."""
+    lines = doc.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.strip() == "Args:")
+    indent = len(lines[start + 1]) - len(lines[start + 1].lstrip())
+    names = set()
+    for line in lines[start + 1 :]:
+        if line.strip() and len(line) - len(line.lstrip()) < indent:
+            break  # end of the section
+        if len(line) - len(line.lstrip()) != indent:
+            continue  # continuation of an entry
+        head = re.match(r"\s*([A-Za-z0-9_ /]+):(\s|$)", line)
+        assert head, f"not an Args entry: {line!r}"
+        names.update(n.strip() for n in head.group(1).split("/"))
+    return names
+
+
+def test_every_field_is_documented_under_args():
+    fields = {f.name for f in dataclasses.fields(CurveFlowConfig)}
+    documented = _documented(CurveFlowConfig.__doc__)
+    assert not fields - documented, f"fields without an Args entry: {sorted(fields - documented)}"
+    assert not documented - fields, f"Args entries for no field: {sorted(documented - fields)}"
+    # The check can fail: an entry renamed away is reported.
+    broken = CurveFlowConfig.__doc__.replace("        time_sampling:", "        time_samplinx:")
+    assert "time_sampling" not in _documented(broken)
+
+
+@pytest.mark.parametrize(
+    ("field", "allowed"),
+    [
+        ("time_sampling", ("uniform", "stratified", "logit_normal")),
+        ("curvature_method", ("finite_difference", "analytic")),
+        ("flow_schedule", ("curved", "linear")),
+        ("solver", ("euler", "midpoint", "heun", "rk4")),
+        ("head_objective", ("velocity", "mean_velocity")),
+        ("hold_action", ("auto", "zero", "pose")),
+        ("encoder_type", ("equivariant", "dp3")),
+        ("canonical_group", ("se3", "so2")),
+        ("canonical_origin", ("state", "centroid")),
+        ("canonical_network", ("pointnet", "dgcnn")),
+    ],
+)
+def test_a_bad_choice_names_the_field_and_the_allowed_values(field, allowed):
+    with pytest.raises(ValueError, match=re.escape(f"`{field}` must be one of {allowed}, got 'bogus'")):
+        CurveFlowConfig(device="cpu", **{field: "bogus"})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"schedule_degree": 1}, "`schedule_degree` must be >= 2"),
+        ({"schedule_max_warp": 0.5}, r"`schedule_max_warp` must be in \(0, 0.5\)"),
+        ({"schedule_max_warp": 0.0}, r"`schedule_max_warp` must be in \(0, 0.5\)"),
+        ({"schedule_init_std": -0.1}, "`schedule_init_std` must be >= 0"),
+    ],
+)
+def test_bad_schedule_values_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CurveFlowConfig(device="cpu", **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("field", "values"),
+    [
+        ("time_sampling", TIME_SAMPLINGS),
+        ("curvature_method", CURVATURE_METHODS),
+        ("flow_schedule", SCHEDULES),
+    ],
+)
+def test_every_choice_the_modules_define_is_accepted(field, values):
+    for value in values:
+        assert getattr(CurveFlowConfig(device="cpu", **{field: value}), field) == value
+
+
+def _tiny(**kw) -> CurveFlowConfig:
+    inputs, outputs = _features(points=(16, 3))
+    return CurveFlowConfig(
+        device="cpu", input_features=inputs, output_features=outputs, num_points=16, horizon=8,
+        n_action_steps=4, down_dims=(16, 32), dp3_channels=(16,), dp3_out_channels=8, time_embed_dim=8,
+        canonical_channels=4, use_ema=False, **kw,
+    )  # fmt: skip
+
+
+def test_new_fields_round_trip_and_reach_the_modules(tmp_path):
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+
+    changed = {name: value for name, (_, value) in NEW_FIELDS.items()}
+    policy = CurveFlowPolicy(_tiny(time_sampling="logit_normal", **changed))
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert {k: saved[k] for k in changed} == changed and saved["time_sampling"] == "logit_normal"
+    loaded = CurveFlowPolicy.from_pretrained(tmp_path)
+    assert {k: getattr(loaded.config, k) for k in changed} == changed
+    for p in (policy, loaded):
+        head = p.model.head
+        assert (head.curvature_method, head.time_sampling) == ("analytic", "logit_normal")
+        for warp in (head.schedule.warp_a, head.schedule.warp_b):
+            assert (warp.degree, warp.max_warp, warp.logits.shape) == (4, 0.2, (4,))
+    # init_std > 0 is a random start (the default 0 starts at the linear path).
+    assert bool((policy.model.head.schedule.warp_a.logits != 0).any())
+    sd, sd2 = policy.state_dict(), loaded.state_dict()
+    assert all(torch.equal(sd[k], sd2[k]) for k in sd)
+
+
+def test_an_old_config_without_the_new_fields_loads_with_todays_behaviour():
+    """The pinned checkpoint's config.json predates the fields: draccus fills in defaults equal to the values
+    that were hard-coded, so its schedule and regulariser are what they were."""
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+
+    raw = json.loads((PINNED_CONFIG / "config.json").read_text())
+    assert not set(NEW_FIELDS) & set(raw)
+    cfg = PreTrainedConfig.from_pretrained(PINNED_CONFIG)
+    assert isinstance(cfg, CurveFlowConfig)
+    assert {k: getattr(cfg, k) for k in NEW_FIELDS} == {k: d for k, (d, _) in NEW_FIELDS.items()}
+    head = CurveFlowPolicy.from_pretrained(PINNED_CONFIG).model.head
+    assert head.curvature_method == "finite_difference"
+    assert (head.schedule.warp_a.degree, head.schedule.warp_a.max_warp) == (6, 0.3)

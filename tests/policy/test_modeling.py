@@ -9,6 +9,7 @@ from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.pointcloud.processor import EmptyViewError
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
+from lerobot_curveflow.validation import NonFiniteError
 
 N, STATE, ACT = 64, 8, 4
 SMALL = dict(
@@ -315,7 +316,7 @@ def test_save_load_is_bit_exact(tmp_path, objective):
         ),
         (
             lambda b: b["observation.state"].__setitem__((0, 0, 0), float("inf")),
-            "observation.state.*NaN or inf",
+            r"'observation.state' contains 0 NaN and 1 inf values \(shape \(3, 2, 8\)\)",
         ),
         (lambda b: b.__setitem__("action", b["action"][:, :5]), "'action' must have shape"),
         (
@@ -439,3 +440,23 @@ def test_equivariance_through_a_saved_checkpoint_on_env_observations(tmp_path):
             want[..., :3] = base[..., :3] @ rot.T
             err = float((got - want).norm() / want.norm())
             assert err < tol, f"{dtype}: relative error {err:.2e}"
+
+
+@pytest.mark.parametrize("key", ["observation.points", "observation.state"])
+def test_select_action_rejects_a_non_finite_frame_when_it_arrives(key):
+    """Also mid-chunk, when no chunk is predicted from it yet (the frame would otherwise wait in the queue)."""
+    policy = CurveFlowPolicy(make_config()).eval()
+    obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
+    policy.select_action(obs)  # predicts a chunk; the next frames pop queued actions
+    bad = {k: v.clone() for k, v in obs.items()}
+    bad[key][1, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match=rf"'{key}' contains (1|3) NaN and 0 inf values \(shape \(2, "):
+        policy.select_action(bad)
+
+
+def test_non_finite_noise_given_to_the_policy_is_rejected():
+    policy = CurveFlowPolicy(make_config()).eval()
+    noise = torch.zeros(3, 8, ACT)
+    noise[0, 0, 0] = float("inf")
+    with pytest.raises(NonFiniteError, match=r"'noise' contains 0 NaN and 1 inf values"):
+        policy.predict_action_chunk(make_batch(), noise=noise)
