@@ -133,6 +133,7 @@ def collect(
     depth_video_gop: int = DEPTH_VIDEO_GOP,
     mask_depth: bool = True,
     end_after_success: int | None = END_AFTER_SUCCESS,
+    keep_unsolved: bool = False,
 ):
     """Run the scripted expert for `episodes` successful episodes and write a LeRobotDataset v3 at `root`.
 
@@ -141,6 +142,7 @@ def collect(
     `end_after_success`: frames recorded after the first solved frame before the episode ends; the episode
     is kept when the state after its last recorded action is still solved (else its seed is listed as
     failed). `None`: all `max_steps` frames, judged after the last one.
+    `keep_unsolved`: keep episodes that end unsolved too (tests record episodes too short to be solved).
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
     if end_after_success is not None and end_after_success < 0:
@@ -233,7 +235,7 @@ def collect(
                 if success and solved_at is None:
                     solved_at = t + 1  # the observation after this step is solved
             # Kept when the state after the last recorded action is solved (Fetch judges success per step).
-            if success or max_steps < 50:
+            if success or keep_unsolved:
                 ds.save_episode()
                 kept.append(s)
                 bar.update(1)
@@ -290,30 +292,6 @@ def collect(
     )
     meta_path.write_text(json.dumps(payload, indent=2))
     return ds
-
-
-def make_tiny_dataset(
-    root: str | Path,
-    *,
-    task: str = "push",
-    episodes: int = 2,
-    max_steps: int = 10,
-    layout: str = DEFAULT_LAYOUT,
-    num_points: int = 512,
-    image_size: int = 128,
-):
-    """A small dataset for tests (default 2 episodes x 10 steps, seeds 0, 1); returns the LeRobotDataset."""
-    return collect(
-        task=task,
-        episodes=episodes,
-        root=root,
-        layout=layout,
-        max_steps=max_steps,
-        num_points=num_points,
-        image_size=image_size,
-        overwrite=True,
-        progress=False,
-    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -16,7 +16,6 @@ from lerobot_curveflow.data.collect import (
     DEPTH_VIDEO_MAX_M,
     collect,
     depth_video_encoder,
-    make_tiny_dataset,
 )
 from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, FetchPointCloudEnv
 from lerobot_curveflow.pointcloud.depth import backproject, crop_mask, mask_outside_workspace
@@ -146,7 +145,7 @@ def test_stored_depth_gives_the_env_cloud(tiny, truth):
         assert torch.cdist(pts[0, j], ref).min(1).values.max() < 1e-3
 
 
-def test_image_layout_still_exact(tmp_path, truth):
+def test_image_layout_still_exact(tmp_path, truth, make_tiny_dataset):
     depths, spec_m = truth
     root = tmp_path / "img"
     make_tiny_dataset(root, task="push", episodes=1, max_steps=3, layout="depth")
@@ -178,6 +177,7 @@ def test_masked_depth_gives_the_same_points_as_the_full_image(tmp_path, layout):
             max_steps=4,
             progress=False,
             mask_depth=mask,
+            keep_unsolved=True,
         )
     masked, full = (_windowed(roots[m], DEPTH) for m in (True, False))
     step = depth_to_points_step_from_dataset_meta(roots[True])
@@ -192,7 +192,7 @@ def test_masked_depth_gives_the_same_points_as_the_full_image(tmp_path, layout):
         assert torch.equal(p_masked, p_full), f"frame {t}: masking changed the points"
 
 
-def test_points_layout_round_trip(tmp_path):
+def test_points_layout_round_trip(tmp_path, make_tiny_dataset):
     root = tmp_path / "pts"
     make_tiny_dataset(root, task="reach", episodes=1, max_steps=4, layout="points", num_points=128)
     ds = LeRobotDataset(
@@ -204,7 +204,7 @@ def test_points_layout_round_trip(tmp_path):
     assert step.observation({"observation.points": pts})["observation.points"] is pts
 
 
-def test_depth_video_at_a_small_odd_size(tmp_path):
+def test_depth_video_at_a_small_odd_size(tmp_path, make_tiny_dataset):
     root = tmp_path / "small"
     make_tiny_dataset(root, task="reach", episodes=1, max_steps=3, image_size=84, num_points=64)
     ds = _windowed(root, DEPTH)
@@ -216,6 +216,20 @@ def test_depth_video_at_a_small_odd_size(tmp_path):
 def test_bad_gop_is_rejected():
     with pytest.raises(ValueError, match="gop"):
         depth_video_encoder(gop=0)
+
+
+def test_unsolved_episodes_are_dropped_unless_kept(tmp_path):
+    # 3 frames are too few for the Push expert: each seed fails, and the collector gives up after max_failures.
+    with pytest.raises(RuntimeError, match="expert failed on 2 seeds: \\[0, 1\\]"):
+        collect(
+            task="push", episodes=1, root=tmp_path / "d", layout="state_only", max_steps=3, max_failures=1,
+            progress=False,
+        )  # fmt: skip
+    collect(
+        task="push", episodes=1, root=tmp_path / "k", layout="state_only", max_steps=3, progress=False,
+        keep_unsolved=True,
+    )  # fmt: skip
+    assert LeRobotDataset("local/x", root=tmp_path / "k").meta.total_frames == 3
 
 
 def test_existing_root_is_not_overwritten_silently(tiny):

@@ -5,7 +5,6 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_curveflow.data import fast_reader, opt_in
-from lerobot_curveflow.data.collect import make_tiny_dataset
 from lerobot_curveflow.pointcloud.processor import POINTS_KEY, depth_to_points_step_from_dataset_meta
 
 FPS = 25
@@ -72,7 +71,7 @@ def test_episode_subset_and_no_window(tiny, restore):
     _assert_same_item(plain_stock, got, step=step)
 
 
-def test_datasets_without_curveflow_depth_keep_their_keys(tmp_path, restore):
+def test_datasets_without_curveflow_depth_keep_their_keys(tmp_path, restore, make_tiny_dataset):
     root = tmp_path / "points"
     make_tiny_dataset(root, layout="points", episodes=1, max_steps=6)
     ds = LeRobotDataset(

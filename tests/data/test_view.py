@@ -5,7 +5,6 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_curveflow.data.collect import make_tiny_dataset
 from lerobot_curveflow.data.view import (
     FETCH_ACTION_SCALE,
     EpisodeClouds,
@@ -22,7 +21,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def video_ds(tmp_path_factory):
+def video_ds(tmp_path_factory, make_tiny_dataset):
     root = tmp_path_factory.mktemp("view") / "push"
     make_tiny_dataset(root, task="push", episodes=2, max_steps=6, num_points=256)
     return root
@@ -85,7 +84,7 @@ def test_bad_frames_and_missing_dataset(video_ds, tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
-def test_dataset_without_clouds_is_rejected(tmp_path):
+def test_dataset_without_clouds_is_rejected(tmp_path, make_tiny_dataset):
     root = tmp_path / "state"
     make_tiny_dataset(root, task="reach", episodes=1, max_steps=2, layout="state_only")
     (root / "meta" / "curveflow_pointcloud.json").unlink()
@@ -93,7 +92,7 @@ def test_dataset_without_clouds_is_rejected(tmp_path):
         load_episode(root=root, episode=0)
 
 
-def test_points_layout_and_position_actions(tmp_path):
+def test_points_layout_and_position_actions(tmp_path, make_tiny_dataset):
     root = tmp_path / "pts"
     make_tiny_dataset(root, task="reach", episodes=1, max_steps=3, layout="points", num_points=64)
     ep = load_episode(root=root, episode=0)

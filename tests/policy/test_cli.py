@@ -72,9 +72,7 @@ def _train_cmd(root, out, *extra):
 
 
 @pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    from lerobot_curveflow.data.collect import make_tiny_dataset
-
+def tiny_dataset(tmp_path_factory, make_tiny_dataset):
     root = tmp_path_factory.mktemp("data") / "tiny_push"
     make_tiny_dataset(root, task="push", episodes=2, max_steps=12, num_points=64, image_size=64)
     return root
