@@ -10,7 +10,8 @@ Metrics per NFE (Euler steps), mean +- std over seeds:
 * SW2: sliced 2-Wasserstein distance (256 random directions) between generated and fresh true samples;
 * gap: fraction of samples farther than 3 std from every mode of their label (true samples: exp(-4.5)).
 
-Run: ``uv run python examples/flow_2d_demo.py`` (or ``curveflow-flow-demo``); ``--help`` for options.
+Run: ``uv run python examples/flow_2d_demo.py``; ``--help`` for options. It imports the package and is not
+part of it (the head it trains is ``lerobot_curveflow.flow.head.CurveFlowHead``).
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 Modules: ``schedule`` (learnable a(t), b(t), eq. 21), ``curvature`` (eqs. 22-23), ``path`` (eq. 20, the
 eq. 24 target, training times), ``solver`` (Euler/midpoint/Heun/RK4 from t = 1 to 0), ``unet`` (1-D
-conditional U-Net velocity network), ``head`` (``CurveFlowHead``), ``demo_2d`` (2-D demonstration).
+conditional U-Net velocity network), ``head`` (``CurveFlowHead``). The 2-D demonstration of the head is
+``examples/flow_2d_demo.py``.
 """
 
 from lerobot_curveflow.flow.curvature import curvature, curvature_profile, curvature_regulariser

@@ -1,11 +1,23 @@
-"""2-D demonstration: metric properties (fast) and an end-to-end short run (slow)."""
+"""The 2-D demonstration (examples/flow_2d_demo.py): metric properties (fast) and an end-to-end short run (slow)."""
 
+import importlib.util
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
-from lerobot_curveflow.flow import demo_2d
+SCRIPT = Path(__file__).parents[2] / "examples" / "flow_2d_demo.py"
+
+
+def _load_demo():
+    spec = importlib.util.spec_from_file_location("flow_2d_demo", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+demo_2d = _load_demo()
 
 
 def test_true_samples_have_the_gaussian_gap_fraction():
