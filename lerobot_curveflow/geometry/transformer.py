@@ -61,12 +61,12 @@ class EquivariantAttention(nn.Module):
                 f"scalar_dim {scalar_dim} and vector_dim {vector_dim} must divide by num_heads {num_heads}"
             )
         self.h, self.cs, self.cv = num_heads, scalar_dim, vector_dim
-        self.dk = max(scalar_dim // num_heads, 1)
+        dk = max(scalar_dim // num_heads, 1)  # key width per head
         self.rbf = RadialBasis(num_rbf=num_rbf, cutoff=rbf_cutoff)
         self.phi = nn.Linear(num_rbf, num_heads)
         self.feature_attention = feature_attention
-        self.q = nn.Linear(scalar_dim, num_heads * self.dk, bias=False) if feature_attention else None
-        n_key = num_heads * self.dk if feature_attention else 0
+        self.q = nn.Linear(scalar_dim, num_heads * dk, bias=False) if feature_attention else None
+        n_key = num_heads * dk if feature_attention else 0
         self.kv = nn.Linear(scalar_dim, n_key + scalar_dim)  # per head: [key | value], see forward
         self.n_key = n_key
         self.wv = VNLinear(vector_dim, vector_dim)

@@ -75,26 +75,6 @@ class VNNorm(nn.Module):
         return v / rms.unsqueeze(-1) * self.gain
 
 
-def vn_mean_pool(v: Tensor, *, dim: int) -> Tensor:
-    """Equivariant mean pooling over a non-vector dimension ``dim`` of (..., C, 3) features."""
-    return v.mean(dim=dim)
-
-
-class VNMaxPool(nn.Module):
-    """Equivariant max pooling over ``dim``: per channel, keep the vector with the largest ``<v, W v>``."""
-
-    def __init__(self, channels: int):
-        super().__init__()
-        self.direction = VNLinear(channels, channels)
-
-    def forward(self, v: Tensor, *, dim: int) -> Tensor:
-        dim = dim % v.dim()
-        score = (v * self.direction(v)).sum(-1, keepdim=True)  # (..., C, 1) invariant
-        idx = score.argmax(dim=dim, keepdim=True).expand(*score.shape[:-1], 3)
-        idx = idx.narrow(dim, 0, 1)
-        return torch.gather(v, dim, idx).squeeze(dim)
-
-
 class VNInvariant(nn.Module):
     """Rotation-invariant features of (..., C, 3) vectors: norms (C) and inner products with 3 learned
     equivariant directions (C x 3): ``[|v_c|, <v_c, z_j>]`` -> (..., 4C)."""

@@ -9,7 +9,6 @@ from lerobot_curveflow.geometry.vn_layers import (
     VNInvariant,
     VNLinear,
     VNLinearLeakyReLU,
-    VNMaxPool,
     VNNorm,
     gather_neighbors,
     knn,
@@ -40,12 +39,10 @@ def test_pointwise_layers_equivariant(seed, layer):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_pooling_and_invariants(seed):
+def test_invariants(seed):
     torch.manual_seed(seed)
     v = torch.randn(3, 11, 5, 3, dtype=torch.float64)
     q = random_rotation(3, generator=torch.Generator().manual_seed(seed))
-    pool = VNMaxPool(5).double()
-    torch.testing.assert_close(pool(_rot(v, q), dim=1), _rot(pool(v, dim=1), q))
     inv = VNInvariant(5).double()
     torch.testing.assert_close(inv(_rot(v, q)), inv(v))
     assert inv(v).shape == (3, 11, inv.out_dim)
