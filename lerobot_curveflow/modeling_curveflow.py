@@ -431,7 +431,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
         super()._save_pretrained(save_directory, state_dict=state_dict)
         hub.write_model_card(save_directory, dataset=self._dataset_info)
 
-    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):  # noqa: D102
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
         """lerobot-train's push at the end of training, through ``hub.push_checkpoint``.
 
         lerobot-train has saved the last checkpoint before it calls this; offline, this raises a clear error

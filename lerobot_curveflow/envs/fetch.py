@@ -60,7 +60,7 @@ STATE_NAMES = ["grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "fing
 
 
 def _inner_env(task: str):
-    import gymnasium_robotics  # noqa: F401  (registers the Fetch ids)
+    import gymnasium_robotics  # registers the Fetch ids
 
     gym.register_envs(gymnasium_robotics)
     if task not in TASKS:

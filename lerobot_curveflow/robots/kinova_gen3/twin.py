@@ -14,15 +14,15 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mink  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mink
+import mujoco
+import numpy as np
 
-from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState  # noqa: E402
-from .config_kinova_gen3 import KinovaGen3Config  # noqa: E402
-from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step  # noqa: E402
-from .task import SortLayout, part_in_bin, sample_layout  # noqa: E402
-from .twin_model import (  # noqa: E402
+from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState
+from .config_kinova_gen3 import KinovaGen3Config
+from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step
+from .task import SortLayout, part_in_bin, sample_layout
+from .twin_model import (
     FINGER_JOINTS,
     FINGER_TRAVEL,
     JOINT_NAMES,
