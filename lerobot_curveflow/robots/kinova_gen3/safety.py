@@ -5,7 +5,10 @@ Pure NumPy, shared by both backends. Every limit is applied to an absolute end-e
 
 Rotations travel as the continuous 6-D form of the project (first two COLUMNS of the rotation matrix,
 r6 = [R[:, 0], R[:, 1]]); :func:`rotation_from_6d` turns a possibly non-orthonormal prediction back
-into a rotation by Gram-Schmidt.
+into a rotation by Gram-Schmidt. These two are NumPy twins of ``geometry.rotations``'
+``matrix_to_rotation6d`` / ``rotation6d_to_matrix`` (the policy's convention), kept here so that the command
+path needs no torch and raises on a degenerate rotation where the policy's version falls back to a fixed
+frame; ``tests/robots/kinova_gen3/test_kinova_safety.py`` pins them to each other in float64.
 """
 
 from __future__ import annotations

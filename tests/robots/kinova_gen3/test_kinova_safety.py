@@ -172,3 +172,29 @@ def test_arm_outside_limits_moves_back_one_step_at_a_time(limits):
         pos, rot = cmd.position, cmd.rotation  # a perfect tracker
     np.testing.assert_allclose(pos, [0.5, 0.0, 0.2], atol=1e-9)
     assert rotation_angle(rot, down) < 1e-6
+
+
+def test_rotation6d_is_the_policys_convention_and_gram_schmidt():
+    """The NumPy 6-D helpers equal geometry/rotations.py (what the policy's layouts use) in float64.
+
+    Both take the first two COLUMNS and orthonormalise them in that order; they differ only on degenerate
+    input, where the safety layer raises and the policy's ``gram_schmidt`` falls back to a fixed frame.
+    """
+    import torch
+
+    from lerobot_curveflow.geometry.rotations import matrix_to_rotation6d, rotation6d_to_matrix
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        rot = random_rotation(rng)
+        np.testing.assert_array_equal(rotation_to_6d(rot), matrix_to_rotation6d(torch.from_numpy(rot)).numpy())
+        # Arbitrary (non-orthonormal, unnormalised) predictions, columns from 1e-3 to 1e2 in length.
+        r6 = rng.normal(size=6) * np.repeat(10.0 ** rng.uniform(-3, 2, size=2), 3)
+        np.testing.assert_allclose(
+            rotation_from_6d(r6), rotation6d_to_matrix(torch.from_numpy(r6)).numpy(), rtol=0, atol=1e-12
+        )
+    degenerate = np.array([1.0, 0, 0, 2.0, 0, 0])
+    with pytest.raises(UnsafeActionError):
+        rotation_from_6d(degenerate)
+    fallback = rotation6d_to_matrix(torch.from_numpy(degenerate)).numpy()
+    np.testing.assert_allclose(fallback.T @ fallback, np.eye(3), atol=1e-12)
