@@ -72,3 +72,17 @@ class ArmBackend(abc.ABC):
 
     def tick(self) -> None:  # noqa: B027 (optional hook)
         """Called by the adapter's supervisor every period (the real-time twin advances its clock here)."""
+
+
+class SimulatedArmBackend(ArmBackend):
+    """A simulated arm whose clock is simulation time. In synchronous mode (``twin_realtime=False``) the
+    adapter makes one control period pass per command (and on ``advance_twin``) with :meth:`step_period`."""
+
+    @property
+    @abc.abstractmethod
+    def sim_time(self) -> float:
+        """Simulated time (s) since the simulation started."""
+
+    @abc.abstractmethod
+    def step_period(self) -> None:
+        """Simulate one control period towards the current target."""

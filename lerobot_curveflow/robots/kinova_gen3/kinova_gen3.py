@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from lerobot.robots.robot import Robot
 
-from .backend import ArmBackend, ArmConnectionError, ArmFaultError, KinovaGen3Error
+from .backend import ArmBackend, ArmConnectionError, ArmFaultError, KinovaGen3Error, SimulatedArmBackend
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import UnsafeActionError, Watchdog, make_safe, rotation_from_6d, rotation_to_6d
 
@@ -123,8 +123,7 @@ class KinovaGen3(Robot):
                 self.backend.move_joints(np.radians(self.config.home_joints_deg))
             self.backend.stop()
             self.watchdog = Watchdog(periods=self.config.watchdog_periods, period_s=self.config.period_s)
-            if self.config.backend == "twin" and not self.config.twin_realtime:
-                twin = self.backend
+            if (twin := self._synchronous_twin()) is not None:
                 self._clock = lambda: twin.sim_time  # the synchronous twin's clock is simulated time
         self._stop_supervisor.clear()
         self._supervisor = threading.Thread(
@@ -346,14 +345,19 @@ class KinovaGen3(Robot):
                 logger.warning(
                     "kinova_gen3 safety clamp: %s", "; ".join(safe.clamps[k] for k in sorted(new_kinds))
                 )
-            if not self.config.twin_realtime and self.config.backend == "twin":
-                backend.step_period()  # synchronous twin: one period per command
+            if (twin := self._synchronous_twin()) is not None:
+                twin.step_period()  # synchronous twin: one period per command
         sent = dict(zip(EE_POSITION_KEYS, map(float, safe.position)))
         sent.update(zip(EE_ROTATION_KEYS, map(float, rotation_to_6d(safe.rotation))))
         sent[GRIPPER_KEY] = float(safe.gripper)
         return sent
 
     # --- twin helpers (tests, collector) ---
+    def _synchronous_twin(self) -> SimulatedArmBackend | None:
+        """The backend when it is simulated and stepped by the adapter (``twin_realtime=False``), else None."""
+        backend = self.backend
+        return backend if isinstance(backend, SimulatedArmBackend) and not self.config.twin_realtime else None
+
     def advance_twin(self, periods: int) -> None:
         """Synchronous twin: let ``periods`` control periods pass without a command (watchdog included)."""
         if self.config.backend != "twin" or self.config.twin_realtime:
@@ -361,7 +365,9 @@ class KinovaGen3(Robot):
         for _ in range(periods):
             with self._lock:
                 self._ensure_ok()
-                self.backend.step_period()
+                if (twin := self._synchronous_twin()) is None:
+                    raise KinovaGen3Error(f"advance_twin(): {type(self.backend).__name__} is not a simulated arm")
+                twin.step_period()
             self.poll()
 
     def depth_to_points_camera_spec(self) -> dict[str, Any]:

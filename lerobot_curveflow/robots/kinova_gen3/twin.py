@@ -18,7 +18,7 @@ import mink
 import mujoco
 import numpy as np
 
-from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState
+from .backend import ArmConnectionError, ArmFaultError, ArmState, SimulatedArmBackend
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step
 from .task import SortLayout, part_in_bin, sample_layout
@@ -70,7 +70,7 @@ class InverseKinematics:
         return self.configuration.q.copy()
 
 
-class KinovaTwin(ArmBackend):
+class KinovaTwin(SimulatedArmBackend):
     """The simulated Gen3 with its depth camera and the sorting task."""
 
     def __init__(self, config: KinovaGen3Config):

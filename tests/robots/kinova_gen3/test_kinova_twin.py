@@ -52,3 +52,27 @@ def test_ik_reaches_and_respects_joint_limits(robot):
         ik.configuration.update(sol)
         got = ik.configuration.get_transform_frame_to_world("pinch", "site")
         assert np.linalg.norm(got.translation() - tf.translation()) < 1e-3
+
+
+def test_stepping_is_declared_on_the_simulated_backend_interface(robot):
+    """The adapter steps a synchronous twin through SimulatedArmBackend, never through the generic ArmBackend."""
+    import pytest
+
+    from lerobot_curveflow.robots.kinova_gen3.backend import ArmBackend, SimulatedArmBackend
+
+    assert not hasattr(ArmBackend, "step_period") and not hasattr(ArmBackend, "sim_time")
+    assert isinstance(robot.backend, SimulatedArmBackend)
+    assert {"step_period", "sim_time"} <= SimulatedArmBackend.__abstractmethods__
+
+    class Incomplete(SimulatedArmBackend):  # a simulated backend must say how a period passes
+        connect = read_state = read_camera = command_pose = move_joints = stop = clear_fault = close = None
+
+        @property
+        def sim_time(self) -> float:
+            return 0.0
+
+    with pytest.raises(TypeError, match="step_period"):
+        Incomplete()
+    t0 = robot.backend.sim_time
+    robot.advance_twin(3)
+    assert robot.backend.sim_time == pytest.approx(t0 + 3 * robot.backend.period_s)
