@@ -17,11 +17,8 @@ was written against (`SUPPORTED_LEROBOT`) and otherwise logs a warning and leave
 Containers are keyed by process id, so DataLoader workers (forked after the parent may have opened a
 file) each open their own; at most `max_open` files stay open per process (least recently used closed).
 
-DataLoader workers: `lerobot-train` starts them with "spawn" by default, and a spawned worker imports
-neither LeRobot's plugins nor this module, so it would decode as LeRobot does. Use forked workers
-(``--dataloader_multiprocessing_context=fork``; they inherit the installed decoder) or ``--num_workers=0``:
-
-    CURVEFLOW_CACHED_DEPTH_DECODER=1 lerobot-train ... --dataloader_multiprocessing_context=fork
+DataLoader workers use it with any start method: forked ones inherit it, and spawned ones
+(``lerobot-train``'s default) install it again when they unpickle their dataset (``opt_in``), or raise.
 
 Each process logs "curveflow: depth-video queries use the cached depth decoder (pid N)" on its first
 depth query, so the training log shows which workers use it.
@@ -38,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported, warn_if_spawned_workers
+from lerobot_curveflow.data import opt_in
+from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported
 
 logger = logging.getLogger(__name__)
 
@@ -167,6 +165,7 @@ def install(*, max_open: int = 32) -> bool:
     if not installed():
         _original = dataset_reader.decode_video_frames
         dataset_reader.decode_video_frames = _decode_video_frames
+    opt_in.mark_installed(__name__, max_open=int(max_open))
     return True
 
 
@@ -176,6 +175,7 @@ def uninstall() -> None:
 
     if installed():
         dataset_reader.decode_video_frames = _original
+    opt_in.mark_uninstalled(__name__)
     _containers.clear()
 
 
@@ -183,5 +183,4 @@ def install_from_env() -> bool:
     """`install()` when the environment variable CURVEFLOW_CACHED_DEPTH_DECODER is 1/true/yes/on."""
     if not env_flag(ENV_VAR):
         return False
-    warn_if_spawned_workers(ENV_VAR, "cached depth decoder")
     return install()

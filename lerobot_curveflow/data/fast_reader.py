@@ -2,8 +2,7 @@
 
 LeRobot 0.6.1's dataset reader answers every item with a handful of windowed Arrow queries (each copies the
 dataset's feature schema) and decodes the depth video of the window, after which the policy's preprocessor
-back-projects and farthest-point-samples every frame again, at every training step. On this benchmark that is
-~10 ms per sample: ~0.3 s of data per batch of 32, more than the model's step.
+back-projects and farthest-point-samples every frame again, at every training step (README: measured cost).
 
 ``install()`` replaces ``DatasetReader.get_item`` with a version that returns the same item from memory:
 
@@ -24,11 +23,11 @@ cached. Image and video columns are never read into memory. The files stay plain
 It is off by default (it replaces a LeRobot method at run time). Turn it on for the LeRobot CLIs with
 ``CURVEFLOW_FAST_READER=1`` (read when the plugin is imported, e.g. by ``lerobot-train``) or call
 ``install()``. It installs only on the LeRobot version it was written against (``opt_in.SUPPORTED_LEROBOT``;
-otherwise it warns and leaves LeRobot alone). A process builds the cache on its first item (a progress bar; ~4 s for 100 demos here), and
-forked workers inherit a cache built before they start (lerobot-train's workers build their own): use
-``--num_workers=0`` or forked workers (``--dataloader_multiprocessing_context=fork``): a spawned worker
-does not import plugins, and would read as LeRobot does. Memory: the dataset's non-media columns plus
-``frames x N x 12`` bytes of points.
+otherwise it warns and leaves LeRobot alone). A process builds the cache on its first item (with a progress
+bar); forked workers inherit a cache built before they start (lerobot-train's workers build their own).
+DataLoader workers use the fast reader with any start method: forked ones inherit it, and spawned ones
+(``lerobot-train``'s default) install it again when they unpickle their dataset (``opt_in``), or raise.
+Memory: the dataset's non-media columns plus ``frames x N x 12`` bytes of points.
 """
 
 from __future__ import annotations
@@ -40,7 +39,8 @@ import threading
 import torch
 from tqdm import tqdm
 
-from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported, warn_if_spawned_workers
+from lerobot_curveflow.data import opt_in
+from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported
 
 logger = logging.getLogger(__name__)
 
@@ -184,6 +184,7 @@ def install() -> bool:
         if _original is None:
             _original = dataset_reader.DatasetReader.get_item
             dataset_reader.DatasetReader.get_item = fast_get_item
+    opt_in.mark_installed(__name__)
     return True
 
 
@@ -196,6 +197,7 @@ def uninstall() -> None:
         if _original is not None:
             dataset_reader.DatasetReader.get_item = _original
             _original = None
+    opt_in.mark_uninstalled(__name__)
 
 
 def installed() -> bool:
@@ -209,5 +211,4 @@ def install_from_env() -> bool:
     """`install()` when the environment variable ``CURVEFLOW_FAST_READER`` is 1/true/yes/on."""
     if not env_flag(ENV_VAR):
         return False
-    warn_if_spawned_workers(ENV_VAR, "fast reader")
     return install()

@@ -98,19 +98,3 @@ def test_environment_switch(monkeypatch, restore, value, expect):
     monkeypatch.setenv(depth_decoding.ENV_VAR, value)
     assert depth_decoding.install_from_env() is expect
     assert depth_decoding.installed() is expect
-
-
-@pytest.mark.parametrize(
-    ("argv", "warns"),
-    [
-        (["/venv/bin/lerobot-train", "--num_workers=4"], True),
-        (["/venv/bin/lerobot-train", "--num_workers=4", "--dataloader_multiprocessing_context=fork"], False),
-        (["/venv/bin/lerobot-train", "--num_workers=0"], False),
-        (["my_script.py"], False),
-    ],
-)
-def test_spawned_lerobot_train_workers_are_warned_about(monkeypatch, restore, caplog, argv, warns):
-    monkeypatch.setenv(depth_decoding.ENV_VAR, "1")
-    monkeypatch.setattr(opt_in.sys, "argv", argv)
-    assert depth_decoding.install_from_env()
-    assert ("dataloader_multiprocessing_context=fork" in caplog.text) is warns
