@@ -3,6 +3,10 @@
 Convention: t = 0 is data (x0 = action chunk), t = 1 is noise (eps ~ N(0, I)). For a = 1 - t, b = t the
 target a' x0 + b' eps = eps - x0 is the rectified-flow target of eq. 7 (with the roles of the two ends
 swapped to match eq. 20).
+
+Letters: here ``x0`` is the DATA (the action chunk) and ``eps`` the NOISE, as in the paper's eq. 20.
+facebookresearch/flow_matching uses the opposite letters and direction (``x_0`` the noise / source sample,
+``x_1`` the data, t = 1 at the data); LeRobot's pi0 matches this module (t = 1 noise, t = 0 actions).
 """
 
 from __future__ import annotations
