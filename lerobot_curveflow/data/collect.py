@@ -47,6 +47,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+# `points_flat` is only for benchmarks/bench_loading.py (a flat cloud vs Array2D); it stays here because the
+# benchmark would otherwise need a copy of this collector. `state_only` also trains the reference policy.
 LAYOUTS = ("depth", "depth_video", "points", "points_flat", "state_only")
 DEFAULT_LAYOUT = "depth_video"
 DEPTH_LAYOUTS = ("depth", "depth_video")
