@@ -19,7 +19,9 @@ Layouts (`--layout`):
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
 - `points_flat`: `observation.points_flat` (3N,) float32.
 - `state_only`: no observation of the scene (LeRobot's loading floor, for benchmarks).
-Every layout also stores `observation.state` (8,), `action` (4,), the task string and, for tasks with a
+Every layout also stores `observation.state` (8,), `action` (4,) (names, sizes and layouts:
+`envs/fetch_schema.py`; the layouts are written to the meta JSON below, from where the policy takes
+them), the task string and, for tasks with a
 block, `observation.environment_state` (6,): the block's privileged pose (position, Euler angles), LeRobot's
 key for environment state, so that a state-based reference policy can be trained on the same demos
 (CurveFlow does not read it). The config of the
@@ -81,30 +83,91 @@ def depth_video_encoder(*, gop: int = DEPTH_VIDEO_GOP):
     )
 
 
+def depth_feature(*, layout: str, height: int, width: int) -> dict:
+    """LeRobot feature of a depth camera key in a depth layout: ``depth`` (image) or ``depth_video``."""
+    if layout not in DEPTH_LAYOUTS:
+        raise ValueError(f"depth layout must be one of {DEPTH_LAYOUTS}, got '{layout}'")
+    return {
+        "dtype": "image" if layout == "depth" else "video",
+        "shape": (int(height), int(width), 1),
+        "names": ["height", "width", "channels"],
+        "info": {"is_depth_map": True},
+    }
+
+
+def mask_depth_outside(
+    depth_m: np.ndarray, *, camera, crop_min, crop_max, plane_z: float | None = None
+) -> np.ndarray:
+    """Depth (H, W) in metres with the pixels outside the crop box grown by `DEPTH_MASK_MARGIN_M` set to 0.
+
+    `camera` is the depth camera's `CameraSpec` (or its dict) with `depth_scale` 1 (metres).
+    """
+    from lerobot_curveflow.pointcloud.depth import CameraSpec, mask_outside_workspace
+
+    spec = camera if isinstance(camera, CameraSpec) else CameraSpec(**camera)
+    return mask_outside_workspace(
+        depth=torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))[None],
+        camera=spec,
+        box_min=list(crop_min),
+        box_max=list(crop_max),
+        plane_z=plane_z,
+        margin=DEPTH_MASK_MARGIN_M,
+    )[0].numpy()
+
+
+def depth_layout_camera(camera: dict, *, layout: str) -> dict:
+    """The stored camera spec (dict) of a depth layout: the depth video's decoded depth is clamped to the
+    quantiser's range, so its ends (far plane, too near) are masked."""
+    camera = dict(camera)
+    if layout == "depth_video":
+        camera["min_depth"] = max(camera["min_depth"], DEPTH_VIDEO_MIN_M + 5e-4)
+        camera["max_depth"] = min(camera["max_depth"], DEPTH_VIDEO_MAX_M - 5e-4)
+    return camera
+
+
+def depth_layout_meta(*, layout: str, gop: int, mask_depth: bool) -> dict:
+    """What a depth layout adds to ``meta/curveflow_pointcloud.json`` (the video codec, the mask)."""
+    meta: dict = {}
+    if layout == "depth_video":
+        meta["depth_video"] = {
+            "codec": "hevc (x265 lossless), gray12le",
+            "gop": gop,
+            "code_step_mm": 1.0,
+            "range_m": [DEPTH_VIDEO_MIN_M, DEPTH_VIDEO_MAX_M],
+            "max_depth_error_mm": 0.5,
+        }
+    if layout in DEPTH_LAYOUTS:
+        meta["depth_masked_outside_workspace"] = {"margin_m": DEPTH_MASK_MARGIN_M} if mask_depth else None
+    return meta
+
+
 def dataset_features(
     *, layout: str, camera_key: str, image_size: int, num_points: int, env_state: bool = False
 ) -> dict:
     """LeRobot feature dict for a layout (state, action, the layout's observation key, and with
     ``env_state`` the block's pose as ``observation.environment_state``)."""
-    from lerobot_curveflow.envs.fetch import ENV_STATE_NAMES
+    from lerobot_curveflow.envs import fetch_schema
 
     features = {
-        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
-        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "gripper"]},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (fetch_schema.STATE_DIM,),
+            "names": list(fetch_schema.STATE_NAMES),
+        },
+        "action": {
+            "dtype": "float32",
+            "shape": (fetch_schema.ACTION_DIM,),
+            "names": list(fetch_schema.ACTION_NAMES),
+        },
     }
     if env_state:
         features["observation.environment_state"] = {
             "dtype": "float32",
-            "shape": (len(ENV_STATE_NAMES),),
-            "names": list(ENV_STATE_NAMES),
+            "shape": (fetch_schema.ENV_STATE_DIM,),
+            "names": list(fetch_schema.ENV_STATE_NAMES),
         }
     if layout in DEPTH_LAYOUTS:
-        features[camera_key] = {
-            "dtype": "image" if layout == "depth" else "video",
-            "shape": (image_size, image_size, 1),
-            "names": ["height", "width", "channels"],
-            "info": {"is_depth_map": True},
-        }
+        features[camera_key] = depth_feature(layout=layout, height=image_size, width=image_size)
     elif layout == "points":
         features["observation.points"] = {"dtype": "float32", "shape": (num_points, 3), "names": None}
     elif layout == "points_flat":
@@ -148,9 +211,9 @@ def collect(
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_curveflow.envs import fetch_schema
     from lerobot_curveflow.envs.experts import make_expert
     from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, TASK_STRINGS, FetchPointCloudEnv
-    from lerobot_curveflow.pointcloud.depth import mask_outside_workspace
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 
     root = Path(root)
@@ -215,13 +278,7 @@ def collect(
                 if layout in DEPTH_LAYOUTS:
                     depth = env.last_depth.astype(np.float32)
                     if mask_depth:
-                        depth = mask_outside_workspace(
-                            depth=torch.from_numpy(depth)[None],
-                            camera=spec_m,
-                            box_min=list(CROP_MIN),
-                            box_max=list(CROP_MAX),
-                            margin=DEPTH_MASK_MARGIN_M,
-                        )[0].numpy()
+                        depth = mask_depth_outside(depth, camera=spec_m, crop_min=CROP_MIN, crop_max=CROP_MAX)
                     frame[camera_key] = depth[..., None]
                 elif layout == "points":
                     frame["observation.points"] = obs["points"]
@@ -247,11 +304,7 @@ def collect(
         bar.close()
         env.close()
         ds.finalize()
-    cam = spec_mm.to_dict()
-    if layout == "depth_video":
-        # Decoded depth is clamped to the quantiser's range: mask the clamped ends (far plane, too near).
-        cam["min_depth"] = max(cam["min_depth"], DEPTH_VIDEO_MIN_M + 5e-4)
-        cam["max_depth"] = min(cam["max_depth"], DEPTH_VIDEO_MAX_M - 5e-4)
+    cam = depth_layout_camera(spec_mm.to_dict(), layout=layout)
     step = DepthToPointsStep(
         cameras=[cam], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), num_points=num_points
     )
@@ -260,32 +313,15 @@ def collect(
     payload.update(
         {
             "layout": layout,
-            **(
-                {
-                    "depth_video": {
-                        "codec": "hevc (x265 lossless), gray12le",
-                        "gop": depth_video_gop,
-                        "code_step_mm": 1.0,
-                        "range_m": [DEPTH_VIDEO_MIN_M, DEPTH_VIDEO_MAX_M],
-                        "max_depth_error_mm": 0.5,
-                    }
-                }
-                if layout == "depth_video"
-                else {}
-            ),
-            **(
-                {"depth_masked_outside_workspace": {"margin_m": DEPTH_MASK_MARGIN_M} if mask_depth else None}
-                if layout in DEPTH_LAYOUTS
-                else {}
-            ),
+            **depth_layout_meta(layout=layout, gop=depth_video_gop, mask_depth=mask_depth),
             "task": task,
             "seeds": kept,
             "failed_seeds": failed,
             "sector": sector,
             "camera_orbit_deg": camera_orbit_deg,
             "end_after_success": end_after_success,
-            "state_layout": ["position:3", "position:3", "scalar:2"],
-            "action_layout": ["vector:3", "scalar:1"],
+            "state_layout": list(fetch_schema.STATE_LAYOUT),
+            "action_layout": list(fetch_schema.ACTION_LAYOUT),
         }
     )
     meta_path.write_text(json.dumps(payload, indent=2))

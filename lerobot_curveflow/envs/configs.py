@@ -14,7 +14,8 @@ import gymnasium as gym
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
-from .fetch import ENV_STATE_NAMES, MAX_EPISODE_STEPS, SECTORS, TASKS
+from .fetch import MAX_EPISODE_STEPS, SECTORS, TASKS
+from .fetch_schema import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ENV_TYPE = "curveflow_fetch"
 
@@ -55,14 +56,12 @@ class CurveFlowFetchEnvConfig(EnvConfig):
         if self.sector not in SECTORS:
             raise ValueError(f"--env.sector must be one of {sorted(SECTORS)}, got '{self.sector}'")
         self.features = {
-            "action": PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
             "points": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3)),
         }
         if self.task != "reach":  # the block's pose (privileged; for state-based reference policies)
-            self.features["environment_state"] = PolicyFeature(
-                type=FeatureType.ENV, shape=(len(ENV_STATE_NAMES),)
-            )
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
 
     @property
     def gym_kwargs(self) -> dict:

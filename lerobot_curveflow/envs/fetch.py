@@ -9,7 +9,8 @@ policy must see the object through the points; `environment_state` (6,) = [objec
 object Euler angles (3)] is the simulator's privileged object pose (LeRobot maps it to
 `observation.environment_state`), for state-based reference policies only (absent in Reach, which has
 no object; CurveFlow ignores it). Action (4,): world-frame delta xyz (x 0.05 m per unit)
-and the gripper command (positive opens; ignored by Push and Reach).
+and the gripper command (positive opens; ignored by Push and Reach). Names, sizes and layouts of these:
+``envs/fetch_schema.py``.
 
 Variants: `sector` ("all" | "train" | "test") places object and goal in disjoint half-planes of directions
 about the table centre; `camera_orbit_deg` orbits the depth camera about the vertical axis through the
@@ -37,6 +38,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from lerobot_curveflow.envs.fetch_schema import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 from lerobot_curveflow.pointcloud.depth import CameraSpec, mujoco_camera_to_base, mujoco_intrinsics
 from lerobot_curveflow.pointcloud.processor import DepthToPointsStep
 from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
@@ -55,8 +57,6 @@ CROP_MAX = (1.65, 1.15, 1.0)
 SECTORS = {"all": (0.0, 360.0), "train": (0.0, 180.0), "test": (180.0, 360.0)}
 MAX_EPISODE_STEPS = 50
 BAD_FRAMES = ("repeat", "error")  # evaluation survives bad frames; collection refuses them
-ENV_STATE_NAMES = ["object_x", "object_y", "object_z", "object_rx", "object_ry", "object_rz"]
-STATE_NAMES = ["grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "finger_r", "finger_l"]
 
 
 def _inner_env(task: str):
@@ -143,15 +143,15 @@ class FetchPointCloudEnv(gym.Env):
         self._faults_logged = False
 
         spaces = {
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64),
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float64),
             "points": gym.spaces.Box(-np.inf, np.inf, shape=(num_points, 3), dtype=np.float32),
         }
         if self.has_object:
             spaces["environment_state"] = gym.spaces.Box(
-                -np.inf, np.inf, shape=(len(ENV_STATE_NAMES),), dtype=np.float64
+                -np.inf, np.inf, shape=(ENV_STATE_DIM,), dtype=np.float64
             )
         self.observation_space = gym.spaces.Dict(spaces)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._points_step = DepthToPointsStep(
             cameras=[self.camera_spec(depth_scale=1.0).to_dict()],
             crop_min=list(CROP_MIN),
@@ -367,8 +367,8 @@ class FetchPointCloudEnv(gym.Env):
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if action.shape != (4,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be a finite (4,) vector, got shape {action.shape}")
+        if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be a finite ({ACTION_DIM},) vector, got shape {action.shape}")
         _, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
         self._step_count += 1
         if self._step_count == 1:  # the episode's first step: its reset frame counts now

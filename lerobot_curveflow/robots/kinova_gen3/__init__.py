@@ -4,7 +4,8 @@ Importing this package is cheap: MuJoCo, mink and kortex_api are imported only w
 """
 
 from .config_kinova_gen3 import KinovaGen3CameraConfig, KinovaGen3Config
-from .kinova_gen3 import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT, KinovaGen3
+from .kinova_gen3 import KinovaGen3
+from .schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
 
 __all__ = [
     "ACTION_KEYS",

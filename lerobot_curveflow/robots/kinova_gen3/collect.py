@@ -28,8 +28,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .config_kinova_gen3 import KinovaGen3Config
-from .kinova_gen3 import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT, KinovaGen3
+from .kinova_gen3 import KinovaGen3
 from .safety import rotation_from_6d, rotation_to_6d
+from .schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
 from .task import TASK_DESCRIPTION
 
 # Point-cloud crop for the sorting scene (base frame): the table area in reach, up to 0.6 m; the table
@@ -179,8 +180,8 @@ def collect(
             "failed_seeds": failed,
             "state_keys": list(STATE_KEYS),
             "action_keys": list(ACTION_KEYS),
-            "state_layout": STATE_LAYOUT,
-            "action_layout": ACTION_LAYOUT,
+            "state_layout": list(STATE_LAYOUT),
+            "action_layout": list(ACTION_LAYOUT),
         }
     )
     meta_path.write_text(json.dumps(payload, indent=2))

@@ -27,17 +27,10 @@ from lerobot.robots.robot import Robot
 from .backend import ArmBackend, ArmConnectionError, ArmFaultError, KinovaGen3Error
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import UnsafeActionError, Watchdog, make_safe, rotation_from_6d, rotation_to_6d
+from .schema import ACTION_KEYS, EE_POSITION_KEYS, EE_ROTATION_KEYS, GRIPPER_KEY, JOINT_KEYS, STATE_KEYS
 
 logger = logging.getLogger(__name__)
 
-EE_POSITION_KEYS = ("ee.x.pos", "ee.y.pos", "ee.z.pos")
-EE_ROTATION_KEYS = tuple(f"ee.r6_{i}.pos" for i in range(6))
-GRIPPER_KEY = "gripper.pos"
-JOINT_KEYS = tuple(f"joint_{i + 1}.pos" for i in range(7))
-ACTION_KEYS = (*EE_POSITION_KEYS, *EE_ROTATION_KEYS, GRIPPER_KEY)
-STATE_KEYS = (*ACTION_KEYS, *JOINT_KEYS)
-ACTION_LAYOUT = ["position:3", "rotation6d:6", "scalar:1"]
-STATE_LAYOUT = ["position:3", "rotation6d:6", "scalar:1", "scalar:7"]
 
 
 def make_backend(config: KinovaGen3Config) -> ArmBackend:

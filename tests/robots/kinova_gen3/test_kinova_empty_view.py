@@ -17,7 +17,7 @@ from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, EmptyViewError, write_pointcloud_meta
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 from lerobot_curveflow.robots.kinova_gen3.collect import CROP_MAX, CROP_MIN, PLANE_Z
-from lerobot_curveflow.robots.kinova_gen3.kinova_gen3 import (
+from lerobot_curveflow.robots.kinova_gen3.schema import (
     ACTION_KEYS,
     ACTION_LAYOUT,
     STATE_KEYS,
