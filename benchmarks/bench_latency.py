@@ -18,6 +18,7 @@ from bench_sampler import median_ms  # run as a script: benchmarks/ is on sys.pa
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 
@@ -41,6 +42,8 @@ def build(size: dict, objective: str, nfe: int):
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
         },
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+        state_layout=list(fetch_schema.STATE_LAYOUT),
+        action_layout=list(fetch_schema.ACTION_LAYOUT),
         head_objective=objective,
         num_inference_steps=nfe,
         **size,

@@ -31,11 +31,6 @@ ACTION = "action"
 OBS_HOLD_ZERO = "observation.hold_zero"
 OBS_HOLD_STATE = "observation.hold_state"
 
-# Fetch benchmark: state = gripper position, goal position, two finger joints; action = world-frame
-# delta xyz + gripper command.
-FETCH_STATE_LAYOUT = ["position:3", "position:3", "scalar:2"]
-FETCH_ACTION_LAYOUT = ["vector:3", "scalar:1"]
-
 
 @PreTrainedConfig.register_subclass("curveflow")
 @dataclass
@@ -51,7 +46,12 @@ class CurveFlowConfig(PreTrainedConfig):
         horizon: length of the predicted action chunk (paper and DP3: 16).
         n_action_steps: actions executed per chunk (8).
         state_layout / action_layout: how each slice of the state / action transforms under SE(3):
-            "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``).
+            "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``). Default
+            None: the training dataset's (``meta/curveflow_pointcloud.json``, written by this package's
+            collectors from the robot's schema, ``envs/fetch_schema.py``, ``robots/kinova_gen3/schema.py``).
+            A layout given that differs from the dataset's is an error naming both; a dataset without
+            layouts (other sources, older collectors) needs them given. Resolved by
+            ``data.layouts.resolve_layouts`` and saved with the checkpoint.
         position_scale: metres per unit once canonical (points and position slices are divided by it
             after centring; a scalar, so it commutes with rotations).
         use_canonical: map everything into the canonical frame (False: identity rotation at the same
@@ -110,8 +110,8 @@ class CurveFlowConfig(PreTrainedConfig):
 
     # Geometry (eqs. 8-13).
     num_points: int = 512
-    state_layout: list[str] = field(default_factory=lambda: list(FETCH_STATE_LAYOUT))
-    action_layout: list[str] = field(default_factory=lambda: list(FETCH_ACTION_LAYOUT))
+    state_layout: list[str] | None = None  # None: the training dataset's (data/layouts.py)
+    action_layout: list[str] | None = None
     use_canonical: bool = True
     canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
     canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
@@ -264,6 +264,10 @@ class CurveFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"'{OBS_POINTS}' must have shape (N, 3); the feature has shape {tuple(inputs[OBS_POINTS].shape)}."
             )
+        # Layouts: the dataset's where none are given, equal to it where both are (data/layouts.py).
+        from lerobot_curveflow.data.layouts import resolve_layouts
+
+        resolve_layouts(self)
         # Layouts must add up to the feature sizes (raises naming both numbers).
         resolve_hold_action(
             self.hold_action,

@@ -32,6 +32,7 @@ from lerobot_curveflow.configuration_curveflow import (
     OBS_STATE,
     CurveFlowConfig,
 )
+from lerobot_curveflow.data.layouts import resolve_layouts
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
@@ -144,8 +145,10 @@ class CurveFlowPolicy(PreTrainedPolicy):
 
     def __init__(self, config: CurveFlowConfig, **kwargs):
         """``kwargs`` takes what ``make_policy`` passes (``dataset_stats``, ``dataset_meta``); the
-        normalisation statistics live in the processors, so they are not needed here."""
+        normalisation statistics live in the processors, so they are not needed here. ``dataset_meta``
+        (or ``config._runtime_dataset_meta``) gives the layouts the config leaves None (``resolve_layouts``)."""
         super().__init__(config)
+        resolve_layouts(config, kwargs.get("dataset_meta"))  # the dataset's where the config gives none
         config.validate_features()
         self.config = config
         state_dim = int(config.input_features[OBS_STATE].shape[-1])

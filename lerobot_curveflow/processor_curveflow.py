@@ -43,6 +43,7 @@ from lerobot_curveflow.configuration_curveflow import (
     OBS_STATE,
     CurveFlowConfig,
 )
+from lerobot_curveflow.data.layouts import resolve_layouts
 from lerobot_curveflow.geometry.layout import parse_layout, state_starts_with_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 
@@ -225,8 +226,10 @@ def make_curveflow_pre_post_processors(
 
     Preprocessor: rename -> batch dim -> depth to points (when the inputs are depth images) -> LeRobot
     normalizer (identity) -> CurveFlow normalizer -> device. Postprocessor: CurveFlow unnormalizer ->
-    LeRobot unnormalizer (identity) -> CPU.
+    LeRobot unnormalizer (identity) -> CPU. Layouts the config leaves None come from the dataset that
+    ``make_policy`` attached to it (``resolve_layouts``).
     """
+    resolve_layouts(config)
     state_dim = int(config.input_features[OBS_STATE].shape[-1])
     action_dim = int(config.output_features[ACTION].shape[-1])
     common = dict(

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lerobot_curveflow.data.layouts import dataset_layouts
 from lerobot_curveflow.pointcloud.processor import (
     DATASET_POINTCLOUD_META,
     depth_to_points_step_from_dataset_meta,
@@ -82,7 +83,8 @@ class EpisodeClouds:
 def _layouts(root: Path) -> tuple[dict, list[str], list[str]]:
     path = root / DATASET_POINTCLOUD_META
     payload = json.loads(path.read_text()) if path.is_file() else {}
-    return payload, list(payload.get("state_layout", [])), list(payload.get("action_layout", []))
+    found = dataset_layouts(root)
+    return payload, list(found["state_layout"] or []), list(found["action_layout"] or [])
 
 
 def load_episode(

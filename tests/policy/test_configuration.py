@@ -7,6 +7,9 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.envs import fetch_schema
+
+FETCH_LAYOUTS = dict(state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT))
 
 
 def _features(points=(512, 3), state=(8,), action=(4,)):
@@ -72,13 +75,13 @@ def test_validate_features_names_what_is_missing_and_found():
 def test_depth_input_counts_as_point_source():
     inputs, outputs = _features(points=None)
     inputs["observation.images.external_depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(1, 64, 64))
-    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs, **FETCH_LAYOUTS)
     cfg.validate_features()
     assert list(cfg.depth_features) == ["observation.images.external_depth"]
 
 
 def test_layout_sizes_must_add_up():
     inputs, outputs = _features(action=(7,))
-    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs)
+    cfg = CurveFlowConfig(device="cpu", input_features=inputs, output_features=outputs, **FETCH_LAYOUTS)
     with pytest.raises(ValueError, match=r"action_layout.*(4.*7|7.*4)"):
         cfg.validate_features()

@@ -5,6 +5,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.geometry.rotations import random_rotation, random_yaw
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.pointcloud.processor import EmptyViewError
@@ -29,7 +30,9 @@ SMALL = dict(
 
 
 def make_config(**overrides) -> CurveFlowConfig:
-    kwargs = {**SMALL, **overrides}
+    """A small config with Fetch's feature sizes and layouts (given: no dataset to take them from)."""
+    layouts = dict(state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT))
+    kwargs = {**layouts, **SMALL, **overrides}
     return CurveFlowConfig(
         device="cpu",
         input_features={

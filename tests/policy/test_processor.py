@@ -6,6 +6,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.processor import PolicyProcessorPipeline
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.geometry.rotations import random_rotation
 from lerobot_curveflow.processor_curveflow import (
     CurveFlowNormalizerStep,
@@ -36,6 +37,8 @@ def _config():
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
         },
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+        state_layout=list(fetch_schema.STATE_LAYOUT),
+        action_layout=list(fetch_schema.ACTION_LAYOUT),
     )
 
 

@@ -22,9 +22,12 @@ N, STATE, ACT = 32, 8, 4
 
 def tiny_config():
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+    from lerobot_curveflow.envs import fetch_schema
 
     return CurveFlowConfig(
         device="cpu",
+        state_layout=list(fetch_schema.STATE_LAYOUT),
+        action_layout=list(fetch_schema.ACTION_LAYOUT),
         input_features={
             "observation.points": PolicyFeature(type=FeatureType.STATE, shape=(N, 3)),
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE,)),
