@@ -104,7 +104,7 @@ def mask_depth_outside(
     """
     from lerobot_curveflow.pointcloud.depth import CameraSpec, mask_outside_workspace
 
-    spec = camera if isinstance(camera, CameraSpec) else CameraSpec(**camera)
+    spec = camera if isinstance(camera, CameraSpec) else CameraSpec.from_dict(dict(camera))
     return mask_outside_workspace(
         depth=torch.from_numpy(np.ascontiguousarray(depth_m, dtype=np.float32))[None],
         camera=spec,

@@ -2,16 +2,23 @@
 
     python -m lerobot_curveflow.robots.kinova_gen3.collect --episodes 50 --root <dir>
 
-Layout, as the Fetch collector's ``depth`` layout (lerobot_curveflow.data.collect):
+Layouts (``--layout``), those of the Fetch collector (``lerobot_curveflow.data.collect``, whose functions
+this one uses):
+- ``depth_video`` (default): ``observation.images.<camera>_depth`` as LeRobot's depth VIDEO feature
+  (lossless 12-bit HEVC, exactly 1 mm per code over [0, 4.095] m); the twin's depth is integer millimetres,
+  so LeRobot decodes it exactly, clamped to the quantiser's range (the stored camera spec masks both ends).
+  Pixels outside the crop box grown by 1 mm are stored as 0 (``--mask-depth``, on by default): the
+  step's crop drops them anyway, so the points are the same as from the full image.
+- ``depth``: the same key as a LeRobot depth-image feature (float32 metres, ``info.is_depth_map``).
+LeRobot returns either in millimetres, like the robot's uint16 depth at deployment. Every layout stores
 - ``observation.state`` (17,) float32 = the robot's scalar features in order
-  [ee.x/y/z (3), ee.r6_0..5 (6), gripper (1), joint_1..7 (7)] (``STATE_KEYS``),
+  [ee.x/y/z (3), ee.r6_0..5 (6), gripper (1), joint_1..7 (7)] (``STATE_KEYS``; ``schema.py``),
 - ``action`` (10,) float32 = what the robot's safety layer actually sent (``ACTION_KEYS``: absolute tool
   pose target and gripper), the policy's action_layout ["position:3", "rotation6d:6", "scalar:1"],
-- ``observation.images.<camera>_depth`` float32 metres (H, W, 1), ``info.is_depth_map``; LeRobot returns
-  it in millimetres, like the robot's uint16 depth at deployment,
-- optionally (``--rgb``) ``observation.images.<camera>`` (H, W, 3) uint8,
+- optionally (``--rgb``) ``observation.images.<camera>`` (H, W, 3) uint8 (an image feature in both layouts),
 - ``<root>/meta/curveflow_pointcloud.json``: the ``curveflow_depth_to_points`` step config (this camera's
-  intrinsics and camera-to-base extrinsic, depth_scale = 0.001 m/mm, crop box, table removal), layouts.
+  intrinsics and camera-to-base extrinsic, depth_scale = 0.001 m/mm, crop box, table removal) and the
+  state and action layouts, from where the policy takes them.
 
 Episode i uses twin seed ``seed + i``; seeds where the expert fails are skipped and listed in the meta.
 """
@@ -27,6 +34,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_curveflow.data.collect import (
+    DEFAULT_LAYOUT,
+    DEPTH_LAYOUTS,
+    DEPTH_VIDEO_GOP,
+    depth_feature,
+    depth_layout_camera,
+    depth_layout_meta,
+    depth_video_encoder,
+    mask_depth_outside,
+)
+
 from .config_kinova_gen3 import KinovaGen3Config
 from .kinova_gen3 import KinovaGen3
 from .safety import rotation_from_6d, rotation_to_6d
@@ -40,17 +58,12 @@ CROP_MAX = (0.95, 0.6, 0.6)
 PLANE_Z = 0.004
 
 
-def dataset_features(*, config: KinovaGen3Config, rgb: bool) -> dict:
+def dataset_features(*, config: KinovaGen3Config, rgb: bool, layout: str = DEFAULT_LAYOUT) -> dict:
     cam = config.camera
     features = {
         "observation.state": {"dtype": "float32", "shape": (len(STATE_KEYS),), "names": list(STATE_KEYS)},
         "action": {"dtype": "float32", "shape": (len(ACTION_KEYS),), "names": list(ACTION_KEYS)},
-        f"observation.images.{cam.name}_depth": {
-            "dtype": "image",
-            "shape": (cam.height, cam.width, 1),
-            "names": ["height", "width", "channels"],
-            "info": {"is_depth_map": True},
-        },
+        f"observation.images.{cam.name}_depth": depth_feature(layout=layout, height=cam.height, width=cam.width),
     }
     if rgb:
         features[f"observation.images.{cam.name}"] = {
@@ -101,12 +114,21 @@ def collect(
     progress: bool = True,
     max_failures: int | None = None,
     config: KinovaGen3Config | None = None,
+    layout: str = DEFAULT_LAYOUT,
+    depth_video_gop: int = DEPTH_VIDEO_GOP,
+    mask_depth: bool = True,
 ):
-    """Write ``episodes`` successful expert episodes to a LeRobotDataset v3 at ``root``; returns it."""
+    """Write ``episodes`` successful expert episodes to a LeRobotDataset v3 at ``root``; returns it.
+
+    ``layout``: ``depth_video`` (default) or ``depth`` (module docstring); ``mask_depth`` stores 0 for the
+    pixels outside the crop box (grown by 1 mm), which the step's crop drops anyway.
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 
+    if layout not in DEPTH_LAYOUTS:
+        raise ValueError(f"layout must be one of {DEPTH_LAYOUTS}, got '{layout}'")
     root = Path(root)
     if root.exists():
         if not overwrite:
@@ -120,13 +142,17 @@ def collect(
     config.camera_failure = "error"  # a demo frame must be a real view
     cam = config.camera
     depth_key = f"observation.images.{cam.name}_depth"
+    spec = cam.depth_to_points_spec()
+    spec_m = {**spec, "depth_scale": 1.0}  # the frames below hold depth in metres
+    video = layout == "depth_video"
     ds = LeRobotDataset.create(
         repo_id=repo_id or "local/kinova_gen3_sort",
         fps=config.fps,
-        features=dataset_features(config=config, rgb=rgb),
+        features=dataset_features(config=config, rgb=rgb, layout=layout),
         root=root,
         robot_type="kinova_gen3",
-        use_videos=False,
+        use_videos=video,
+        depth_encoder=depth_video_encoder(gop=depth_video_gop) if video else None,
     )
     robot = KinovaGen3(config)
     robot.connect()
@@ -134,10 +160,15 @@ def collect(
     kept, failed, s = [], [], seed
 
     def on_frame(obs, sent):
+        depth = obs[f"{cam.name}_depth"].astype(np.float32) * cam.depth_scale  # (H, W, 1) metres
+        if mask_depth:
+            depth = mask_depth_outside(
+                depth[..., 0], camera=spec_m, crop_min=CROP_MIN, crop_max=CROP_MAX, plane_z=PLANE_Z
+            )[..., None]
         frame = {
             "observation.state": np.array([obs[k] for k in STATE_KEYS], dtype=np.float32),
             "action": np.array([sent[k] for k in ACTION_KEYS], dtype=np.float32),
-            depth_key: obs[f"{cam.name}_depth"].astype(np.float32) * cam.depth_scale,
+            depth_key: depth,
             "task": TASK_DESCRIPTION,
         }
         if rgb:
@@ -161,10 +192,10 @@ def collect(
         bar.close()
         robot.disconnect()
         ds.finalize()
-    spec = cam.depth_to_points_spec()
-    spec["depth_scale"] = 1e-3  # LeRobot returns stored depth maps in millimetres
+    # LeRobot returns stored depth maps in millimetres.
+    spec_mm = depth_layout_camera({**spec, "depth_scale": 1e-3}, layout=layout)
     step = DepthToPointsStep(
-        cameras=[spec],
+        cameras=[spec_mm],
         crop_min=list(CROP_MIN),
         crop_max=list(CROP_MAX),
         plane_z=PLANE_Z,
@@ -174,7 +205,8 @@ def collect(
     payload = json.loads(meta_path.read_text())
     payload.update(
         {
-            "layout": "depth",
+            "layout": layout,
+            **depth_layout_meta(layout=layout, gop=depth_video_gop, mask_depth=mask_depth),
             "task": "kinova_gen3_sort",
             "seeds": kept,
             "failed_seeds": failed,
@@ -197,6 +229,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--rgb", action="store_true", help="also store the RGB image")
+    p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=DEPTH_LAYOUTS)
+    p.add_argument("--depth-video-gop", type=int, default=DEPTH_VIDEO_GOP)
+    p.add_argument(
+        "--mask-depth",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store depth outside the crop box as 0 (same points, faster video decoding)",
+    )
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
     ds = collect(
@@ -208,6 +248,9 @@ def main(argv: list[str] | None = None) -> None:
         rgb=a.rgb,
         num_points=a.num_points,
         overwrite=a.overwrite,
+        layout=a.layout,
+        depth_video_gop=a.depth_video_gop,
+        mask_depth=a.mask_depth,
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
 
