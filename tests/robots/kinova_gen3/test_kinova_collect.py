@@ -5,6 +5,7 @@ the policy's preprocessor, gives the same points as the depth-image layout; and 
 twin dataset without layouts gets the dataset's (Kinova's), a wrong one is an error naming both.
 """
 
+import inspect
 import json
 
 import numpy as np
@@ -65,6 +66,8 @@ def test_collect_one_episode_and_read_back(twin_datasets):
 
 
 def test_the_default_layout_is_the_masked_depth_video(twin_datasets):
+    defaults = inspect.signature(collect).parameters
+    assert defaults["layout"].default == "depth_video" and defaults["mask_depth"].default is True
     video = LeRobotDataset(REPO, root=twin_datasets["depth_video"])
     image = LeRobotDataset(REPO, root=twin_datasets["depth"])
     assert video.meta.features[DEPTH]["dtype"] == "video" and image.meta.features[DEPTH]["dtype"] == "image"
