@@ -177,7 +177,15 @@ class CurveFlowEncoder(nn.Module):
 
     @classmethod
     def from_config(cls, config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
-        """The encoder a ``CurveFlowConfig`` describes, for a state of size ``state_dim``."""
+        """The encoder a ``CurveFlowConfig`` describes, for a state of size ``state_dim``.
+
+        The config's ``state_layout`` must be set (``data/layouts.resolve_layouts`` fills it from a dataset).
+        """
+        if config.state_layout is None:
+            raise ValueError(
+                "config.state_layout is None: give --policy.state_layout or build the policy with its dataset "
+                "(lerobot_curveflow.data.layouts.resolve_layouts takes it from the dataset's metadata)"
+            )
         return cls(
             n_obs_steps=config.n_obs_steps,
             state_dim=state_dim,

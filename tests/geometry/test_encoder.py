@@ -239,6 +239,7 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
         canonical_num_points=12, canonical_origin="centroid", position_scale=0.25, encoder_scalar_dim=8,
         encoder_vector_dim=4, encoder_num_layers=1, encoder_k_neighbors=6, encoder_k_temporal=3,
         encoder_num_rbf=5, encoder_rbf_cutoff=2.0, encoder_point_coords=False, canonical_channels=4,
+        state_layout=FETCH,
     )  # fmt: skip
     torch.manual_seed(0)
     enc = CurveFlowEncoder.from_config(cfg, state_dim=8)
@@ -258,7 +259,7 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
         enc.float()(pts.float(), state.float()).cond, ref.float()(pts.float(), state.float()).cond
     )
     dp3 = CurveFlowEncoder.from_config(
-        CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12), state_dim=8
+        CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12, state_layout=FETCH), state_dim=8
     )
     assert dp3.backbone.out_channels == 12 and dp3.backbone.mlp[3].out_features == 16
 
@@ -271,3 +272,10 @@ def test_values_are_not_scanned_inside_the_encoder():
     bad_state[0, 0, 7] = float("nan")  # a scalar slice of the older frame: only row 0's cond is NaN
     cond = enc(pts, bad_state).cond
     assert torch.isnan(cond[0]).any() and torch.isfinite(cond[1]).all()
+
+
+def test_from_config_needs_a_resolved_state_layout():
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+    with pytest.raises(ValueError, match="state_layout is None"):
+        CurveFlowEncoder.from_config(CurveFlowConfig(device="cpu"), state_dim=8)
