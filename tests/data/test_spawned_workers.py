@@ -15,8 +15,8 @@ import torch
 from lerobot.datasets import dataset_reader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_curveflow.constants import OBS_POINTS as POINTS_KEY
 from lerobot_curveflow.data import depth_decoding, fast_reader, opt_in
-from lerobot_curveflow.pointcloud.processor import POINTS_KEY
 
 FPS = 25
 DEPTH = "observation.images.external_camera_0_depth"

@@ -59,10 +59,8 @@ def test_collector_features_and_meta_are_the_schemas(tiny_meta):
 
 
 @pytest.fixture(scope="module")
-def tiny_meta(tmp_path_factory):
+def tiny_meta(tmp_path_factory, make_tiny_dataset):
     """(info.json, curveflow_pointcloud.json) of a 1-episode, 3-step points dataset."""
-    from lerobot_curveflow.data.collect import collect
-
     root = tmp_path_factory.mktemp("schema") / "push"
-    collect(task="push", episodes=1, root=root, layout="points", max_steps=3, num_points=64, progress=False)
+    make_tiny_dataset(root, task="push", episodes=1, layout="points", max_steps=3, num_points=64)
     return tuple(json.loads((root / "meta" / n).read_text()) for n in ("info.json", "curveflow_pointcloud.json"))
