@@ -110,6 +110,12 @@ class CurveFlowConfig(PreTrainedConfig):
             velocity over [r, t], MeanFlow, ``flow/meanflow.py``: sample with num_inference_steps 1 or 2;
             the schedule and eq. 23 compose with it).
         mean_fraction: share of each batch with r < t (head_objective="mean_velocity").
+        loss_power: adaptive loss weight p (MeanFlow): each sample's squared error is divided by
+            sg(error + 1e-3) ** p, so p = 1 makes the loss about the error's square root (robust to the noisy
+            JVP target); 0 (default) is the plain squared error of eq. 24 (``flow/meanflow.py``).
+        time_scale: t in [0, 1] is multiplied by this before the U-Net's sinusoidal features (100: DP's
+            integer-like timesteps; a smaller value makes the network smoother in t, which the mean-velocity
+            head differentiates).
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
@@ -194,6 +200,8 @@ class CurveFlowConfig(PreTrainedConfig):
     solver: str = "euler"
     head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow, one-step sampling)
     mean_fraction: float = 0.25
+    loss_power: float = 0.0
+    time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)
     kernel_size: int = 5
     n_groups: int = 8
@@ -234,6 +242,10 @@ class CurveFlowConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         if self.schedule_degree < 2:
             raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
+        if not self.loss_power >= 0.0:
+            raise ValueError(f"`loss_power` must be >= 0, got {self.loss_power}.")
+        if not self.time_scale > 0.0:
+            raise ValueError(f"`time_scale` must be > 0, got {self.time_scale}.")
         if not 0.0 < self.schedule_max_warp < 0.5:
             raise ValueError(f"`schedule_max_warp` must be in (0, 0.5), got {self.schedule_max_warp}.")
         if self.schedule_init_std < 0:

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regulariser
-from lerobot_curveflow.flow.meanflow import mean_velocity_target, sample_interval
+from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
@@ -46,6 +46,7 @@ class CurveFlowHead(nn.Module):
             the average velocity u(z, r, t), see ``meanflow.py``; one or two steps sample well).
         mean_fraction: share of each batch trained on r < t with the mean-velocity objective (the rest has
             r = t, which is eq. 24).
+        loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
     """
@@ -70,6 +71,7 @@ class CurveFlowHead(nn.Module):
         time_scale: float = 100.0,
         objective: str = "velocity",
         mean_fraction: float = 0.25,
+        loss_power: float = 0.0,
         **schedule_options,
     ):
         super().__init__()
@@ -91,6 +93,9 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
         self.objective = objective
         self.mean_fraction = float(mean_fraction)
+        if not loss_power >= 0.0:
+            raise ValueError(f"loss_power must be >= 0, got {loss_power}")
+        self.loss_power = float(loss_power)
         self.action_dim = action_dim
         self.horizon = horizon
         self.cond_dim = cond_dim
@@ -135,6 +140,8 @@ class CurveFlowHead(nn.Module):
             time_embed_dim=config.time_embed_dim,
             objective=config.head_objective,
             mean_fraction=config.mean_fraction,
+            loss_power=config.loss_power,
+            time_scale=config.time_scale,
             degree=config.schedule_degree,
             max_warp=config.schedule_max_warp,
             init_std=config.schedule_init_std,
@@ -211,7 +218,7 @@ class CurveFlowHead(nn.Module):
 
                 target = target.clone()
                 target[rows] = mean_velocity_target(u_fn, z_t.detach()[rows], t[rows], r_r, target[rows])
-        flow = (pred - target).square().mean(dim=(1, 2))
+        flow = adaptive_weighted((pred - target).square().mean(dim=(1, 2)), power=self.loss_power)
         curv = self.curvature_loss()
         if reduction == "mean":
             flow = flow.mean()

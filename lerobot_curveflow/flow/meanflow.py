@@ -43,6 +43,17 @@ def mean_velocity_target(u_fn: AverageVelocityFn, z: Tensor, t: Tensor, r: Tenso
     return v - gap * total_time_derivative(u_fn, z, t, v)
 
 
+def adaptive_weighted(error: Tensor, *, power: float, c: float = 1e-3) -> Tensor:
+    """Per-sample squared errors (B,) reweighted as error / sg(error + c) ** power (MeanFlow's adaptive loss).
+
+    ``power`` 0 returns ``error`` itself; 1 gives a loss whose gradient is that of about sqrt(error), so
+    samples with a large (noisy) target count less. The weight carries no gradient.
+    """
+    if power == 0.0:
+        return error
+    return error / (error.detach() + c) ** power
+
+
 def sample_interval(t: Tensor, other: Tensor, coin: Tensor, *, mean_fraction: float) -> tuple[Tensor, Tensor]:
     """Training times (t, r) with r <= t, each (B,), from two draws t, other and a uniform ``coin`` (B,).
 

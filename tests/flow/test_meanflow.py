@@ -133,3 +133,33 @@ def test_unknown_objective_and_interval_mismatch_raise():
     with pytest.raises(ValueError, match="takes no interval"):
         unet(torch.randn(1, 8, 3), torch.ones(1), torch.randn(1, 5), torch.ones(1))
     assert math.isfinite(float(unet(torch.randn(1, 8, 3), torch.ones(1), torch.randn(1, 5)).sum()))
+
+
+def test_adaptive_weight_exact_values_and_no_gradient_through_the_weight():
+    from lerobot_curveflow.flow.meanflow import adaptive_weighted
+
+    err = torch.tensor([0.0, 1e-3, 1.0, 4.0], dtype=torch.float64, requires_grad=True)
+    assert adaptive_weighted(err, power=0.0) is err
+    out = adaptive_weighted(err, power=1.0)
+    torch.testing.assert_close(out.detach(), err.detach() / (err.detach() + 1e-3), rtol=0, atol=0)
+    out.sum().backward()  # d/de [e / sg(e + c)] = 1 / (e + c): the weight itself is not differentiated
+    torch.testing.assert_close(err.grad, 1.0 / (err.detach() + 1e-3), rtol=1e-15, atol=0)
+    half = adaptive_weighted(err.detach(), power=0.5)
+    torch.testing.assert_close(half, err.detach() / (err.detach() + 1e-3).sqrt(), rtol=1e-15, atol=0)
+
+
+def test_head_loss_power_reweights_the_flow_loss_and_zero_keeps_eq_24():
+    from lerobot_curveflow.flow.head import CurveFlowHead
+
+    def loss(power):
+        torch.manual_seed(0)
+        head = CurveFlowHead(action_dim=2, horizon=4, cond_dim=3, down_dims=(8,), time_embed_dim=8,
+                             curvature_weight=0.0, loss_power=power)  # fmt: skip
+        x = torch.randn(5, 4, 2, generator=torch.Generator().manual_seed(1))
+        c = torch.randn(5, 3, generator=torch.Generator().manual_seed(2))
+        return head.compute_loss(x, c, generator=torch.Generator().manual_seed(3), reduction="none")[1]
+
+    plain, weighted = loss(0.0)["flow_loss"], loss(1.0)["flow_loss"]
+    torch.testing.assert_close(weighted, plain / (plain + 1e-3), rtol=1e-6, atol=0)
+    with pytest.raises(ValueError, match="loss_power"):
+        CurveFlowHead(action_dim=2, horizon=4, cond_dim=3, down_dims=(8,), loss_power=-1.0)

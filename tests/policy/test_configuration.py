@@ -161,6 +161,8 @@ def test_a_bad_choice_names_the_field_and_the_allowed_values(field, allowed):
         ({"schedule_max_warp": 0.5}, r"`schedule_max_warp` must be in \(0, 0.5\)"),
         ({"schedule_max_warp": 0.0}, r"`schedule_max_warp` must be in \(0, 0.5\)"),
         ({"schedule_init_std": -0.1}, "`schedule_init_std` must be >= 0"),
+        ({"loss_power": -1.0}, "`loss_power` must be >= 0"),
+        ({"time_scale": 0.0}, "`time_scale` must be > 0"),
     ],
 )
 def test_bad_schedule_values_are_named(kwargs, message):
