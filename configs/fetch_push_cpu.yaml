@@ -1,5 +1,6 @@
 # CURVEFLOW_FAST_READER=1 lerobot-train --config_path=configs/fetch_push_cpu.yaml --dataset.root=<dataset dir>
-# The reduced CurveFlow used by examples/main_job.py (fits a 2-core CPU); Fetch layouts. Collect the dataset
+# The reduced CurveFlow used by examples/main_job.py (fits a 2-core CPU). State and action layouts come
+# from the dataset (written by the collector). Collect the dataset
 # with `curveflow-collect --num-points 256` so that the fast reader's cached clouds are the policy's.
 dataset:
   repo_id: local/curveflow_fetch_push
@@ -7,8 +8,6 @@ policy:
   type: curveflow
   device: cpu
   push_to_hub: false
-  state_layout: ["position:3", "position:3", "scalar:2"]
-  action_layout: ["vector:3", "scalar:1"]
   num_points: 256
   encoder_type: dp3
   dp3_channels: [32, 64, 128]

@@ -7,9 +7,8 @@ policy:
   type: curveflow
   device: cpu
   push_to_hub: false
-  # observation.state: ee position, 6-D rotation, gripper, 7 joints; action: ee pose target + gripper.
-  state_layout: ["position:3", "rotation6d:6", "scalar:1", "scalar:7"]
-  action_layout: ["position:3", "rotation6d:6", "scalar:1"]
+  # Layouts (state: ee position, 6-D rotation, gripper, 7 joints; action: ee pose target + gripper) come from
+  # the dataset, written by the Kinova collector from robots/kinova_gen3/schema.py.
   num_points: 256
   down_dims: [64, 128, 256]
   encoder_num_layers: 1

@@ -77,9 +77,8 @@ class CurveFlowConfig(PreTrainedConfig):
             default None: all).
         encoder_type: "dp3" (default: per-point MLP + max-pool per frame on the canonical points) or
             "equivariant" (the paper's spatio-temporal transformer, eqs. 14-19). Both are exactly equivariant
-            through the frame. At equal training wall-clock on 2 CPU cores (7 min, main job's sizes, Push,
-            50 seeds) the DP3-style encoder reached 66% and the transformer 44%: a DP3-style step costs
-            ~0.17 s, a transformer step ~0.7 s (results/README.md).
+            through the frame. The default is the one that learned more per minute of CPU training in the
+            side-by-side measurement of results/README.md (its step is several times cheaper).
         encoder_point_coords: the transformer's scalar channel also gets the canonical coordinates, so that
             where the block is relative to gripper and goal survives pooling.
         use_temporal: the transformer's temporal layers across the window (False: per-frame layers only).
@@ -111,8 +110,9 @@ class CurveFlowConfig(PreTrainedConfig):
             the schedule and eq. 23 compose with it).
         mean_fraction: share of each batch with r < t (head_objective="mean_velocity").
         loss_power: adaptive loss weight p (MeanFlow): each sample's squared error is divided by
-            sg(error + 1e-3) ** p, so p = 1 makes the loss about the error's square root (robust to the noisy
-            JVP target); 0 (default) is the plain squared error of eq. 24 (``flow/meanflow.py``).
+            sg(error + 1e-3) ** p; p = 0.5 behaves like the error's norm, p = 1 like its log (robust to the
+            noisy JVP target); 0 (default) is the plain squared error of eq. 24 (``flow/meanflow.py``). The
+            logged flow_loss is always the unweighted eq. 24.
         time_scale: t in [0, 1] is multiplied by this before the U-Net's sinusoidal features (100: DP's
             integer-like timesteps; a smaller value makes the network smoother in t, which the mean-velocity
             head differentiates).
@@ -169,7 +169,7 @@ class CurveFlowConfig(PreTrainedConfig):
     hold_action: str = "auto"  # "auto" | "zero" | "pose"
 
     # Spatio-temporal encoder (eqs. 14-19) and the canonicaliser (eqs. 8-13); see geometry/encoder.py.
-    encoder_type: str = "dp3"  # "dp3" (learned Push faster per minute on 2 CPU cores) | "equivariant"
+    encoder_type: str = "dp3"  # "dp3" | "equivariant" (see Args)
     use_temporal: bool = True
     encoder_scalar_dim: int = 32
     encoder_vector_dim: int = 8

@@ -32,7 +32,7 @@ from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY, EmptyViewError
-from lerobot_curveflow.validation import check_finite
+from lerobot_curveflow.validation import check_all_finite, check_finite
 
 logger = logging.getLogger(__name__)
 
@@ -194,7 +194,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 "valid point after depth range and crop; training data must not hold empty views (the "
                 "collectors never write one): check the dataset's depth and the crop box."
             )
-        points, state = self._inputs(batch)
+        points, state = self._inputs(batch, check_values=False)
         if ACTION not in batch:
             raise KeyError(f"Training needs '{ACTION}' in the batch; found {sorted(batch)}.")
         actions = batch[ACTION]
@@ -202,7 +202,8 @@ class CurveFlowPolicy(PreTrainedPolicy):
             raise ValueError(
                 f"'{ACTION}' must have shape (B, horizon={self.config.horizon}, A); got {tuple(actions.shape)}."
             )
-        check_finite(actions, ACTION)
+        # One host sync for the batch (the preprocessor checked it on the CPU; forward can be called directly).
+        check_all_finite({OBS_POINTS: points, OBS_STATE: state, ACTION: actions})
         actions = actions.to(self._dtype())
         generator = torch.Generator()
         generator.set_state(self.train_rng_state.cpu())

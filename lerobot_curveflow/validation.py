@@ -29,3 +29,15 @@ def check_finite(x: torch.Tensor | np.ndarray, key: str, *, context: str = "") -
     raise NonFiniteError(
         f"'{key}' contains {n_nan} NaN and {n_inf} inf values (shape {tuple(x.shape)}){suffix}"
     )
+
+
+def check_all_finite(tensors: dict[str, torch.Tensor]) -> None:
+    """``check_finite`` for several tensors with one host sync while all are finite (a GPU batch)."""
+    floats = {k: v for k, v in tensors.items() if v.is_floating_point() or v.is_complex()}
+    if not floats:
+        return
+    ok = torch.stack([torch.isfinite(v).all() for v in floats.values()])
+    if bool(ok.all()):
+        return
+    for key, value in floats.items():
+        check_finite(value, key)

@@ -31,3 +31,13 @@ def test_context_is_appended_and_numpy_is_accepted():
 )
 def test_finite_and_integer_inputs_pass(x):
     check_finite(x, "key")
+
+
+def test_check_all_finite_names_the_first_bad_key_and_passes_finite_batches():
+    from lerobot_curveflow.validation import check_all_finite
+
+    good = {"a": torch.zeros(2, 3), "b": torch.ones(4), "i": torch.arange(3)}
+    check_all_finite(good)
+    bad = {**good, "b": torch.tensor([1.0, float("inf"), float("nan"), 0.0])}
+    with pytest.raises(NonFiniteError, match=r"^'b' contains 1 NaN and 1 inf values \(shape \(4,\)\)$"):
+        check_all_finite(bad)

@@ -1,1 +1,1 @@
-"""Demonstration datasets (LeRobotDataset v3): collector, tiny test datasets, viewer."""
+"""Demonstration datasets (LeRobotDataset v3): collector, layouts from the dataset, viewer, opt-in readers."""

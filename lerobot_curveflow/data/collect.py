@@ -12,10 +12,10 @@ Layouts (`--layout`):
   The decoded depth is clamped to the quantiser's range, so the stored camera spec masks both ends.
   Pixels that fall outside the workspace crop box (grown by 1 mm) are stored as 0 = invalid (`--mask-depth`,
   on by default): the step's crop drops them anyway, so the points are the same as from the full image,
-  and the masked depth video is smaller and faster to decode (benchmarks/bench_loading.py: about 200 -> 225
-  samples/s per worker; `--no-mask-depth` keeps the full image).
+  and the masked depth video is smaller and faster to decode (measured by benchmarks/bench_loading.py;
+  `--no-mask-depth` keeps the full image).
 - `depth`: the same key as a LeRobot depth-image feature (float32 metres, lossless raw TIFF inside the
-  parquet files); LeRobot returns it as (1, H, W) float32 millimetres, exact (the previous default).
+  parquet files); LeRobot returns it as (1, H, W) float32 millimetres, exact.
 - `points`: `observation.points` (N, 3) float32 (Array2D), the naive layout.
 - `points_flat`: `observation.points_flat` (3N,) float32.
 - `state_only`: no observation of the scene (LeRobot's loading floor, for benchmarks).

@@ -22,6 +22,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.pointcloud.processor import DATASET_POINTCLOUD_META
 
 LAYOUT_FIELDS = ("state_layout", "action_layout")
@@ -56,6 +57,10 @@ def dataset_layouts(meta: Any) -> dict[str, list[str] | None]:
     return found
 
 
+def _flag(layout) -> str:
+    return "[" + ",".join(layout) + "]"
+
+
 def _same(a: list[str], b: list[str]) -> bool:
     def norm(layout):
         return ["".join(str(e).split()) for e in layout]
@@ -82,14 +87,14 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
         if given is None and stored is None:
             if meta is None:
                 where = "no dataset was given to take it from"
-            elif not path.is_file():
+            elif path is None or not path.is_file():
                 where = f"the dataset at {root} has no '{DATASET_POINTCLOUD_META}'"
             else:
                 where = f"'{path}' lists no '{name}' (written by an older collector)"
             raise ValueError(
                 f"CurveFlow needs `{name}` (how each slice of '{_FEATURE[name]}' moves under a rigid motion) and "
                 f"{where}: pass --policy.{name}=[kind:size,...] with kinds position:3, vector:3, rotation6d:6, "
-                "scalar:K (e.g. Fetch: state [position:3,position:3,scalar:2], action [vector:3,scalar:1])."
+                f"scalar:K (e.g. Fetch: {_flag(fetch_schema.STATE_LAYOUT)} and {_flag(fetch_schema.ACTION_LAYOUT)})."
             )
         if given is None:
             setattr(config, name, list(stored))
@@ -100,5 +105,5 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
                 "the dataset's, or give the dataset's."
             )
         else:
-            setattr(config, name, list(given))
+            setattr(config, name, list(given) if stored is None else list(stored))  # the dataset's spelling
     return list(config.state_layout), list(config.action_layout)

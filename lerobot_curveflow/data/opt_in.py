@@ -10,6 +10,8 @@ it would read with LeRobot's own functions. So while a speed-up is installed, a 
 ``DatasetReader`` (what a spawned worker receives inside its dataset) carries a small object whose
 unpickling imports this package and installs the same speed-ups, with the same arguments, before the
 reader is used; a speed-up that cannot be installed there raises in the worker instead of falling back.
+The fast reader's per-process cache is not pickled (each worker builds its own). A reader pickled while a
+speed-up is on needs this package to be loaded, and installs the speed-up in the process that loads it.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ logger = logging.getLogger(__name__)
 
 SUPPORTED_LEROBOT = "0.6.1"
 STATE_KEY = "_curveflow_speedups"  # key of the hand-over object in a pickled DatasetReader's state
+_PER_PROCESS = ("_curveflow_cache",)  # reader attributes of the speed-ups that stay in their process
 
 _lock = threading.Lock()
 _installed: dict[str, dict] = {}  # module of each installed speed-up -> the keyword arguments of its install()
@@ -58,6 +61,7 @@ def mark_installed(module: str, **install_kwargs) -> None:
     with _lock:
         _installed[module] = dict(install_kwargs)
         dataset_reader.DatasetReader.__getstate__ = _reader_getstate
+        dataset_reader.DatasetReader.__setstate__ = _reader_setstate
 
 
 def mark_uninstalled(module: str) -> None:
@@ -66,16 +70,24 @@ def mark_uninstalled(module: str) -> None:
 
     with _lock:
         _installed.pop(module, None)
-        if not _installed and dataset_reader.DatasetReader.__dict__.get("__getstate__") is _reader_getstate:
-            del dataset_reader.DatasetReader.__getstate__
+        cls = dataset_reader.DatasetReader
+        if not _installed and cls.__dict__.get("__getstate__") is _reader_getstate:
+            del cls.__getstate__
+        if not _installed and cls.__dict__.get("__setstate__") is _reader_setstate:
+            del cls.__setstate__
 
 
 def _reader_getstate(reader) -> dict:
     """``DatasetReader.__getstate__`` while a speed-up is installed: LeRobot's state plus the hand-over."""
-    state = {k: v for k, v in reader.__dict__.items() if k != STATE_KEY}
+    state = {k: v for k, v in reader.__dict__.items() if k != STATE_KEY and k not in _PER_PROCESS}
     speedups = installed_speedups()
     # First in the state: unpickled (and so installed) before the reader's own attributes.
     return {STATE_KEY: _SpeedupsForWorker(speedups), **state} if speedups else state
+
+
+def _reader_setstate(reader, state: dict) -> None:
+    """``DatasetReader.__setstate__`` while a speed-up is installed: the hand-over is not kept as an attribute."""
+    reader.__dict__.update({k: v for k, v in state.items() if k != STATE_KEY})
 
 
 class _SpeedupsForWorker:
@@ -88,7 +100,7 @@ class _SpeedupsForWorker:
         return install_in_this_process, (self.speedups,)
 
 
-def install_in_this_process(speedups: dict[str, dict]) -> _SpeedupsForWorker:
+def install_in_this_process(speedups: dict[str, dict]) -> None:
     """Install each recorded speed-up here (a DataLoader worker unpickling its dataset); raises when one
     cannot be installed, so that a worker never reads silently with LeRobot's own functions."""
     for module, kwargs in speedups.items():
@@ -97,4 +109,3 @@ def install_in_this_process(speedups: dict[str, dict]) -> _SpeedupsForWorker:
                 f"curveflow: {module} is installed in the process that made this DataLoader worker, but "
                 f"could not be installed in the worker (pid {os.getpid()}); see the warning above"
             )
-    return _SpeedupsForWorker(speedups)

@@ -33,6 +33,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.data.layouts import dataset_layouts
+from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.pointcloud.processor import (
     DATASET_POINTCLOUD_META,
     depth_to_points_step_from_dataset_meta,
@@ -40,7 +41,7 @@ from lerobot_curveflow.pointcloud.processor import (
 from lerobot_curveflow.validation import check_finite
 
 POINTS_KEYS = (OBS_POINTS, "observation.points_flat")
-FETCH_ACTION_SCALE = 0.05  # metres of mocap motion per unit of a Fetch action's xyz
+FETCH_ACTION_SCALE = fetch_schema.ACTION_SCALE  # metres of mocap motion per unit of a Fetch action's xyz
 
 
 @dataclass

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ACTION_SCALE = 0.05  # metres of mocap motion per unit action (Fetch)
+from lerobot_curveflow.envs.fetch_schema import ACTION_SCALE  # metres of mocap motion per unit action
 
 
 def _move(*, grip: np.ndarray, target: np.ndarray, gripper: float, gain: float = 1.0) -> np.ndarray:

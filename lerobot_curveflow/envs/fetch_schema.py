@@ -17,6 +17,7 @@ STATE_NAMES = ("grip_x", "grip_y", "grip_z", "goal_x", "goal_y", "goal_z", "fing
 STATE_LAYOUT = ("position:3", "position:3", "scalar:2")
 ACTION_NAMES = ("dx", "dy", "dz", "gripper")
 ACTION_LAYOUT = ("vector:3", "scalar:1")
+ACTION_SCALE = 0.05  # metres of mocap motion per unit of the action's xyz (gymnasium-robotics Fetch)
 ENV_STATE_NAMES = ("object_x", "object_y", "object_z", "object_rx", "object_ry", "object_rz")
 
 STATE_DIM = len(STATE_NAMES)

@@ -182,6 +182,9 @@ class CurveFlowHead(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Eq. (25) = eq. (24) + lambda eq. (23); actions (B, H, A), cond (B, C).
 
+        With ``loss_power`` p > 0 the total uses eq. 24's per-sample errors reweighted by
+        ``meanflow.adaptive_weighted``; ``flow_loss`` stays the unweighted eq. 24.
+
         ``reduction="mean"``: scalar total. ``"none"``: per-sample total (B,) (flow loss per sample plus the
         scalar curvature term). The dict holds ``flow_loss`` ((,) or (B,)) and ``curvature_loss`` (scalar).
         """
@@ -218,11 +221,12 @@ class CurveFlowHead(nn.Module):
 
                 target = target.clone()
                 target[rows] = mean_velocity_target(u_fn, z_t.detach()[rows], t[rows], r_r, target[rows])
-        flow = adaptive_weighted((pred - target).square().mean(dim=(1, 2)), power=self.loss_power)
+        flow = (pred - target).square().mean(dim=(1, 2))  # eq. 24 per sample (what is logged)
+        weighted = adaptive_weighted(flow, power=self.loss_power)  # what is optimised (= flow when p = 0)
         curv = self.curvature_loss()
         if reduction == "mean":
-            flow = flow.mean()
-        return flow + curv, {"flow_loss": flow, "curvature_loss": curv}
+            flow, weighted = flow.mean(), weighted.mean()
+        return weighted + curv, {"flow_loss": flow, "curvature_loss": curv}
 
     # ---- sampling -----------------------------------------------------------------------------------
     @torch.no_grad()

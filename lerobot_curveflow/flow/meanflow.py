@@ -46,8 +46,9 @@ def mean_velocity_target(u_fn: AverageVelocityFn, z: Tensor, t: Tensor, r: Tenso
 def adaptive_weighted(error: Tensor, *, power: float, c: float = 1e-3) -> Tensor:
     """Per-sample squared errors (B,) reweighted as error / sg(error + c) ** power (MeanFlow's adaptive loss).
 
-    ``power`` 0 returns ``error`` itself; 1 gives a loss whose gradient is that of about sqrt(error), so
-    samples with a large (noisy) target count less. The weight carries no gradient.
+    The weight carries no gradient, so the gradient is grad(error) / (error + c) ** power: ``power`` 0 is the
+    squared error itself, 0.5 behaves like the error's norm (Pseudo-Huber-like), 1 like log(error + c)
+    (MeanFlow's default); samples with a large (noisy) target count less.
     """
     if power == 0.0:
         return error

@@ -18,6 +18,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from lerobot_curveflow.validation import check_finite
+
 _OPENCV_FROM_MUJOCO = np.diag([1.0, -1.0, -1.0])
 NONFINITE_MODES = ("error", "invalid")
 
@@ -111,7 +113,7 @@ def _check_depth(depth: torch.Tensor, camera: CameraSpec, *, nonfinite: str = "e
     depth = depth.to(dtype)
     if depth.is_floating_point() and not torch.isfinite(depth).all():
         if nonfinite == "error":
-            raise ValueError(f"'{camera.key}': depth contains NaN or inf values")
+            check_finite(depth, camera.key, context="depth pixels (live frames treat them as holes)")
         depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
     return depth * camera.depth_scale
 

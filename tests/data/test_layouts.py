@@ -64,6 +64,7 @@ def test_the_same_layouts_given_are_accepted(tiny):
     meta = LeRobotDatasetMetadata("local/curveflow_fetch_push", root=tiny)
     spaced = ["position: 3", "position:3", "scalar:2"]  # spelling aside, the dataset's
     cfg, *_ = _make(meta, state_layout=spaced, action_layout=FETCH_ACTION)
+    assert cfg.state_layout == FETCH_STATE  # stored as the dataset spells it
     assert cfg.action_layout == FETCH_ACTION
 
 

@@ -84,6 +84,17 @@ def test_unpickling_a_reader_installs_what_was_installed(tiny, restore):
     assert depth_decoding._containers.max_open == 5
 
 
+def test_the_hand_over_and_the_cache_are_not_kept_in_a_pickled_reader(tiny, restore):
+    fast_reader.install()
+    ds = _windowed(tiny)
+    _ = ds[3]  # builds this process's cache of clouds
+    assert getattr(ds.reader, "_curveflow_cache", None)
+    loaded = pickle.loads(pickle.dumps(ds))
+    assert opt_in.STATE_KEY not in vars(loaded.reader)  # installed on load, not stored as an attribute
+    assert getattr(loaded.reader, "_curveflow_cache", None) is None  # each process builds its own
+    assert torch.equal(loaded[3][POINTS_KEY], ds[3][POINTS_KEY])
+
+
 def test_a_worker_that_cannot_install_a_speedup_raises(monkeypatch, restore):
     monkeypatch.setattr(opt_in, "version", lambda _: "9.9.9")
     with pytest.raises(RuntimeError, match="could not be installed in the worker"):

@@ -157,9 +157,12 @@ def test_head_loss_power_reweights_the_flow_loss_and_zero_keeps_eq_24():
                              curvature_weight=0.0, loss_power=power)  # fmt: skip
         x = torch.randn(5, 4, 2, generator=torch.Generator().manual_seed(1))
         c = torch.randn(5, 3, generator=torch.Generator().manual_seed(2))
-        return head.compute_loss(x, c, generator=torch.Generator().manual_seed(3), reduction="none")[1]
+        return head.compute_loss(x, c, generator=torch.Generator().manual_seed(3), reduction="none")
 
-    plain, weighted = loss(0.0)["flow_loss"], loss(1.0)["flow_loss"]
-    torch.testing.assert_close(weighted, plain / (plain + 1e-3), rtol=1e-6, atol=0)
+    (total0, parts0), (total1, parts1) = loss(0.0), loss(1.0)
+    plain = parts0["flow_loss"]
+    torch.testing.assert_close(total0, plain, rtol=0, atol=0)  # lambda = 0: the total is eq. 24
+    torch.testing.assert_close(parts1["flow_loss"], plain, rtol=0, atol=0)  # logged unweighted
+    torch.testing.assert_close(total1, plain / (plain + 1e-3), rtol=1e-6, atol=0)
     with pytest.raises(ValueError, match="loss_power"):
         CurveFlowHead(action_dim=2, horizon=4, cond_dim=3, down_dims=(8,), loss_power=-1.0)

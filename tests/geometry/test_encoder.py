@@ -239,7 +239,8 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
         canonical_num_points=12, canonical_origin="centroid", position_scale=0.25, encoder_scalar_dim=8,
         encoder_vector_dim=4, encoder_num_layers=1, encoder_k_neighbors=6, encoder_k_temporal=3,
         encoder_num_rbf=5, encoder_rbf_cutoff=2.0, encoder_point_coords=False, canonical_channels=4,
-        state_layout=FETCH,
+        state_layout=FETCH, use_temporal=False, encoder_num_heads=1, encoder_feature_attention=False,
+        encoder_temporal_consensus=False, canonical_layers=1,
     )  # fmt: skip
     torch.manual_seed(0)
     enc = CurveFlowEncoder.from_config(cfg, state_dim=8)
@@ -247,9 +248,11 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
     ref = CurveFlowEncoder(
         n_obs_steps=2, state_dim=8, state_layout=FETCH, encoder_type="equivariant", canonical_group="so2",
         canonical_origin="centroid", canonical_network="dgcnn", canonical_window=True, canonical_num_points=12,
-        position_scale=0.25, scalar_dim=8, vector_dim=4, num_layers=1, num_heads=2, k_neighbors=6,
-        k_temporal=3, num_rbf=5, rbf_cutoff=2.0, point_coords=False, canonical_channels=4, canonical_layers=2,
+        position_scale=0.25, scalar_dim=8, vector_dim=4, num_layers=1, num_heads=1, k_neighbors=6,
+        k_temporal=3, num_rbf=5, rbf_cutoff=2.0, point_coords=False, canonical_channels=4, canonical_layers=1,
+        use_temporal=False, feature_attention=False, temporal_consensus=False,
     )  # fmt: skip
+    assert not enc.use_temporal and len(enc.canonicalizer.convs) == 1
     assert (enc.canonical_origin, enc.canonical_window, enc.canonical_num_points) == ("centroid", True, 12)
     assert enc.position_scale == 0.25 and enc.out_dim == ref.out_dim
     a, b = enc.state_dict(), ref.state_dict()

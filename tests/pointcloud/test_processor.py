@@ -161,7 +161,7 @@ def test_no_valid_pixel_and_wrong_shape_and_nan_raise_naming_key():
         )
     nan = _depth(1)
     nan[0, 0, 2, 2] = float("nan")
-    with pytest.raises(ValueError, match="'observation.images.b_depth': depth contains NaN"):
+    with pytest.raises(ValueError, match="'observation.images.b_depth' contains .* NaN"):
         _step(on_empty="error").observation(
             {"observation.images.a_depth": _depth(1), "observation.images.b_depth": nan}
         )
@@ -263,7 +263,7 @@ def test_dataset_samples_keep_the_strict_rule_and_the_dataset_meta_leaves_on_emp
     nan = _depth(2, 2)
     nan[0, 1, 0, 3, 3] = float("nan")
     sample[TransitionKey.OBSERVATION] = _obs(_depth(2, 2), nan)
-    with pytest.raises(ValueError, match="'observation.images.b_depth': depth contains NaN"):
+    with pytest.raises(ValueError, match="'observation.images.b_depth' contains .* NaN"):
         step(sample)
     live = step({TransitionKey.OBSERVATION: _obs(blind[:, 0], blind[:, 0])})[TransitionKey.OBSERVATION]
     assert live[POINTS_EMPTY_KEY].all()  # the same step on live frames marks instead

@@ -104,6 +104,8 @@ NEW_FIELDS = {  # field: (default, a non-default value)
     "schedule_max_warp": (0.3, 0.2),
     "schedule_init_std": (0.0, 0.5),
     "curvature_method": ("finite_difference", "analytic"),
+    "loss_power": (0.0, 0.5),
+    "time_scale": (100.0, 10.0),
 }
 
 
@@ -193,6 +195,7 @@ def _tiny(**kw) -> CurveFlowConfig:
 
 
 def test_new_fields_round_trip_and_reach_the_modules(tmp_path):
+    from lerobot_curveflow.flow.unet import SinusoidalTimeEmbedding
     from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 
     changed = {name: value for name, (_, value) in NEW_FIELDS.items()}
@@ -207,6 +210,8 @@ def test_new_fields_round_trip_and_reach_the_modules(tmp_path):
         assert (head.curvature_method, head.time_sampling) == ("analytic", "logit_normal")
         for warp in (head.schedule.warp_a, head.schedule.warp_b):
             assert (warp.degree, warp.max_warp, warp.logits.shape) == (4, 0.2, (4,))
+        assert head.loss_power == 0.5
+        assert {m.scale for m in head.unet.modules() if isinstance(m, SinusoidalTimeEmbedding)} == {10.0}
     # init_std > 0 is a random start (the default 0 starts at the linear path).
     assert bool((policy.model.head.schedule.warp_a.logits != 0).any())
     sd, sd2 = policy.state_dict(), loaded.state_dict()
