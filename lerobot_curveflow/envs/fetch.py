@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -59,7 +60,17 @@ MAX_EPISODE_STEPS = 50
 BAD_FRAMES = ("repeat", "error")  # evaluation survives bad frames; collection refuses them
 
 
+def _offscreen_gl_by_default() -> None:
+    """Without a display, MuJoCo's default GL (GLFW) cannot render and the process aborts on the first depth
+    frame: pick EGL (offscreen) unless the user chose a backend. Must run before MuJoCo is imported."""
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        if os.environ["MUJOCO_GL"] == "egl":
+            os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
 def _inner_env(task: str):
+    _offscreen_gl_by_default()
     import gymnasium_robotics  # registers the Fetch ids
 
     gym.register_envs(gymnasium_robotics)

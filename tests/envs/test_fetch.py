@@ -1,6 +1,7 @@
 """Fetch point-cloud env: spaces, state content, cube exactness, variants, TimeLimit, EnvConfig for eval."""
 
 import math
+import os
 
 import mujoco
 import numpy as np
@@ -278,3 +279,22 @@ def test_collection_mode_refuses_an_empty_crop_naming_the_camera():
         e.close()
     with pytest.raises(ValueError, match="bad_frames must be one of"):
         FetchPointCloudEnv(task="push", bad_frames="skip")
+
+
+def test_renders_offscreen_without_a_display_or_a_gl_choice(tmp_path):
+    """A user who runs lerobot-eval without MUJOCO_GL on a headless machine gets EGL, not an abort."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    code = (
+        "import numpy as np\n"
+        "from lerobot_curveflow.envs.fetch import make_fetch_env\n"
+        "env = make_fetch_env(task='push', num_points=64, image_size=32, render_mode=None)\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "assert np.isfinite(obs['points']).all() and obs['points'].shape == (64, 3)\n"
+        "import os; print('GL', os.environ['MUJOCO_GL'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "GL egl" in out.stdout
