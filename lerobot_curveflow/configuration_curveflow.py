@@ -25,8 +25,8 @@ from lerobot_curveflow.flow.head import OBJECTIVES
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
-from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS, CANONICAL_NETWORKS
-from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES
+from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS
+from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES, FRAME_NETWORKS
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 
 __all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
@@ -71,7 +71,8 @@ class CurveFlowConfig(PreTrainedConfig):
             Fetch and Kinova: exact and equivariant) or "centroid" (the paper's eq. 12; on Fetch the centroid
             is dominated by the arm and drifts 13-16 cm per episode).
         canonical_network / canonical_window / canonical_num_points: the frame network ("pointnet": per-point
-            VN layers, cheap; "dgcnn": VN edge convolutions), whether every frame of the window defines the
+            VN layers, cheap; "dgcnn": VN edge convolutions; "state": no network, the yaw of the direction
+            from the state's first to its second position slice, Fetch: gripper -> goal, so2 only), whether every frame of the window defines the
             frame (default: the latest frame, steadier on Fetch: README), and how many points of each cloud
             it sees (every (N // k)-th by distance from the origin: an equivariant, order-free subsample;
             default None: all).
@@ -161,7 +162,7 @@ class CurveFlowConfig(PreTrainedConfig):
     use_canonical: bool = True
     canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
     canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
-    canonical_network: str = "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs)
+    canonical_network: str = "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs) | "state"
     canonical_window: bool = False  # every frame of the window defines the rotation (False: the latest)
     canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1
@@ -228,7 +229,7 @@ class CurveFlowConfig(PreTrainedConfig):
         choices = {
             "canonical_group": CANONICAL_GROUPS,
             "canonical_origin": CANONICAL_ORIGINS,
-            "canonical_network": CANONICAL_NETWORKS,
+            "canonical_network": FRAME_NETWORKS,
             "encoder_type": ENCODER_TYPES,
             "flow_schedule": SCHEDULES,
             "curvature_method": CURVATURE_METHODS,

@@ -27,9 +27,10 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.constants import OBS_POINTS, OBS_STATE
-from lerobot_curveflow.geometry.canonical import Canonicalizer
+from lerobot_curveflow.geometry.canonical import CANONICAL_NETWORKS, Canonicalizer
 from lerobot_curveflow.geometry.frame import CanonicalFrame
 from lerobot_curveflow.geometry.layout import parse_layout
+from lerobot_curveflow.geometry.rotations import yaw_frame
 from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
 
@@ -38,6 +39,10 @@ if TYPE_CHECKING:
 
 ENCODER_TYPES = ("equivariant", "dp3")
 CANONICAL_ORIGINS = ("state", "centroid")
+# Where the frame's rotation comes from: an equivariant network on the cloud (canonical.py), or "state": the
+# yaw of the direction from the state's first to its second position slice (Fetch: gripper -> goal), with
+# no network (exact and equivariant; SO(2) only).
+FRAME_NETWORKS = (*CANONICAL_NETWORKS, "state")
 
 
 @dataclass
@@ -141,6 +146,16 @@ class CurveFlowEncoder(nn.Module):
         self._origin_slice = positions[0] if positions else None
         self.encoder_type, self.use_temporal, self.use_canonical = encoder_type, use_temporal, use_canonical
         self.position_scale = float(position_scale)
+        if canonical_network not in FRAME_NETWORKS:
+            raise ValueError(f"canonical_network must be one of {FRAME_NETWORKS}, got {canonical_network!r}")
+        self._direction = None  # (from, to) position slices of a state-defined yaw
+        if use_canonical and canonical_network == "state":
+            if canonical_group != "so2" or len(positions) < 2:
+                raise ValueError(
+                    "canonical_network='state' needs canonical_group='so2' and two 'position:3' slices in "
+                    f"state_layout (got group {canonical_group!r}, layout {list(state_layout)})"
+                )
+            self._direction = (positions[0], positions[1])
         self.canonicalizer = (
             Canonicalizer(
                 group=canonical_group,
@@ -149,7 +164,7 @@ class CurveFlowEncoder(nn.Module):
                 num_layers=canonical_layers,
                 k_neighbors=k_neighbors,
             )
-            if use_canonical
+            if use_canonical and self._direction is None
             else None
         )
         if encoder_type == "equivariant":
@@ -241,6 +256,10 @@ class CurveFlowEncoder(nn.Module):
             origin = state[:, -1, sl.start : sl.stop]
         else:
             origin = points[:, -1].mean(dim=1)
+        if self._direction is not None:
+            start, stop = self._direction
+            heading = state[:, -1, stop.start : stop.stop] - state[:, -1, start.start : start.stop]
+            return CanonicalFrame(rotation=yaw_frame(heading), origin=origin, scale=self.position_scale)
         if self.canonicalizer is None:
             return CanonicalFrame.translation(origin, scale=self.position_scale)
         k = n if self.canonical_num_points is None else min(n, self.canonical_num_points)

@@ -282,3 +282,31 @@ def test_from_config_needs_a_resolved_state_layout():
 
     with pytest.raises(ValueError, match="state_layout is None"):
         CurveFlowEncoder.from_config(CurveFlowConfig(device="cpu"), state_dim=8)
+
+
+@pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
+def test_state_direction_frame_is_exact_and_equivariant(encoder_type):
+    """canonical_network='state': x axis = horizontal gripper -> goal direction, no network; cond invariant
+    under yaw + translation in float64."""
+    gen = torch.Generator().manual_seed(11)
+    enc = _enc(FETCH, 8, canonical_group="so2", canonical_network="state", encoder_type=encoder_type)
+    assert enc.canonicalizer is None
+    pts, state = _inputs(3, 40, FETCH, gen)
+    out = enc(pts, state)
+    heading = state[:, -1, 3:6] - state[:, -1, 0:3]
+    heading[:, 2] = 0
+    torch.testing.assert_close(out.rotation[..., 0], heading / heading.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(out.rotation[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(3, 3))
+    g, t = random_yaw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    out_g = enc(*_move(pts, state, FETCH, g, t))
+    assert (out_g.cond - out.cond).norm() / out.cond.norm() < 1e-12
+    torch.testing.assert_close(out_g.rotation, g @ out.rotation, rtol=0, atol=1e-12)
+
+
+def test_state_direction_frame_needs_so2_and_two_positions():
+    with pytest.raises(ValueError, match="canonical_network='state' needs"):
+        _enc(FETCH, 8, canonical_group="se3", canonical_network="state")
+    with pytest.raises(ValueError, match="canonical_network='state' needs"):
+        _enc(["position:3", "scalar:5"], 8, canonical_group="so2", canonical_network="state")
+    with pytest.raises(ValueError, match="canonical_network must be one of"):
+        _enc(FETCH, 8, canonical_network="mlp")

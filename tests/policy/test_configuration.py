@@ -148,7 +148,7 @@ def test_every_field_is_documented_under_args():
         ("encoder_type", ("equivariant", "dp3")),
         ("canonical_group", ("se3", "so2")),
         ("canonical_origin", ("state", "centroid")),
-        ("canonical_network", ("pointnet", "dgcnn")),
+        ("canonical_network", ("pointnet", "dgcnn", "state")),
     ],
 )
 def test_a_bad_choice_names_the_field_and_the_allowed_values(field, allowed):
