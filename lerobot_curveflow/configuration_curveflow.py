@@ -7,9 +7,7 @@ Every ablation of the paper is a field of this one config, so it is a flag of th
 ``--policy.canonical_group=se3`` / ``--policy.canonical_origin=centroid`` (the paper's frame),
 ``--policy.encoder_type=equivariant|dp3`` (the paper's transformer or a DP3-style per-point MLP + max-pool).
 
-Where this departs from the paper (measured on Fetch Push on 2 CPU cores; README, Results): the frame is a
-yaw about gravity at the gripper, not a full rotation at the centroid; demonstrations end shortly after
-success; the default encoder is the DP3-style one on the canonical points (the transformer is an option).
+Where the defaults depart from the paper, and why: README, "Where this departs from the paper".
 """
 
 from dataclasses import dataclass, field
