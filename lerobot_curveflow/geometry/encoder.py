@@ -6,7 +6,8 @@ the action chunk. Its origin is the first ``position`` slice of the LATEST state
 the gripper on Fetch and Kinova) or the centroid of the latest cloud (``"centroid"``, eq. 12); its rotation
 comes from the canonicaliser on the latest frame or on every frame of the window (``canonical_window``),
 on ``canonical_num_points`` points of each cloud spread over all distances from the origin (every
-(N // k)-th point by distance: an equivariant, order-free choice).
+(N // k)-th point by distance: an equivariant, order-free choice), or, with ``canonical_network="state"``,
+from the horizontal direction between the latest state's first two position slices (no network).
 With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion (of the chosen group) of the
 inputs, whatever the backbone does with the canonical coordinates: that is what canonicalisation buys.
 
