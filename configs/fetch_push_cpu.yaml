@@ -9,6 +9,7 @@ policy:
   device: cpu
   push_to_hub: false
   num_points: 256
+  canonical_network: state  # the frame's yaw from the gripper -> goal direction (held-out sectors: README)
   encoder_type: dp3
   dp3_channels: [32, 64, 128]
   down_dims: [64, 128, 256]

@@ -11,7 +11,7 @@ Everything runs locally and offline through LeRobot's own tools:
    (some Fetch starts are already solved), and the result is written into the checkpoint's model card.
 
 The defaults (100 demos, 4000 steps at batch 32, 50 evaluation episodes) are sized to finish in under
-20 minutes on a 2-core CPU; the paper-sized run is
+20 minutes on a 2-core CPU; the frame is the state's gripper -> goal yaw (``FETCH_FRAME``); the paper-sized run is
 ``--episodes 100 --steps 50000 --paper-size`` (a GPU is advised for that).
 """
 
@@ -33,6 +33,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 REDUCED_NUM_POINTS = 256
+# Fetch's frame: the yaw of the gripper -> goal direction of the state (exact, no network). Against the VN
+# frame network on the same demos it generalises to held-out directions (results/README.md, "Held-out sector").
+FETCH_FRAME = ["--policy.canonical_network=state"]
 REDUCED_POLICY = [
     "--policy.down_dims=[64,128,256]",
     "--policy.dp3_channels=[32,64,128]",
@@ -164,6 +167,7 @@ def main(argv: list[str] | None = None) -> None:
         "--wandb.enable=false",
         "--policy.push_to_hub=false",
         "--policy.device=cpu",
+        *FETCH_FRAME,
         *policy_flags,
         *args.extra,
     ]
