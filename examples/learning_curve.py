@@ -4,7 +4,8 @@
         --task push --out results/learning_curve.json
     uv run python examples/learning_curve.py --plot results/learning_curve.json --png results/learning_curve.png
 
-For each ``checkpoints/<step>/pretrained_model`` of the run, ``lerobot-eval`` on ``--episodes`` seeds from
+For each ``checkpoints/<step>/pretrained_model`` of the run (or, with ``--at-minutes 5,10,20``, the last one
+saved at or before each mark), ``lerobot-eval`` on ``--episodes`` seeds from
 ``--seed`` (50 held-out seeds from 1000 by default), and the training minutes at that step, read from the
 run's log (``--log``, default ``<run>/../train.log``: the time from "Start offline training" to "Checkpoint
 policy after step N"; whole seconds). Results are appended to ``--out`` (one JSON list for all curves), with the success of doing
