@@ -1,12 +1,15 @@
 """End-to-end chunk latency at B = 1: points and state in, actions out, the policy's processors included.
 
-For the main job's sizes (N = 256, reduced widths) and the config's defaults (N = 512), for each head
-objective ("velocity", eq. 24; "mean_velocity", the one-step MeanFlow head) at NFE 1, 2, 4 and 10: the
-median time of preprocessor -> select_action right after reset (so a whole chunk is sampled) ->
-postprocessor, measured side by side in one run, under ``torch.inference_mode`` and ``torch.no_grad``,
-with the ratio to the velocity head at NFE 10. Untrained weights (latency does not depend on them).
+For the main job's configuration (N = 256, reduced widths, the state-defined frame), the config's defaults
+(N = 512: the DP3-style encoder behind the VN frame network, U-Net 256-512-1024) and the defaults with the
+main job's U-Net widths, for each head objective ("velocity", eq. 24; "mean_velocity", the one-step
+MeanFlow head) at NFE 1, 2, 4 and 10: the median time of preprocessor -> select_action right after reset
+(so a whole chunk is sampled) -> postprocessor, measured side by side in one run, under
+``torch.inference_mode`` and ``torch.no_grad`` and, with ``--compile``, with the encoder and the U-Net's
+solver step under ``torch.compile`` (inference_mode; compilation happens in the warm-up call), with the
+ratio to the velocity head at NFE 10. Untrained weights (latency does not depend on them).
 
-Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20]``.
+Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20 --compile]``.
 """
 
 from __future__ import annotations
@@ -28,8 +31,21 @@ MAIN_JOB = dict(
     dp3_channels=(32, 64, 128),
     encoder_num_layers=1,
     time_embed_dim=64,
+    canonical_network="state",
 )
-SIZES = {"main job (N=256)": MAIN_JOB, "defaults (N=512)": dict(num_points=512)}
+SIZES = {
+    "main job (N=256)": MAIN_JOB,
+    "defaults (N=512)": dict(num_points=512),
+    "defaults (N=512), main job's U-Net widths": dict(num_points=512, down_dims=(64, 128, 256), time_embed_dim=64),
+}
+
+
+def compiled(policy: CurveFlowPolicy) -> CurveFlowPolicy:
+    """The same policy with its encoder and the U-Net's solver step compiled (shapes fixed at B = 1)."""
+    model = policy._inference_model()
+    model.encoder.forward = torch.compile(model.encoder.forward, dynamic=False)
+    model.head.unet.forward_with_film = torch.compile(model.head.unet.forward_with_film, dynamic=False)
+    return policy
 NFES = (1, 2, 4, 10)
 
 
@@ -58,10 +74,13 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd policy")
+    p.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"threads={torch.get_num_threads()}, repeats={args.repeats}, B=1, one chunk per call")
-    for size_name, size in SIZES.items():
+    for size_name in args.sizes:
+        size = SIZES[size_name]
         rows = []
         for objective in ("velocity", "mean_velocity"):
             for nfe in NFES:
@@ -81,16 +100,24 @@ def main(argv: list[str] | None = None) -> None:
                 for mode, ctx in (("inference_mode", torch.inference_mode), ("no_grad", torch.no_grad)):
                     with ctx():
                         times[mode] = median_ms(chunk, args.repeats)
+                if args.compile:
+                    compiled(policy)
+                    with torch.inference_mode():
+                        times["compiled"] = median_ms(chunk, args.repeats)
                 rows.append((objective, nfe, times))
         base = next(t for o, nfe, t in rows if o == "velocity" and nfe == 10)["inference_mode"]
         print(f"\n{size_name}: ms per chunk (ratio to the velocity head at NFE 10, inference_mode)")
-        print("| head | NFE | inference_mode ms | no_grad ms | ratio |")
-        print("|---|---|---|---|---|")
+        extra = " compiled ms | compiled / inference_mode |" if args.compile else ""
+        print("| head | NFE | inference_mode ms | no_grad ms | ratio |" + extra)
+        print("|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
         for objective, nfe, t in rows:
-            print(
+            line = (
                 f"| {objective} | {nfe} | {t['inference_mode']:.1f} | {t['no_grad']:.1f} | "
                 f"{t['inference_mode'] / base:.2f} |"
             )
+            if args.compile:
+                line += f" {t['compiled']:.1f} | {t['compiled'] / t['inference_mode']:.2f} |"
+            print(line)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,9 @@ row, first steps of each round dropped. Prints a Markdown table with the ratio t
 
 - ``before``: the previous main job: equivariant transformer (1 layer), SE(3) frame at the latest cloud's
   centroid from a VN-DGCNN, LeRobot's reader (depth video decoded, back-projected and sampled every step).
-- ``after``: the main job now: DP3-style encoder on canonical points, SO(2) frame at the gripper from a
-  VN-PointNet on the window, the opt-in fast reader (clouds computed once per dataset frame).
+- ``after``: the main job now: DP3-style encoder on canonical points, SO(2) frame at the gripper whose yaw is
+  the state's gripper -> goal direction (``canonical_network="state"``, no network), the opt-in fast reader
+  (clouds computed once per dataset frame).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ ROWS = {
         ),
         False,
     ),
-    "after": (dict(encoder_type="dp3", dp3_channels=(32, 64, 128)), True),
+    "after": (dict(encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state"), True),
 }
 
 

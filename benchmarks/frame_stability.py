@@ -37,8 +37,12 @@ CONFIGS = {
         canonical_group="se3", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
         canonical_num_points=None,
     ),
-    "so2, gripper, pointnet, latest frame: default": dict(
+    "so2, gripper, pointnet, latest frame: config default": dict(
         canonical_group="so2", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
+        canonical_num_points=None,
+    ),
+    "so2, gripper, state (gripper -> goal yaw): main job": dict(
+        canonical_group="so2", canonical_origin="state", canonical_network="state", canonical_window=False,
         canonical_num_points=None,
     ),
 }

@@ -162,8 +162,9 @@ def _step_angles(rot):
 
 
 def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episode):
-    """Measured on a real expert episode (40 ms between windows), at initialisation: the policy's frame (yaw
-    at the gripper) turns less per step than the paper's (SE(3) at the centroid), and keeps gravity exactly."""
+    """Measured on a real expert episode (40 ms between windows), at initialisation: the policy's frames (yaw
+    at the gripper, from the VN network or from the state's gripper -> goal direction) turn less per step
+    than the paper's (SE(3) at the centroid), and keep gravity exactly."""
     from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 
     pts, state = push_episode
@@ -171,6 +172,7 @@ def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episod
     for name, kw in {
         "paper": dict(canonical_group="se3", canonical_origin="centroid", canonical_network="dgcnn"),
         "policy": dict(canonical_group="so2", canonical_origin="state", canonical_network="pointnet"),
+        "state": dict(canonical_group="so2", canonical_origin="state", canonical_network="state"),
     }.items():
         per_seed = []
         for seed in range(3):
@@ -180,12 +182,13 @@ def test_policy_frame_is_steadier_than_the_papers_on_recorded_clouds(push_episod
             with torch.no_grad():
                 rot = enc.canonical_frame(pts, state).rotation
             per_seed.append(float(_step_angles(rot).median()))
-            if name == "policy":
+            if name != "paper":
                 torch.testing.assert_close(
                     rot[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(len(rot), 3)
                 )
         medians[name] = per_seed
     assert max(medians["policy"]) < min(medians["paper"]), medians
+    assert max(medians["state"]) < min(medians["paper"]), medians
 
 
 @pytest.mark.parametrize("seed", range(3))
