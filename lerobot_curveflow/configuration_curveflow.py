@@ -104,6 +104,10 @@ class CurveFlowConfig(PreTrainedConfig):
             ``flow/curvature.py``.
         time_sampling: training times t: "uniform", "stratified" or "logit_normal" (``flow/path.py``).
         num_inference_steps / solver: the ODE sampler (NFE and method).
+        inference_time_grid: the sampler's step boundaries 1 = t_0 > t_1 > ... > t_K = 0, K =
+            num_inference_steps (velocity head, Euler), e.g. fitted to that NFE by ``curveflow-fit-grid``
+            (``sampler_grid.py``, ``flow/time_grid.py``); None (default): the uniform grid. Sampling with another
+            NFE needs ``--policy.inference_time_grid=null``.
         head_objective: "velocity" (eq. 24, the paper) or "mean_velocity" (the network learns the average
             velocity over [r, t], MeanFlow, ``flow/meanflow.py``: sample with num_inference_steps 1 or 2;
             the schedule and eq. 23 compose with it).
@@ -197,6 +201,7 @@ class CurveFlowConfig(PreTrainedConfig):
     time_sampling: str = "uniform"
     num_inference_steps: int = 10
     solver: str = "euler"
+    inference_time_grid: tuple[float, ...] | None = None
     head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow, one-step sampling)
     mean_fraction: float = 0.25
     loss_power: float = 0.0
@@ -239,6 +244,8 @@ class CurveFlowConfig(PreTrainedConfig):
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.inference_time_grid is not None:
+            self._check_time_grid()
         if self.schedule_degree < 2:
             raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
         if not self.loss_power >= 0.0:
@@ -268,6 +275,24 @@ class CurveFlowConfig(PreTrainedConfig):
             raise ValueError(f"`position_scale` must be > 0, got {self.position_scale}.")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
+
+    def _check_time_grid(self) -> None:
+        grid = [float(t) for t in self.inference_time_grid]
+        k = self.num_inference_steps
+        if self.head_objective != "velocity" or self.solver != "euler":
+            raise ValueError(
+                "`inference_time_grid` is fitted for Euler steps of the velocity head; got head_objective="
+                f"{self.head_objective!r}, solver={self.solver!r} (set --policy.inference_time_grid=null)."
+            )
+        if len(grid) != k + 1 or grid[0] != 1.0 or grid[-1] != 0.0:
+            raise ValueError(
+                f"`inference_time_grid` must hold num_inference_steps + 1 = {k + 1} times from 1.0 to 0.0, got "
+                f"{grid}; sampling with another NFE than the grid was fitted for needs "
+                "--policy.inference_time_grid=null (the uniform grid) or a grid fitted to it (curveflow-fit-grid)."
+            )
+        if any(not b < a for a, b in zip(grid[:-1], grid[1:], strict=True)):
+            raise ValueError(f"`inference_time_grid` must be strictly decreasing, got {grid}.")
+        self.inference_time_grid = tuple(grid)
 
     # --- LeRobot hooks -------------------------------------------------------------------------
     @property

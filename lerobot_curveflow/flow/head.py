@@ -8,6 +8,7 @@ Sampling (``sample``): integrate dz/dt = v(z, t, c) from eps at t = 1 to t = 0 w
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import torch
@@ -42,6 +43,8 @@ class CurveFlowHead(nn.Module):
         curvature_method: "finite_difference" (paper) or "analytic" derivatives on the same grid.
         time_sampling: "uniform" | "stratified" | "logit_normal" training times.
         num_inference_steps, solver: default solver steps and method for ``sample``.
+        time_grid: the default steps' boundaries from 1 to 0 (num_inference_steps + 1 times, e.g. fitted to the
+            NFE, ``time_grid.py``); None: uniform.
         objective: "velocity" (eq. 24: the network is v(z, t)) or "mean_velocity" (MeanFlow: the network is
             the average velocity u(z, r, t), see ``meanflow.py``; one or two steps sample well).
         mean_fraction: share of each batch trained on r < t with the mean-velocity objective (the rest has
@@ -64,6 +67,7 @@ class CurveFlowHead(nn.Module):
         time_sampling: str = "uniform",
         num_inference_steps: int = 10,
         solver: str = "euler",
+        time_grid: Sequence[float] | None = None,
         down_dims: tuple[int, ...] = (256, 512, 1024),
         kernel_size: int = 5,
         n_groups: int = 8,
@@ -106,6 +110,9 @@ class CurveFlowHead(nn.Module):
         self.time_sampling = time_sampling
         self.num_inference_steps = num_inference_steps
         self.solver = solver
+        if time_grid is not None:  # validated as the solver will use it
+            step_bounds(num_inference_steps, 1.0, 0.0, time_grid)
+        self.time_grid = None if time_grid is None else [float(t) for t in time_grid]
         self.schedule: CurvedSchedule = make_schedule(schedule, **schedule_options)
         self.unet = ConditionalUnet1d(
             input_dim=action_dim,
@@ -134,6 +141,7 @@ class CurveFlowHead(nn.Module):
             time_sampling=config.time_sampling,
             num_inference_steps=config.num_inference_steps,
             solver=config.solver,
+            time_grid=config.inference_time_grid,
             down_dims=tuple(config.down_dims),
             kernel_size=config.kernel_size,
             n_groups=config.n_groups,
@@ -244,7 +252,7 @@ class CurveFlowHead(nn.Module):
         """Action chunks (B, H, A) from cond (B, C), integrating from eps (t = 1) to t = 0.
 
         ``grid``: num_steps + 1 step boundaries from 1 to 0 (e.g. fitted to the NFE, ``time_grid.py``);
-        default uniform.
+        default the head's ``time_grid`` when ``num_steps`` is its default, else uniform.
 
         ``num_steps`` solver steps (NFE = steps x evaluations per step of ``method``). ``noise`` (B, H, A)
         replaces the draw from ``generator``. With ``return_trajectory`` also the states at the step
@@ -253,6 +261,8 @@ class CurveFlowHead(nn.Module):
         self._check_cond(cond)
         num_steps = self.num_inference_steps if num_steps is None else num_steps
         method = self.solver if method is None else method
+        if grid is None and self.time_grid is not None and num_steps == self.num_inference_steps:
+            grid = self.time_grid
         shape = (cond.shape[0], self.horizon, self.action_dim)
         if noise is None:
             draw = _draw_device(generator, cond.device)

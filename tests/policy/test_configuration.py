@@ -231,3 +231,25 @@ def test_an_old_config_without_the_new_fields_loads_with_todays_behaviour():
     head = CurveFlowPolicy.from_pretrained(PINNED_CONFIG).model.head
     assert head.curvature_method == "finite_difference"
     assert (head.schedule.warp_a.degree, head.schedule.warp_a.max_warp) == (6, 0.3)
+
+
+def test_a_time_grid_must_fit_the_sampler_it_is_for(tmp_path):
+    cfg = CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 0.35, 0.0])
+    assert cfg.inference_time_grid == (1.0, 0.35, 0.0)
+    with pytest.raises(ValueError, match="3 times from 1.0 to 0.0.*inference_time_grid=null"):
+        CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 0.0])
+    with pytest.raises(ValueError, match="strictly decreasing"):
+        CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 1.2, 0.0])
+    for bad in (dict(solver="heun"), dict(head_objective="mean_velocity")):
+        with pytest.raises(ValueError, match="Euler steps of the velocity head"):
+            CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 0.35, 0.0], **bad)
+    # Saved with the checkpoint; evaluating at another NFE clears it from the command line.
+    cfg.save_pretrained(tmp_path)
+    assert CurveFlowConfig.from_pretrained(tmp_path).inference_time_grid == (1.0, 0.35, 0.0)
+    with pytest.raises(Exception) as info:  # draccus wraps the config's ValueError
+        CurveFlowConfig.from_pretrained(tmp_path, cli_overrides=["--num_inference_steps=4"])
+    assert "inference_time_grid=null" in str(info.value) + str(info.value.__cause__)
+    other = CurveFlowConfig.from_pretrained(
+        tmp_path, cli_overrides=["--num_inference_steps=4", "--inference_time_grid=null"]
+    )
+    assert (other.num_inference_steps, other.inference_time_grid) == (4, None)

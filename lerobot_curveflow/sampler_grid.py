@@ -1,0 +1,123 @@
+"""Fit a trained checkpoint's sampler time grid to the NFE it will run at, and save it as a new checkpoint.
+
+    curveflow-fit-grid --checkpoint CKPT --dataset-root ROOT --nfe 2 --output OUT [--windows 256]
+
+The conditions are those of ``--windows`` random observation windows of the training dataset (through the
+checkpoint's own preprocessor and encoder, EMA weights as at inference); the noise is drawn from ``--seed``.
+``flow.time_grid.fit_time_grid`` places the NFE + 1 Euler boundaries so that the NFE-step endpoint matches a
+fine solve (RK4, 64 steps) of the same learned velocity field from the same noise: what a t-only schedule
+can still change once trained (``flow/schedule.py``). OUT is a copy of CKPT whose ``config.json`` sets
+``num_inference_steps`` to the NFE and ``inference_time_grid`` to the grid; evaluate it with
+``lerobot-eval --policy.path=OUT``. Velocity head with the Euler solver only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from lerobot_curveflow.flow.time_grid import fit_time_grid
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def dataset_conditions(
+    policy, preprocessor, dataset_root: str | Path, *, windows: int, seed: int, repo_id: str | None = None
+) -> Tensor:
+    """Encoder conditions (W, C) of ``windows`` random observation windows of a LeRobotDataset."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    repo_id = repo_id or f"local/{Path(dataset_root).name}"
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    dataset = LeRobotDataset(
+        repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta)
+    )
+    if len(dataset) == 0:
+        raise ValueError(f"the dataset at {dataset_root} has no frames")
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:windows]
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order.tolist()), batch_size=64)
+    model = policy._inference_model()
+    conds = []
+    with torch.no_grad():
+        for batch in loader:
+            points, state = policy._inputs(preprocessor(batch))
+            conds.append(model.encoder(points, state).cond)
+    return torch.cat(conds)
+
+
+def fit_checkpoint(
+    checkpoint: str | Path,
+    *,
+    dataset_root: str | Path,
+    nfe: int,
+    output: str | Path,
+    windows: int = 256,
+    seed: int = 0,
+    repo_id: str | None = None,
+) -> list[float]:
+    """Fit the grid for ``nfe`` Euler steps and write OUT (a copy of ``checkpoint`` using it); returns it."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import lerobot_curveflow  # noqa: F401  (registers the policy type and processor steps)
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+
+    checkpoint, output = Path(checkpoint), Path(output)
+    if output.resolve() == checkpoint.resolve():
+        raise ValueError(f"--output must differ from --checkpoint ({checkpoint}): the original is kept")
+    policy = CurveFlowPolicy.from_pretrained(checkpoint).eval()
+    config = policy.config
+    if config.head_objective != "velocity" or config.solver != "euler":
+        raise ValueError(
+            f"a fitted grid is for Euler steps of the velocity head; {checkpoint} has head_objective="
+            f"{config.head_objective!r}, solver={config.solver!r}"
+        )
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    cond = dataset_conditions(policy, preprocessor, dataset_root, windows=windows, seed=seed, repo_id=repo_id)
+    head = policy._inference_model().head
+    noise = torch.randn(
+        (cond.shape[0], head.horizon, head.action_dim), generator=torch.Generator().manual_seed(seed + 1)
+    )
+    for p in head.parameters():
+        p.requires_grad_(False)
+    grid = fit_time_grid(lambda z, t: head.unet(z, t, cond), noise, num_steps=nfe)
+
+    shutil.copytree(checkpoint, output, dirs_exist_ok=True)
+    cfg_path = output / "config.json"
+    saved = json.loads(cfg_path.read_text())
+    saved["num_inference_steps"] = nfe
+    saved["inference_time_grid"] = grid
+    cfg_path.write_text(json.dumps(saved, indent=4))
+    return grid
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="a pretrained_model directory")
+    p.add_argument("--dataset-root", required=True, help="the LeRobotDataset the checkpoint was trained on")
+    p.add_argument("--repo-id", default=None)
+    p.add_argument("--nfe", type=int, required=True, help="Euler steps the grid is for (>= 1)")
+    p.add_argument("--output", required=True, help="where the checkpoint with the grid is written")
+    p.add_argument("--windows", type=int, default=256, help="observation windows whose conditions are used")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    grid = fit_checkpoint(
+        a.checkpoint,
+        dataset_root=a.dataset_root,
+        nfe=a.nfe,
+        output=a.output,
+        windows=a.windows,
+        seed=a.seed,
+        repo_id=a.repo_id,
+    )
+    print(f"time grid for NFE {a.nfe}: {[round(t, 4) for t in grid]} -> {a.output}")
+
+
+if __name__ == "__main__":
+    main()
