@@ -36,16 +36,21 @@ MAIN_JOB = dict(
 SIZES = {
     "main job (N=256)": MAIN_JOB,
     "defaults (N=512)": dict(num_points=512),
-    "defaults (N=512), main job's U-Net widths": dict(num_points=512, down_dims=(64, 128, 256), time_embed_dim=64),
+    "defaults (N=512), main job's U-Net widths": dict(
+        num_points=512, down_dims=(64, 128, 256), time_embed_dim=64
+    ),
 }
 
 
 def compiled(policy: CurveFlowPolicy) -> CurveFlowPolicy:
     """The same policy with its encoder and the U-Net's solver step compiled (shapes fixed at B = 1)."""
+    torch._dynamo.reset()  # each policy compiles afresh (no recompile limit shared across the rows)
     model = policy._inference_model()
     model.encoder.forward = torch.compile(model.encoder.forward, dynamic=False)
     model.head.unet.forward_with_film = torch.compile(model.head.unet.forward_with_film, dynamic=False)
     return policy
+
+
 NFES = (1, 2, 4, 10)
 
 

@@ -40,8 +40,8 @@ def _config_rows(config: dict[str, Any]) -> list[str]:
         "n_obs_steps", "horizon", "n_action_steps", "num_points", "state_layout", "action_layout",
         "use_canonical", "canonical_group", "canonical_origin", "canonical_network", "canonical_window",
         "canonical_num_points", "encoder_type", "encoder_point_coords", "use_temporal", "flow_schedule",
-        "curvature_weight", "head_objective", "num_inference_steps", "solver", "down_dims", "use_ema",
-        "hold_action", "max_empty_frames",
+        "curvature_weight", "head_objective", "num_inference_steps", "solver", "inference_time_grid", "down_dims",
+        "use_ema", "hold_action", "max_empty_frames",
     ]  # fmt: skip
     return [f"| `{k}` | `{json.dumps(config[k])}` |" for k in keys if k in config]
 

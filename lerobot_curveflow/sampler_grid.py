@@ -8,14 +8,15 @@ checkpoint's own preprocessor and encoder, EMA weights as at inference); the noi
 fine solve (RK4, 64 steps) of the same learned velocity field from the same noise: what a t-only schedule
 can still change once trained (``flow/schedule.py``). OUT is a copy of CKPT whose ``config.json`` sets
 ``num_inference_steps`` to the NFE and ``inference_time_grid`` to the grid; evaluate it with
-``lerobot-eval --policy.path=OUT``. Velocity head with the Euler solver only.
+``lerobot-eval --policy.path=OUT``; its model card is rewritten (the original's evaluation results are
+dropped: they were measured with another sampler). Velocity head with the Euler solver only. The grid
+belongs to these weights: training on from OUT keeps it unless ``--policy.inference_time_grid=null``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -23,8 +24,6 @@ import torch
 from torch import Tensor
 
 from lerobot_curveflow.flow.time_grid import fit_time_grid
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def dataset_conditions(
@@ -69,8 +68,14 @@ def fit_checkpoint(
     from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 
     checkpoint, output = Path(checkpoint), Path(output)
+    if nfe < 1:
+        raise ValueError(f"--nfe must be >= 1, got {nfe}")
     if output.resolve() == checkpoint.resolve():
         raise ValueError(f"--output must differ from --checkpoint ({checkpoint}): the original is kept")
+    if output.exists() and any(output.iterdir()):
+        raise ValueError(f"--output {output} exists and is not empty; give a new directory")
+    if not (checkpoint / "config.json").exists():
+        raise FileNotFoundError(f"{checkpoint} has no config.json: give a pretrained_model directory")
     policy = CurveFlowPolicy.from_pretrained(checkpoint).eval()
     config = policy.config
     if config.head_objective != "velocity" or config.solver != "euler":
@@ -78,23 +83,43 @@ def fit_checkpoint(
             f"a fitted grid is for Euler steps of the velocity head; {checkpoint} has head_objective="
             f"{config.head_objective!r}, solver={config.solver!r}"
         )
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    preprocessor, _ = make_pre_post_processors(
+        config,
+        pretrained_path=str(checkpoint),
+        preprocessor_overrides={"device_processor": {"device": config.device}},  # as lerobot-eval does
+    )
     cond = dataset_conditions(policy, preprocessor, dataset_root, windows=windows, seed=seed, repo_id=repo_id)
     head = policy._inference_model().head
     noise = torch.randn(
         (cond.shape[0], head.horizon, head.action_dim), generator=torch.Generator().manual_seed(seed + 1)
-    )
+    ).to(cond)
     for p in head.parameters():
-        p.requires_grad_(False)
+        p.requires_grad_(False)  # only the grid's logits are fitted
     grid = fit_time_grid(lambda z, t: head.unet(z, t, cond), noise, num_steps=nfe)
 
     shutil.copytree(checkpoint, output, dirs_exist_ok=True)
-    cfg_path = output / "config.json"
-    saved = json.loads(cfg_path.read_text())
-    saved["num_inference_steps"] = nfe
-    saved["inference_time_grid"] = grid
-    cfg_path.write_text(json.dumps(saved, indent=4))
+    _set_sampler(output / "config.json", nfe, grid)
+    if (output / "train_config.json").exists():  # its policy section is what a resumed run would use
+        _set_sampler(output / "train_config.json", nfe, grid, section="policy")
+    card = output / "curveflow_card.json"
+    if card.exists():
+        meta = json.loads(card.read_text())
+        meta.pop("eval_results", None)
+        card.write_text(json.dumps(meta, indent=2))
+    from lerobot_curveflow import hub
+
+    hub.write_model_card(output)
     return grid
+
+
+def _set_sampler(path: Path, nfe: int, grid: list[float], *, section: str | None = None) -> None:
+    saved = json.loads(path.read_text())
+    target = saved if section is None else saved.get(section)
+    if target is None:
+        return
+    target["num_inference_steps"] = nfe
+    target["inference_time_grid"] = grid
+    path.write_text(json.dumps(saved, indent=4))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -111,6 +111,11 @@ class CurveFlowHead(nn.Module):
         self.num_inference_steps = num_inference_steps
         self.solver = solver
         if time_grid is not None:  # validated as the solver will use it
+            if objective != "velocity" or solver != "euler":
+                raise ValueError(
+                    f"time_grid is for Euler steps of the velocity head; got objective={objective!r}, "
+                    f"solver={solver!r}"
+                )
             step_bounds(num_inference_steps, 1.0, 0.0, time_grid)
         self.time_grid = None if time_grid is None else [float(t) for t in time_grid]
         self.schedule: CurvedSchedule = make_schedule(schedule, **schedule_options)
@@ -252,7 +257,7 @@ class CurveFlowHead(nn.Module):
         """Action chunks (B, H, A) from cond (B, C), integrating from eps (t = 1) to t = 0.
 
         ``grid``: num_steps + 1 step boundaries from 1 to 0 (e.g. fitted to the NFE, ``time_grid.py``);
-        default the head's ``time_grid`` when ``num_steps`` is its default, else uniform.
+        default the head's ``time_grid`` for its own step count with Euler, else uniform.
 
         ``num_steps`` solver steps (NFE = steps x evaluations per step of ``method``). ``noise`` (B, H, A)
         replaces the draw from ``generator``. With ``return_trajectory`` also the states at the step
@@ -261,7 +266,11 @@ class CurveFlowHead(nn.Module):
         self._check_cond(cond)
         num_steps = self.num_inference_steps if num_steps is None else num_steps
         method = self.solver if method is None else method
-        if grid is None and self.time_grid is not None and num_steps == self.num_inference_steps:
+        if (
+            grid is None
+            and self.time_grid is not None
+            and (num_steps, method) == (self.num_inference_steps, "euler")
+        ):
             grid = self.time_grid
         shape = (cond.shape[0], self.horizon, self.action_dim)
         if noise is None:

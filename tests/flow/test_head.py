@@ -163,10 +163,10 @@ def test_from_config_passes_every_head_field():
         curvature_method="analytic", time_sampling="stratified", num_inference_steps=4, solver="heun",
         down_dims=[16, 32], kernel_size=3, n_groups=4, time_embed_dim=16, head_objective="mean_velocity",
         mean_fraction=0.5, schedule_degree=4, schedule_max_warp=0.2, schedule_init_std=0.5, loss_power=0.5,
-        time_scale=10.0, inference_time_grid=(1.0, 0.7, 0.4, 0.2, 0.0),
+        time_scale=10.0, inference_time_grid=None,
     )  # fmt: skip
     head = CurveFlowHead.from_config(cfg, action_dim=3, cond_dim=5)
-    assert head.time_grid == [1.0, 0.7, 0.4, 0.2, 0.0]
+    assert head.time_grid is None  # a grid is for Euler steps of the velocity head (passed: test_configuration)
     assert (head.horizon, head.action_dim, head.cond_dim) == (8, 3, 5)
     assert (head.curvature_weight, head.curvature_grid_size, head.curvature_method) == (0.3, 16, "analytic")
     assert (head.time_sampling, head.num_inference_steps, head.solver) == ("stratified", 4, "heun")
@@ -186,7 +186,6 @@ def test_from_config_passes_every_head_field():
         curvature_method="analytic", time_sampling="stratified", num_inference_steps=4, solver="heun",
         down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16, objective="mean_velocity",
         mean_fraction=0.5, degree=4, max_warp=0.2, init_std=0.5, loss_power=0.5, time_scale=10.0,
-        time_grid=(1.0, 0.7, 0.4, 0.2, 0.0),
     )  # fmt: skip
     sa, sb = a.state_dict(), b.state_dict()
     assert list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -203,6 +202,11 @@ def test_the_heads_time_grid_is_used_at_its_own_step_count_only():
     assert not torch.allclose(default, plain.sample(c, noise=noise))  # the uniform grid differs
     assert torch.equal(head.sample(c, noise=noise, num_steps=4), plain.sample(c, noise=noise, num_steps=4))
     assert torch.equal(head.sample(c, noise=noise, grid=[1.0, 0.5, 0.0]), plain.sample(c, noise=noise))
+    assert torch.equal(head.sample(c, noise=noise, method="heun"), plain.sample(c, noise=noise, method="heun"))
+    with pytest.raises(ValueError, match="Euler steps of the velocity head"):
+        make_head(num_inference_steps=2, time_grid=grid, solver="heun")
+    with pytest.raises(ValueError, match="Euler steps of the velocity head"):
+        make_head(num_inference_steps=2, time_grid=grid, objective="mean_velocity")
     with pytest.raises(ValueError, match="num_steps \\+ 1 = 3"):
         make_head(num_inference_steps=2, time_grid=[1.0, 0.0])
     with pytest.raises(ValueError, match="strictly monotone"):

@@ -236,6 +236,10 @@ def test_an_old_config_without_the_new_fields_loads_with_todays_behaviour():
 def test_a_time_grid_must_fit_the_sampler_it_is_for(tmp_path):
     cfg = CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 0.35, 0.0])
     assert cfg.inference_time_grid == (1.0, 0.35, 0.0)
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+
+    head = CurveFlowPolicy(_tiny(num_inference_steps=2, inference_time_grid=[1.0, 0.35, 0.0])).model.head
+    assert (head.num_inference_steps, head.time_grid) == (2, [1.0, 0.35, 0.0])
     with pytest.raises(ValueError, match="3 times from 1.0 to 0.0.*inference_time_grid=null"):
         CurveFlowConfig(device="cpu", num_inference_steps=2, inference_time_grid=[1.0, 0.0])
     with pytest.raises(ValueError, match="strictly decreasing"):
