@@ -81,6 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd policy")
     p.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
+    p.add_argument("--nfes", type=int, nargs="*", default=list(NFES), help="must include 10 (the ratio's base)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"threads={torch.get_num_threads()}, repeats={args.repeats}, B=1, one chunk per call")
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         size = SIZES[size_name]
         rows = []
         for objective in ("velocity", "mean_velocity"):
-            for nfe in NFES:
+            for nfe in args.nfes:
                 policy, pre, post, n = build(size, objective, nfe)
                 g = torch.Generator().manual_seed(0)
                 obs = {  # what lerobot-eval hands the preprocessor: a batch of 1

@@ -112,8 +112,8 @@ def plot(path: Path, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     data = json.loads(path.read_text())
-    tasks = sorted({d["task"] for d in data})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    tasks = sorted({d["task"] for d in data}, key=lambda t: (t != "push", t))  # Push first
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6.5 * len(tasks), 6), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         floor = None
         for d in (d for d in data if d["task"] == task):
@@ -125,7 +125,7 @@ def plot(path: Path, png: Path) -> None:
         ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min, 2 CPU cores)",
                ylabel="success (%)", ylim=(0, 100))  # fmt: skip
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: curves stay visible
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
