@@ -12,7 +12,9 @@ row, first steps of each round dropped. Prints a Markdown table with the ratio t
   centroid from a VN-DGCNN, LeRobot's reader (depth video decoded, back-projected and sampled every step).
 - ``after``: the main job now: DP3-style encoder on canonical points, SO(2) frame at the gripper whose yaw is
   the state's gripper -> goal direction (``canonical_network="state"``, no network), the opt-in fast reader
-  (clouds computed once per dataset frame).
+  (clouds computed once per dataset frame), AdamW's fused kernel (``optimizer_fused``, ``optim.py``).
+- ``after, AdamW loop``: the same with PyTorch's default AdamW (a Python loop over the parameters on CPU), as
+  ``before`` is. All rows use the multi-tensor EMA update.
 """
 
 from __future__ import annotations
@@ -38,8 +40,13 @@ ROWS = {
             canonical_num_points=None,
             encoder_point_coords=False,
             canonical_channels=16,
+            optimizer_fused=False,
         ),
         False,
+    ),
+    "after, AdamW loop": (
+        dict(encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state", optimizer_fused=False),
+        True,
     ),
     "after": (dict(encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state"), True),
 }

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.constants import ACTION, OBS_POINTS, OBS_STATE
@@ -26,6 +25,7 @@ from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES, FRAME_NETWORKS
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
+from lerobot_curveflow.optim import FusedAdamWConfig
 
 __all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
 
@@ -125,6 +125,8 @@ class CurveFlowConfig(PreTrainedConfig):
             stays nearly constant instead of being stretched to [-1, 1]).
         optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm:
             the AdamW preset (Diffusion Policy / DP3 values).
+        optimizer_fused: AdamW's fused kernel (``optim.py``): the same update in one pass instead of a Python
+            loop over the parameters on CPU (~13 ms of the main job's step on 2 cores); false: PyTorch's default.
         use_ema: keep an EMA of the weights and sample with it.
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
@@ -222,6 +224,7 @@ class CurveFlowConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-6
     optimizer_grad_clip_norm: float = 10.0
+    optimizer_fused: bool = True
     scheduler_warmup_steps: int = 500
     use_ema: bool = True
     ema_decay: float = 0.995
@@ -307,13 +310,14 @@ class CurveFlowConfig(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
+    def get_optimizer_preset(self) -> FusedAdamWConfig:
+        return FusedAdamWConfig(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
+            fused=True if self.optimizer_fused else None,
         )
 
     def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:

@@ -9,7 +9,6 @@ import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
@@ -17,6 +16,7 @@ from lerobot_curveflow.envs import fetch_schema
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
+from lerobot_curveflow.optim import FusedAdamWConfig
 
 FETCH_LAYOUTS = dict(state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT))
 
@@ -45,7 +45,7 @@ def test_defaults_follow_the_paper_where_it_is_specific():
     assert (cfg.canonical_group, cfg.canonical_origin, cfg.encoder_type) == ("so2", "state", "dp3")
     assert cfg.drop_n_last_frames == cfg.horizon - cfg.n_action_steps - cfg.n_obs_steps + 1
     opt = cfg.get_optimizer_preset()
-    assert isinstance(opt, AdamWConfig) and opt.lr == cfg.optimizer_lr
+    assert isinstance(opt, FusedAdamWConfig) and opt.lr == cfg.optimizer_lr
     sched = cfg.get_scheduler_preset()
     assert isinstance(sched, CosineAnnealingWithWarmupSchedulerConfig)
     assert sched.num_warmup_steps == cfg.scheduler_warmup_steps
