@@ -125,8 +125,10 @@ class CurveFlowConfig(PreTrainedConfig):
             stays nearly constant instead of being stretched to [-1, 1]).
         optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm:
             the AdamW preset (Diffusion Policy / DP3 values).
-        optimizer_fused: AdamW's fused kernel (``optim.py``): the same update in one pass instead of a Python
-            loop over the parameters on CPU (~13 ms of the main job's step on 2 cores); false: PyTorch's default.
+        optimizer_fused: on CPU, AdamW's fused kernel (``optim.py``): the same update in one pass instead of a
+            Python loop over the parameters (~10 ms of the main job's step on 2 cores); false, or another
+            device: PyTorch's default. The switch for the preset (``--optimizer.type`` is replaced by the
+            preset unless ``--use_policy_training_preset=false``); fixed for a run, ``--resume`` keeps it.
         use_ema: keep an EMA of the weights and sample with it.
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
@@ -317,7 +319,7 @@ class CurveFlowConfig(PreTrainedConfig):
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
-            fused=True if self.optimizer_fused else None,
+            fused=True if self.optimizer_fused and str(self.device).startswith("cpu") else None,
         )
 
     def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:

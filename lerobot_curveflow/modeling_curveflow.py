@@ -373,7 +373,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             return
         n = int(self.ema_num_updates.item())
         decay = self.config.ema_decay * min(1.0, n / max(1, self.config.ema_warmup_steps))
-        # One multi-tensor call each (a Python loop over ~180 tensors otherwise).
+        # One multi-tensor call each instead of a loop over the tensors (memory-bound on CPU either way).
         torch._foreach_lerp_(list(self.ema_model.parameters()), list(self.model.parameters()), 1.0 - decay)
         ema_buffers, buffers = list(self.ema_model.buffers()), list(self.model.buffers())
         if len(ema_buffers) != len(buffers):

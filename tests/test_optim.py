@@ -1,4 +1,4 @@
-"""The fused AdamW preset: registered for train configs, same update as LeRobot's AdamW, state dicts swap."""
+"""The fused AdamW preset: registered for train configs, same update as LeRobot's AdamW, resumable."""
 
 from dataclasses import dataclass
 
@@ -6,7 +6,7 @@ import draccus
 import pytest
 import torch
 from lerobot.optim import AdamWConfig
-from lerobot.optim.optimizers import OptimizerConfig
+from lerobot.optim.optimizers import OptimizerConfig, load_optimizer_state, save_optimizer_state
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 from lerobot_curveflow.optim import FusedAdamWConfig
@@ -29,12 +29,18 @@ def _train(opt_cfg: AdamWConfig, steps: int, model: torch.nn.Module | None = Non
     return model, opt
 
 
-def test_preset_is_fused_unless_switched_off():
+def test_preset_is_fused_on_cpu_unless_switched_off():
     opt = CurveFlowConfig(device="cpu").get_optimizer_preset()
     assert isinstance(opt, FusedAdamWConfig) and opt.fused is True and opt.type == "curveflow_adamw"
     assert opt.build(_model().parameters()).defaults["fused"] is True
     off = CurveFlowConfig(device="cpu", optimizer_fused=False).get_optimizer_preset()
     assert off.fused is None and off.build(_model().parameters()).defaults["fused"] is None
+
+
+def test_fused_false_leaves_pytorchs_default():
+    # torch's fused=False would also switch its multi-tensor default off on CUDA.
+    built = FusedAdamWConfig(fused=False).build(_model().parameters())
+    assert built.defaults["fused"] is None and built.defaults["foreach"] is None
 
 
 @dataclass
@@ -60,16 +66,23 @@ def test_fused_update_equals_lerobots_adamw_in_float64():
         torch.testing.assert_close(f, p, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("first_fused", [True, False])
-def test_state_dict_resumes_across_fused_and_plain(first_fused):
-    kw = dict(lr=1e-2, weight_decay=1e-2)
-    a, b = FusedAdamWConfig(fused=True, **kw), FusedAdamWConfig(fused=None, **kw)
-    first, second = (a, b) if first_fused else (b, a)
+@pytest.mark.parametrize("fused", [True, None])
+def test_resume_through_lerobots_state_files_continues_the_run(fused, tmp_path):
+    cfg = FusedAdamWConfig(fused=fused, lr=1e-2, weight_decay=1e-2)
     gen = torch.Generator().manual_seed(1)
-    model, opt = _train(first, steps=5, gen=gen)
-    resumed = second.build(model.parameters())
-    resumed.load_state_dict(opt.state_dict())
-    model, _ = _train(second, steps=5, model=model, opt=resumed, gen=gen)
-    reference, _ = _train(AdamWConfig(**kw), steps=10)
+    model, opt = _train(cfg, steps=5, gen=gen)
+    save_optimizer_state(opt, tmp_path)
+    resumed = load_optimizer_state(cfg.build(model.parameters()), tmp_path)
+    assert resumed.defaults["fused"] is fused and resumed.param_groups[0]["fused"] is fused
+    model, _ = _train(cfg, steps=5, model=model, opt=resumed, gen=gen)
+    reference, _ = _train(cfg, steps=10)
     for m, r in zip(model.parameters(), reference.parameters(), strict=True):
-        torch.testing.assert_close(m, r, rtol=0, atol=1e-12)
+        torch.testing.assert_close(m, r, rtol=0, atol=0)
+
+
+def test_resume_into_another_fused_setting_is_refused(tmp_path):
+    """``fused`` is fixed for a run: LeRobot's loader checks the saved param groups' types."""
+    model, opt = _train(FusedAdamWConfig(fused=True), steps=2)
+    save_optimizer_state(opt, tmp_path)
+    with pytest.raises(TypeError):
+        load_optimizer_state(FusedAdamWConfig(fused=None).build(model.parameters()), tmp_path)

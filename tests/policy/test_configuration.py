@@ -106,6 +106,7 @@ NEW_FIELDS = {  # field: (default, a non-default value)
     "curvature_method": ("finite_difference", "analytic"),
     "loss_power": (0.0, 0.5),
     "time_scale": (100.0, 10.0),
+    "optimizer_fused": (True, False),
 }
 
 
