@@ -35,6 +35,9 @@ def test_preset_is_fused_on_cpu_unless_switched_off():
     assert opt.build(_model().parameters()).defaults["fused"] is True
     off = CurveFlowConfig(device="cpu", optimizer_fused=False).get_optimizer_preset()
     assert off.fused is None and off.build(_model().parameters()).defaults["fused"] is None
+    on_cuda = CurveFlowConfig(device="cpu")
+    on_cuda.device = "cuda:0"  # (no GPU here: __post_init__ would switch it back to cpu)
+    assert on_cuda.get_optimizer_preset().fused is None  # PyTorch's multi-tensor default there
 
 
 def test_fused_false_leaves_pytorchs_default():
