@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
     p.add_argument("--nfes", type=int, nargs="*", default=list(NFES), help="must include 10 (the ratio's base)")
     args = p.parse_args(argv)
+    if 10 not in args.nfes:
+        p.error("--nfes must include 10 (the ratio's base)")
     torch.set_num_threads(args.threads)
     print(f"threads={torch.get_num_threads()}, repeats={args.repeats}, B=1, one chunk per call")
     for size_name in args.sizes:

@@ -14,7 +14,7 @@ row, first steps of each round dropped. Prints a Markdown table with the ratio t
   the state's gripper -> goal direction (``canonical_network="state"``, no network), the opt-in fast reader
   (clouds computed once per dataset frame), AdamW's fused kernel (``optimizer_fused``, ``optim.py``).
 - ``after, AdamW loop``: the same with PyTorch's default AdamW (a Python loop over the parameters on CPU), as
-  ``before`` is. All rows use the multi-tensor EMA update.
+  ``before`` is.
 """
 
 from __future__ import annotations

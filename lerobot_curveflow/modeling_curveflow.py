@@ -373,13 +373,10 @@ class CurveFlowPolicy(PreTrainedPolicy):
             return
         n = int(self.ema_num_updates.item())
         decay = self.config.ema_decay * min(1.0, n / max(1, self.config.ema_warmup_steps))
-        # One multi-tensor call each instead of a loop over the tensors (memory-bound on CPU either way).
-        torch._foreach_lerp_(list(self.ema_model.parameters()), list(self.model.parameters()), 1.0 - decay)
-        ema_buffers, buffers = list(self.ema_model.buffers()), list(self.model.buffers())
-        if len(ema_buffers) != len(buffers):
-            raise RuntimeError(f"EMA model has {len(ema_buffers)} buffers, the model {len(buffers)}")
-        if buffers:
-            torch._foreach_copy_(ema_buffers, buffers)
+        for ema_p, p in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
+            ema_p.lerp_(p.detach(), 1.0 - decay)
+        for ema_b, b in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
+            ema_b.copy_(b)
         self.ema_num_updates += 1
 
     def num_parameters(self) -> int:

@@ -12,7 +12,7 @@ with another ``fused`` value fails in LeRobot's state loader (it checks the save
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from lerobot.optim import AdamWConfig
@@ -30,11 +30,6 @@ class FusedAdamWConfig(AdamWConfig):
 
     def build(self, params: OptimizerParams) -> torch.optim.Optimizer:
         # fused=False would also switch off the multi-tensor default on CUDA; None leaves PyTorch's choice.
-        return torch.optim.AdamW(
-            params,
-            lr=self.lr,
-            betas=self.betas,
-            eps=self.eps,
-            weight_decay=self.weight_decay,
-            fused=True if self.fused else None,
-        )
+        if self.fused is False:
+            return replace(self, fused=None).build(params)
+        return super().build(params)  # LeRobot's: every field but grad_clip_norm to torch.optim.AdamW
