@@ -92,7 +92,7 @@ def curve(args: argparse.Namespace) -> None:
     for step in steps:
         ck = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
         pct = evaluate(ck, task=args.task, episodes=args.episodes, seed=args.seed,
-                       out=run / "curve_eval" / f"{step:06d}", extra=args.extra)  # fmt: skip
+                       out=run / args.eval_dir / f"{step:06d}", extra=args.extra)  # fmt: skip
         mins = minutes.get(step, float("nan"))
         points.append({"step": step, "minutes": round(mins, 2), "success_pct": pct})
         print(f"{args.label}: step {step} ({mins:.1f} min) {pct:.1f}% (doing nothing {floor:.1f}%)", flush=True)
@@ -146,6 +146,11 @@ def main(argv: list[str] | None = None) -> None:
         type=lambda text: [float(x) for x in text.split(",")],
         default=None,
         help="evaluate only the last checkpoint at or before each of these training minutes, e.g. 5,10,20,40,60",
+    )
+    p.add_argument(
+        "--eval-dir",
+        default="curve_eval",
+        help="folder of the run that holds each evaluation (another name keeps earlier evaluations, e.g. with other eval flags)",
     )
     p.add_argument("--plot", default=None, help="draw the curves of this JSON file instead")
     p.add_argument("--png", default="results/learning_curve.png")

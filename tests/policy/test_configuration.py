@@ -35,7 +35,7 @@ def test_registered_under_curveflow():
 
 def test_defaults_follow_the_paper_where_it_is_specific():
     cfg = CurveFlowConfig(device="cpu")
-    assert (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps) == (2, 16, 8)
+    assert (cfg.n_obs_steps, cfg.horizon) == (2, 16)
     assert cfg.observation_delta_indices == [-1, 0]
     assert cfg.action_delta_indices == list(range(-1, 15))
     assert cfg.reward_delta_indices is None
@@ -43,7 +43,9 @@ def test_defaults_follow_the_paper_where_it_is_specific():
     assert cfg.use_canonical and cfg.use_temporal
     # Departures from the paper, measured (README, Results): a yaw frame about gravity at the gripper.
     assert (cfg.canonical_group, cfg.canonical_origin, cfg.encoder_type) == ("so2", "state", "dp3")
-    assert cfg.drop_n_last_frames == cfg.horizon - cfg.n_action_steps - cfg.n_obs_steps + 1
+    # Replanning every 4 actions (Diffusion Policy: 8) is measured (README, Results); the training samples
+    # stay those of Diffusion Policy's 8 (horizon - 8 - n_obs_steps + 1 last frames dropped).
+    assert (cfg.n_action_steps, cfg.drop_n_last_frames) == (4, cfg.horizon - 8 - cfg.n_obs_steps + 1)
     opt = cfg.get_optimizer_preset()
     assert isinstance(opt, FusedAdamWConfig) and opt.lr == cfg.optimizer_lr
     sched = cfg.get_scheduler_preset()
