@@ -123,7 +123,7 @@ def plot(path: Path, png: Path) -> None:
         if floor is not None:
             ax.axhline(floor, color="grey", ls="--", label=f"doing nothing ({floor:.0f}%)")
         ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min, 2 CPU cores)",
-               ylabel="success (%)", ylim=(0, 100))  # fmt: skip
+               ylabel="success (%)", ylim=(0, 103))  # fmt: skip
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: curves stay visible
     fig.tight_layout()
