@@ -97,7 +97,7 @@ def curve(args: argparse.Namespace) -> None:
         points.append({"step": step, "minutes": round(mins, 2), "success_pct": pct})
         print(f"{args.label}: step {step} ({mins:.1f} min) {pct:.1f}% (doing nothing {floor:.1f}%)", flush=True)
     record = {"label": args.label, "task": args.task, "seeds": [seeds[0], seeds[-1]], "zero_action_pct": floor,
-              "points": points, "run": str(run), "extra": args.extra}  # fmt: skip
+              "points": points, "run": str(run), "eval_dir": args.eval_dir, "extra": args.extra}  # fmt: skip
     out = Path(args.out)
     data = json.loads(out.read_text()) if out.exists() else []
     data = [d for d in data if not (d["label"] == args.label and d["task"] == args.task)] + [record]
@@ -122,7 +122,7 @@ def plot(path: Path, png: Path) -> None:
             floor = d["zero_action_pct"]
         if floor is not None:
             ax.axhline(floor, color="grey", ls="--", label=f"doing nothing ({floor:.0f}%)")
-        ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min, 2 CPU cores)",
+        ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min; threads per run: see the labels)",
                ylabel="success (%)", ylim=(0, 103))  # fmt: skip
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: curves stay visible

@@ -46,16 +46,17 @@ class CurveFlowConfig(PreTrainedConfig):
     Args:
         n_obs_steps: observation window m (paper: 2).
         drop_n_last_frames: frames at the end of each episode that training does not start a sample at
-            (7 = horizon - 8 - n_obs_steps + 1, Diffusion Policy's rule for 8 executed actions; it only
-            decides which samples training sees, so it stays at 7 with n_action_steps 4).
+            (7 = horizon - 8 - n_obs_steps + 1 at n_obs_steps 2, Diffusion Policy's rule for 8 executed
+            actions; it only decides which samples training sees, so it stays at 7 with n_action_steps 4).
         normalization_mapping: LeRobot's normalizer modes; all IDENTITY, because the rotation-commuting
             ``curveflow_normalizer`` step does the normalisation (``processor_curveflow.py``).
         num_points: N, points per cloud (the preprocessor resamples clouds of another size to it).
         horizon: length of the predicted action chunk (paper and DP3: 16).
         n_action_steps: actions executed per chunk before the policy replans (4; Diffusion Policy and DP3
             use 8). An evaluation-time setting: the same checkpoints of Push, evaluated with 4 instead of 8,
-            went from 82-88% to 96-98% (results/README.md, "Actions executed per chunk"); the price is one chunk
-            every 4 control steps instead of 8.
+            went from 82-88% to 94-98% (results/README.md, "Actions executed per chunk"); the price is one chunk
+            every 4 control steps instead of 8. A checkpoint keeps the value it was saved with: those trained
+            before this default (0.2.0 up to stop 13) replan every 8 unless given ``--policy.n_action_steps=4``.
         state_layout / action_layout: how each slice of the state / action transforms under SE(3):
             "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``). Default
             None: the training dataset's (``meta/curveflow_pointcloud.json``, written by this package's
@@ -153,7 +154,7 @@ class CurveFlowConfig(PreTrainedConfig):
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 4  # replan every 4 steps (measured; Diffusion Policy: 8)
-    drop_n_last_frames: int = 7  # horizon - 8 - n_obs_steps + 1, Diffusion Policy's rule for 8 executed actions
+    drop_n_last_frames: int = 7  # horizon - 8 - n_obs_steps + 1 at n_obs_steps 2 (Diffusion Policy, 8 executed)
 
     # All normalisation is done by the rotation-commuting ``curveflow_normalizer`` step; LeRobot's own
     # normalizer stays in the pipeline as identity so that lerobot-train/eval overrides find it.

@@ -44,8 +44,8 @@ def test_defaults_follow_the_paper_where_it_is_specific():
     # Departures from the paper, measured (README, Results): a yaw frame about gravity at the gripper.
     assert (cfg.canonical_group, cfg.canonical_origin, cfg.encoder_type) == ("so2", "state", "dp3")
     # Replanning every 4 actions (Diffusion Policy: 8) is measured (README, Results); the training samples
-    # stay those of Diffusion Policy's 8 (horizon - 8 - n_obs_steps + 1 last frames dropped).
-    assert (cfg.n_action_steps, cfg.drop_n_last_frames) == (4, cfg.horizon - 8 - cfg.n_obs_steps + 1)
+    # stay those of Diffusion Policy's 8 executed actions (7 last frames dropped).
+    assert (cfg.n_action_steps, cfg.drop_n_last_frames) == (4, 7)
     opt = cfg.get_optimizer_preset()
     assert isinstance(opt, FusedAdamWConfig) and opt.lr == cfg.optimizer_lr
     sched = cfg.get_scheduler_preset()
@@ -260,3 +260,10 @@ def test_a_time_grid_must_fit_the_sampler_it_is_for(tmp_path):
         tmp_path, cli_overrides=["--num_inference_steps=4", "--inference_time_grid=null"]
     )
     assert (other.num_inference_steps, other.inference_time_grid) == (4, None)
+
+
+def test_a_saved_n_action_steps_wins_over_the_default_and_the_command_line_over_both(tmp_path):
+    # Checkpoints trained before the default became 4 keep replanning every 8 unless told otherwise.
+    CurveFlowConfig(device="cpu", n_action_steps=8).save_pretrained(tmp_path)
+    assert CurveFlowConfig.from_pretrained(tmp_path).n_action_steps == 8
+    assert CurveFlowConfig.from_pretrained(tmp_path, cli_overrides=["--n_action_steps=4"]).n_action_steps == 4

@@ -114,18 +114,19 @@ def test_predict_chunk_shape_and_generator_reproducibility():
     assert a.shape == (3, 8, ACT) and torch.equal(a, b) and not torch.equal(a, c)
 
 
-def test_select_action_uses_queues():
-    policy = CurveFlowPolicy(make_config()).eval()
+@pytest.mark.parametrize("n_action_steps, chunks", [(3, 3), (4, 2)])
+def test_select_action_uses_queues(n_action_steps, chunks):
+    policy = CurveFlowPolicy(make_config(n_action_steps=n_action_steps)).eval()
     calls = []
     original = policy.predict_action_chunk
     policy.predict_action_chunk = lambda *a, **k: calls.append(1) or original(*a, **k)
     obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
-    actions = [policy.select_action(obs) for _ in range(6)]
+    actions = [policy.select_action(obs) for _ in range(8)]
     assert all(a.shape == (2, ACT) for a in actions)
-    assert len(calls) == 2  # one chunk per n_action_steps = 4 actions
+    assert len(calls) == chunks  # one chunk per n_action_steps actions: 8 actions
     policy.reset()
     policy.select_action(obs)
-    assert len(calls) == 3
+    assert len(calls) == chunks + 1
 
 
 def test_select_action_holds_on_empty_views_and_replans_after():
