@@ -122,8 +122,8 @@ def plot(path: Path, png: Path) -> None:
             floor = d["zero_action_pct"]
         if floor is not None:
             ax.axhline(floor, color="grey", ls="--", label=f"doing nothing ({floor:.0f}%)")
-        ax.set(title=f"Fetch {task} (50 held-out seeds)", xlabel="training wall-clock (min; threads per run: see the labels)",
-               ylabel="success (%)", ylim=(0, 103))  # fmt: skip
+        ax.set(title=f"Fetch {task} (50 held-out seeds)", ylabel="success (%)", ylim=(0, 103),
+               xlabel="training wall-clock (min; threads per run: see the labels)")  # fmt: skip
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: curves stay visible
     fig.tight_layout()
@@ -150,7 +150,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--eval-dir",
         default="curve_eval",
-        help="folder of the run that holds each evaluation (another name keeps earlier evaluations, e.g. with other eval flags)",
+        help="folder of the run that holds each evaluation (another name keeps the earlier evaluations, e.g. "
+        "when re-evaluating with other lerobot-eval flags)",
     )
     p.add_argument("--plot", default=None, help="draw the curves of this JSON file instead")
     p.add_argument("--png", default="results/learning_curve.png")

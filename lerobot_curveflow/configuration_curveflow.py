@@ -56,7 +56,7 @@ class CurveFlowConfig(PreTrainedConfig):
             use 8). An evaluation-time setting: the same checkpoints of Push, evaluated with 4 instead of 8,
             went from 82-88% to 94-98% (results/README.md, "Actions executed per chunk"); the price is one chunk
             every 4 control steps instead of 8. A checkpoint keeps the value it was saved with: those trained
-            before this default (0.2.0 up to stop 13) replan every 8 unless given ``--policy.n_action_steps=4``.
+            before this default replan every 8 unless given ``--policy.n_action_steps=4``.
         state_layout / action_layout: how each slice of the state / action transforms under SE(3):
             "position:3", "vector:3", "rotation6d:6" or "scalar:K" (see ``geometry/layout.py``). Default
             None: the training dataset's (``meta/curveflow_pointcloud.json``, written by this package's
