@@ -115,8 +115,12 @@ class CurveFlowConfig(PreTrainedConfig):
             NFE needs ``--policy.inference_time_grid=null``.
         head_objective: "velocity" (eq. 24, the paper) or "mean_velocity" (the network learns the average
             velocity over [r, t], MeanFlow, ``flow/meanflow.py``: sample with num_inference_steps 1 or 2;
-            the schedule and eq. 23 compose with it).
-        mean_fraction: share of each batch with r < t (head_objective="mean_velocity").
+            the schedule and eq. 23 compose with it) or "shortcut" (the same average-velocity network trained
+            by the self-consistency of jumps of length 2^-k, Frans et al. 2024, ``flow/shortcut.py``: two
+            forward passes instead of a JVP; sample with num_inference_steps 1, 2, 4, ...).
+        mean_fraction: share of each batch with r < t (head_objective="mean_velocity" or "shortcut").
+        shortcut_levels: the shortcut head's jump lengths 1, 1/2, ..., 2^-(shortcut_levels - 1); the shortest
+            learns from two Euler steps of the instantaneous velocity.
         loss_power: adaptive loss weight p (MeanFlow): each sample's squared error is divided by
             sg(error + 1e-3) ** p; p = 0.5 behaves like the error's norm, p = 1 like its log (robust to the
             noisy JVP target); 0 (default) is the plain squared error of eq. 24 (``flow/meanflow.py``). The
@@ -211,8 +215,9 @@ class CurveFlowConfig(PreTrainedConfig):
     num_inference_steps: int = 10
     solver: str = "euler"
     inference_time_grid: tuple[float, ...] | None = None
-    head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow, one-step sampling)
+    head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow) | "shortcut"
     mean_fraction: float = 0.25
+    shortcut_levels: int = 7
     loss_power: float = 0.0
     time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -258,6 +263,8 @@ class CurveFlowConfig(PreTrainedConfig):
             self._check_time_grid()
         if self.schedule_degree < 2:
             raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
+        if self.shortcut_levels < 1:
+            raise ValueError(f"`shortcut_levels` must be >= 1, got {self.shortcut_levels}.")
         if not self.loss_power >= 0.0:
             raise ValueError(f"`loss_power` must be >= 0, got {self.loss_power}.")
         if not self.time_scale > 0.0:

@@ -18,13 +18,15 @@ from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regula
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
+from lerobot_curveflow.flow.shortcut import sample_jump, shortcut_target
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
 
 if TYPE_CHECKING:
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
-OBJECTIVES = ("velocity", "mean_velocity")
+OBJECTIVES = ("velocity", "mean_velocity", "shortcut")
+JUMP_OBJECTIVES = ("mean_velocity", "shortcut")  # the network is an average velocity u(z, r, t)
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
@@ -46,9 +48,11 @@ class CurveFlowHead(nn.Module):
         time_grid: the default steps' boundaries from 1 to 0 (num_inference_steps + 1 times, e.g. fitted to the
             NFE, ``time_grid.py``); None: uniform.
         objective: "velocity" (eq. 24: the network is v(z, t)) or "mean_velocity" (MeanFlow: the network is
-            the average velocity u(z, r, t), see ``meanflow.py``; one or two steps sample well).
-        mean_fraction: share of each batch trained on r < t with the mean-velocity objective (the rest has
-            r = t, which is eq. 24).
+            the average velocity u(z, r, t), see ``meanflow.py``; one or two steps sample well) or "shortcut"
+            (the same network trained by the self-consistency of jumps, ``shortcut.py``).
+        mean_fraction: share of each batch trained on r < t with the mean-velocity or shortcut objective (the
+            rest has r = t, which is eq. 24).
+        shortcut_levels: jump lengths 2^-k, k = 0 .. shortcut_levels - 1, of the shortcut objective.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -76,6 +80,7 @@ class CurveFlowHead(nn.Module):
         objective: str = "velocity",
         mean_fraction: float = 0.25,
         loss_power: float = 0.0,
+        shortcut_levels: int = 7,
         **schedule_options,
     ):
         super().__init__()
@@ -95,8 +100,11 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
         if not 0.0 <= mean_fraction <= 1.0:
             raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
+        if not isinstance(shortcut_levels, int) or shortcut_levels < 1:
+            raise ValueError(f"shortcut_levels must be an int >= 1, got {shortcut_levels!r}")
         self.objective = objective
         self.mean_fraction = float(mean_fraction)
+        self.shortcut_levels = shortcut_levels
         if not loss_power >= 0.0:
             raise ValueError(f"loss_power must be >= 0, got {loss_power}")
         self.loss_power = float(loss_power)
@@ -127,7 +135,7 @@ class CurveFlowHead(nn.Module):
             n_groups=n_groups,
             time_embed_dim=time_embed_dim,
             time_scale=time_scale,
-            interval_input=objective == "mean_velocity",
+            interval_input=objective in JUMP_OBJECTIVES,
         )
         self.unet.check_horizon(horizon)
 
@@ -154,6 +162,7 @@ class CurveFlowHead(nn.Module):
             objective=config.head_objective,
             mean_fraction=config.mean_fraction,
             loss_power=config.loss_power,
+            shortcut_levels=config.shortcut_levels,
             time_scale=config.time_scale,
             degree=config.schedule_degree,
             max_warp=config.schedule_max_warp,
@@ -218,12 +227,21 @@ class CurveFlowHead(nn.Module):
             ).to(actions.device)
             coin = torch.rand(batch, generator=generator, device=draw, dtype=actions.dtype).to(actions.device)
             t, r = sample_interval(t, other, coin, mean_fraction=self.mean_fraction)
+        elif self.objective == "shortcut":
+            level = torch.randint(self.shortcut_levels, (batch,), generator=generator, device=draw)
+            start = torch.rand(batch, generator=generator, device=draw, dtype=actions.dtype)
+            coin = torch.rand(batch, generator=generator, device=draw, dtype=actions.dtype)
+            jump_t, jump = sample_jump(
+                level.to(actions.device), start.to(actions.device), levels=self.shortcut_levels
+            )
+            use = coin.to(actions.device) < self.mean_fraction  # these rows jump; the rest keep eq. 24
+            t, gap = torch.where(use, jump_t, t), torch.where(use, jump, torch.zeros_like(jump))
         s = self.schedule.derivatives(t)
         z_t = interpolate(actions, eps, s.a, s.b)
         target = target_velocity(actions, eps, s.a_dot, s.b_dot)
         if self.objective == "velocity":
             pred = self.unet(z_t, t, cond)
-        else:
+        elif self.objective == "mean_velocity":
             pred = self.unet(z_t, t, cond, t - r)
             rows = torch.nonzero(r < t).flatten()  # rows with r = t keep eq. 24's target (correction 0)
             if rows.numel():
@@ -234,6 +252,23 @@ class CurveFlowHead(nn.Module):
 
                 target = target.clone()
                 target[rows] = mean_velocity_target(u_fn, z_t.detach()[rows], t[rows], r_r, target[rows])
+        else:  # shortcut: the same network and interval input, the self-consistency target on r < t
+            pred = self.unet(z_t, t, cond, gap)
+            rows = torch.nonzero(gap > 0).flatten()
+            if rows.numel():
+                cond_r = cond.detach()[rows]
+
+                def jump_fn(z: Tensor, time: Tensor, length: Tensor) -> Tensor:
+                    return self.unet(z, time, cond_r, length)
+
+                target = target.clone()
+                target[rows] = shortcut_target(
+                    jump_fn,
+                    z_t.detach()[rows],
+                    t[rows],
+                    gap[rows],
+                    min_jump=2.0 ** -(self.shortcut_levels - 1),
+                )
         flow = (pred - target).square().mean(dim=(1, 2))  # eq. 24 per sample (what is logged)
         weighted = adaptive_weighted(flow, power=self.loss_power)  # what is optimised (= flow when p = 0)
         curv = self.curvature_loss()
@@ -278,8 +313,8 @@ class CurveFlowHead(nn.Module):
             noise = torch.randn(shape, generator=generator, device=draw, dtype=cond.dtype).to(cond.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must be (B, H, A) = {shape}, got {tuple(noise.shape)}")
-        if self.objective == "mean_velocity":
-            return self._sample_mean_velocity(cond, noise, num_steps, return_trajectory, grid)
+        if self.objective in JUMP_OBJECTIVES:
+            return self._sample_jumps(cond, noise, num_steps, return_trajectory, grid)
         times = evaluation_times(num_steps, method, grid=grid)
         film = self.unet.precompute_film(cond, torch.tensor(times, dtype=cond.dtype, device=cond.device))
         lookup = {t: f for t, f in zip(times, film, strict=True)}
@@ -296,10 +331,11 @@ class CurveFlowHead(nn.Module):
             grid=grid,
         )
 
-    def _sample_mean_velocity(
+    def _sample_jumps(
         self, cond: Tensor, noise: Tensor, num_steps: int, return_trajectory: bool, grid: list[float] | None
     ) -> Tensor | tuple[Tensor, Tensor]:
-        """num_steps jumps z_r = z_t - (t - r) u(z_t, r, t) on the grid from t = 1 to 0 (NFE = steps)."""
+        """num_steps jumps z_r = z_t - (t - r) u(z_t, r, t) on the grid from t = 1 to 0 (NFE = steps); the
+        mean-velocity and shortcut heads alike."""
         if not isinstance(num_steps, int) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
         bounds = step_bounds(num_steps, 1.0, 0.0, grid)

@@ -128,7 +128,7 @@ def test_at_r_equal_t_the_objective_is_eq_24():
 
 def test_unknown_objective_and_interval_mismatch_raise():
     with pytest.raises(ValueError, match="unknown objective"):
-        CurveFlowHead(**SMALL, objective="shortcut")
+        CurveFlowHead(**SMALL, objective="consistency")
     unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16,), n_groups=4, time_embed_dim=16)
     with pytest.raises(ValueError, match="takes no interval"):
         unet(torch.randn(1, 8, 3), torch.ones(1), torch.randn(1, 5), torch.ones(1))

@@ -146,7 +146,7 @@ def test_every_field_is_documented_under_args():
         ("curvature_method", ("finite_difference", "analytic")),
         ("flow_schedule", ("curved", "linear")),
         ("solver", ("euler", "midpoint", "heun", "rk4")),
-        ("head_objective", ("velocity", "mean_velocity")),
+        ("head_objective", ("velocity", "mean_velocity", "shortcut")),
         ("hold_action", ("auto", "zero", "pose")),
         ("encoder_type", ("equivariant", "dp3")),
         ("canonical_group", ("se3", "so2")),

@@ -286,10 +286,10 @@ def test_scheduler_warms_up_as_configured_whatever_the_run_length():
         assert lrs[-1] < 1e-6 * steps / 400  # cosine to zero over the rest of the run
 
 
-@pytest.mark.parametrize("objective", ["velocity", "mean_velocity"])
+@pytest.mark.parametrize("objective", ["velocity", "mean_velocity", "shortcut"])
 def test_save_load_is_bit_exact(tmp_path, objective):
     policy = CurveFlowPolicy(make_config(use_ema=True, head_objective=objective)).eval()
-    if objective == "mean_velocity":  # the one-step head's interval embedding is saved too
+    if objective != "velocity":  # the one-step heads' interval embedding is saved too
         loss, _ = policy.forward(make_batch())
         assert torch.isfinite(loss)
         assert any("interval_embedding" in k for k in policy.state_dict())
@@ -297,6 +297,7 @@ def test_save_load_is_bit_exact(tmp_path, objective):
     policy.save_pretrained(tmp_path)
     assert (tmp_path / "README.md").is_file() and (tmp_path / "model.safetensors").is_file()
     loaded = CurveFlowPolicy.from_pretrained(tmp_path)
+    assert loaded.config.head_objective == objective
     sd, sd2 = policy.state_dict(), loaded.state_dict()
     assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
     batch = make_batch()
