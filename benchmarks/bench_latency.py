@@ -3,11 +3,13 @@
 For the main job's configuration (N = 256, reduced widths, the state-defined frame), the config's defaults
 (N = 512: the DP3-style encoder behind the VN frame network, U-Net 256-512-1024) and the defaults with the
 main job's U-Net widths, for each head objective ("velocity", eq. 24; "mean_velocity", the one-step
-MeanFlow head) at NFE 1, 2, 4 and 10: the median time of preprocessor -> select_action right after reset
-(so a whole chunk is sampled) -> postprocessor, measured side by side in one run, under
-``torch.inference_mode`` and ``torch.no_grad`` and, with ``--compile``, with the encoder and the U-Net's
-solver step under ``torch.compile`` (inference_mode; compilation happens in the warm-up call), with the
-ratio to the velocity head at NFE 10. Untrained weights (latency does not depend on them).
+MeanFlow head; "shortcut", the same network as MeanFlow's trained by self-consistency) at NFE 1, 2, 4 and
+10: the median time of preprocessor -> select_action right after reset (so a whole chunk is sampled) ->
+postprocessor, measured side by side in one run, under ``torch.inference_mode`` and ``torch.no_grad``, with
+``--policy.inference_dtype=bfloat16`` (the solver steps on a bfloat16 copy of the U-Net, ``flow/lowp.py``;
+the copy is built in the warm-up call) and, with ``--compile``, with the encoder and the U-Net's solver step
+under ``torch.compile`` (float32, inference_mode; compilation happens in the warm-up call), with the ratio to
+the velocity head at NFE 10 and of bfloat16 to float32. Untrained weights (latency does not depend on them).
 
 Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20 --compile]``.
 """
@@ -81,7 +83,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd policy")
     p.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
-    p.add_argument("--nfes", type=int, nargs="*", default=list(NFES), help="must include 10 (the ratio's base)")
+    p.add_argument(
+        "--nfes", type=int, nargs="*", default=list(NFES), help="must include 10 (the ratio's base)"
+    )
     args = p.parse_args(argv)
     if 10 not in args.nfes:
         p.error("--nfes must include 10 (the ratio's base)")
@@ -90,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     for size_name in args.sizes:
         size = SIZES[size_name]
         rows = []
-        for objective in ("velocity", "mean_velocity"):
+        for objective in ("velocity", "mean_velocity", "shortcut"):
             for nfe in args.nfes:
                 policy, pre, post, n = build(size, objective, nfe)
                 g = torch.Generator().manual_seed(0)
@@ -108,6 +112,11 @@ def main(argv: list[str] | None = None) -> None:
                 for mode, ctx in (("inference_mode", torch.inference_mode), ("no_grad", torch.no_grad)):
                     with ctx():
                         times[mode] = median_ms(chunk, args.repeats)
+                head = policy._inference_model().head
+                head.inference_dtype = "bfloat16"  # the same weights; the copy is made in the warm-up call
+                with torch.inference_mode():
+                    times["bfloat16"] = median_ms(chunk, args.repeats)
+                head.inference_dtype = "float32"
                 if args.compile:
                     compiled(policy)
                     with torch.inference_mode():
@@ -116,12 +125,16 @@ def main(argv: list[str] | None = None) -> None:
         base = next(t for o, nfe, t in rows if o == "velocity" and nfe == 10)["inference_mode"]
         print(f"\n{size_name}: ms per chunk (ratio to the velocity head at NFE 10, inference_mode)")
         extra = " compiled ms | compiled / inference_mode |" if args.compile else ""
-        print("| head | NFE | inference_mode ms | no_grad ms | ratio |" + extra)
-        print("|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
+        print(
+            "| head | NFE | inference_mode ms | no_grad ms | ratio | bfloat16 ms | bfloat16 / float32 |"
+            + extra
+        )
+        print("|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
         for objective, nfe, t in rows:
             line = (
                 f"| {objective} | {nfe} | {t['inference_mode']:.1f} | {t['no_grad']:.1f} | "
-                f"{t['inference_mode'] / base:.2f} |"
+                f"{t['inference_mode'] / base:.2f} | {t['bfloat16']:.1f} | "
+                f"{t['bfloat16'] / t['inference_mode']:.2f} |"
             )
             if args.compile:
                 line += f" {t['compiled']:.1f} | {t['compiled'] / t['inference_mode']:.2f} |"

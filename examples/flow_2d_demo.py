@@ -98,6 +98,7 @@ VARIANTS = {
     "curved, lambda=0": dict(schedule="curved", curvature_weight=0.0),
     "curved + reg": dict(schedule="curved"),  # lambda from --curvature-weight
     "mean velocity (MeanFlow)": dict(schedule="linear", curvature_weight=0.0, objective="mean_velocity"),
+    "shortcut": dict(schedule="linear", curvature_weight=0.0, objective="shortcut"),
 }
 # Evaluated on the trained "linear RF" heads with a time grid fitted to each NFE (``time_grid.py``).
 FITTED = "linear RF, grid fitted to NFE"
@@ -241,6 +242,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--width", type=int, default=64, help="U-Net width (one level)")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS), help="default: all")
     p.add_argument("--curvature-weight", type=float, default=1.0, help="lambda of the regularised variant")
     p.add_argument("--max-warp", type=float, default=0.3, help="schedule bound |g(t) - t| < max_warp")
     p.add_argument("--eval-samples", type=int, default=8000)
@@ -260,6 +262,8 @@ def main(argv: list[str] | None = None) -> dict:
     last_heads: dict[str, CurveFlowHead] = {}
     fitted: list[dict] = []
     for name, variant in VARIANTS.items():
+        if name not in args.variants:
+            continue
         per_seed = []
         for seed in range(args.seeds):
             head, losses = train_head(variant, seed=seed, args=args)

@@ -19,6 +19,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot_curveflow.constants import ACTION, OBS_POINTS, OBS_STATE
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
 from lerobot_curveflow.flow.head import OBJECTIVES
+from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
@@ -128,6 +129,10 @@ class CurveFlowConfig(PreTrainedConfig):
         time_scale: t in [0, 1] is multiplied by this before the U-Net's sinusoidal features (100: DP's
             integer-like timesteps; a smaller value makes the network smoother in t, which the mean-velocity
             head differentiates).
+        inference_dtype: "float32" (default) or "bfloat16": the sampler's solver steps run a cached bfloat16
+            copy of the U-Net with its convolutions as matrix products (``flow/lowp.py``; on CPUs with
+            bfloat16 GEMMs this cut the full-size chunk 1.6-1.8x, and is slower at the main job's small widths:
+            results/README.md); FiLM terms and the ODE state stay float32, training is unaffected.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
@@ -218,6 +223,7 @@ class CurveFlowConfig(PreTrainedConfig):
     head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow) | "shortcut"
     mean_fraction: float = 0.25
     shortcut_levels: int = 7
+    inference_dtype: str = "float32"  # "float32" | "bfloat16" (the sampler's U-Net steps; flow/lowp.py)
     loss_power: float = 0.0
     time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -254,6 +260,7 @@ class CurveFlowConfig(PreTrainedConfig):
             "time_sampling": TIME_SAMPLINGS,
             "hold_action": HOLD_ACTIONS,
             "head_objective": OBJECTIVES,
+            "inference_dtype": tuple(INFERENCE_DTYPES),
             "solver": tuple(EVALUATIONS_PER_STEP),
         }
         for name, allowed in choices.items():

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regulariser
+from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES, low_precision_copy
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
@@ -53,6 +54,8 @@ class CurveFlowHead(nn.Module):
         mean_fraction: share of each batch trained on r < t with the mean-velocity or shortcut objective (the
             rest has r = t, which is eq. 24).
         shortcut_levels: jump lengths 2^-k, k = 0 .. shortcut_levels - 1, of the shortcut objective.
+        inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
+            U-Net (``lowp.py``; FiLM terms and the ODE state stay float32). Training is unaffected.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -81,6 +84,7 @@ class CurveFlowHead(nn.Module):
         mean_fraction: float = 0.25,
         loss_power: float = 0.0,
         shortcut_levels: int = 7,
+        inference_dtype: str = "float32",
         **schedule_options,
     ):
         super().__init__()
@@ -102,6 +106,12 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
         if not isinstance(shortcut_levels, int) or shortcut_levels < 1:
             raise ValueError(f"shortcut_levels must be an int >= 1, got {shortcut_levels!r}")
+        if inference_dtype not in INFERENCE_DTYPES:
+            raise ValueError(
+                f"unknown inference_dtype {inference_dtype!r}; expected one of {tuple(INFERENCE_DTYPES)}"
+            )
+        self.inference_dtype = inference_dtype
+        self._lowp_cache: tuple[tuple, nn.Module] | None = None
         self.objective = objective
         self.mean_fraction = float(mean_fraction)
         self.shortcut_levels = shortcut_levels
@@ -163,6 +173,7 @@ class CurveFlowHead(nn.Module):
             mean_fraction=config.mean_fraction,
             loss_power=config.loss_power,
             shortcut_levels=config.shortcut_levels,
+            inference_dtype=config.inference_dtype,
             time_scale=config.time_scale,
             degree=config.schedule_degree,
             max_warp=config.schedule_max_warp,
@@ -277,6 +288,18 @@ class CurveFlowHead(nn.Module):
         return weighted + curv, {"flow_loss": flow, "curvature_loss": curv}
 
     # ---- sampling -----------------------------------------------------------------------------------
+    def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
+        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself, or
+        (inference_dtype "bfloat16") its low-precision copy, rebuilt whenever a weight changed (EMA update,
+        load, device move: each changes a parameter's version or storage)."""
+        dtype = INFERENCE_DTYPES[self.inference_dtype]
+        if dtype == torch.float32:
+            return self.unet, next(self.unet.parameters()).dtype
+        key = tuple((p.data_ptr(), p._version, p.dtype) for p in self.unet.parameters())
+        if self._lowp_cache is None or self._lowp_cache[0] != key:
+            self._lowp_cache = (key, low_precision_copy(self.unet, dtype))
+        return self._lowp_cache[1], dtype
+
     @torch.no_grad()
     def sample(
         self,
@@ -316,11 +339,12 @@ class CurveFlowHead(nn.Module):
         if self.objective in JUMP_OBJECTIVES:
             return self._sample_jumps(cond, noise, num_steps, return_trajectory, grid)
         times = evaluation_times(num_steps, method, grid=grid)
+        net, dtype = self._solver_network()
         film = self.unet.precompute_film(cond, torch.tensor(times, dtype=cond.dtype, device=cond.device))
-        lookup = {t: f for t, f in zip(times, film, strict=True)}
+        lookup = {t: [f.to(dtype) for f in fs] for t, fs in zip(times, film, strict=True)}
 
         def velocity(z: Tensor, t: float) -> Tensor:
-            return self.unet.forward_with_film(z, lookup[t])
+            return net.forward_with_film(z.to(dtype), lookup[t]).to(z.dtype)
 
         return integrate(
             velocity,
@@ -340,10 +364,12 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
         bounds = step_bounds(num_steps, 1.0, 0.0, grid)
         grid = torch.tensor([b[0] for b in bounds] + [0.0], dtype=cond.dtype, device=cond.device)
+        net, dtype = self._solver_network()
         film = self.unet.precompute_film(cond, grid[:-1], grid[:-1] - grid[1:])
         z = noise
         states = [z]
         for k in range(num_steps):
-            z = z - (grid[k] - grid[k + 1]) * self.unet.forward_with_film(z, film[k])
+            u = net.forward_with_film(z.to(dtype), [f.to(dtype) for f in film[k]]).to(z.dtype)
+            z = z - (grid[k] - grid[k + 1]) * u
             states.append(z)
         return (z, torch.stack(states)) if return_trajectory else z

@@ -147,6 +147,7 @@ def test_every_field_is_documented_under_args():
         ("flow_schedule", ("curved", "linear")),
         ("solver", ("euler", "midpoint", "heun", "rk4")),
         ("head_objective", ("velocity", "mean_velocity", "shortcut")),
+        ("inference_dtype", ("float32", "bfloat16")),
         ("hold_action", ("auto", "zero", "pose")),
         ("encoder_type", ("equivariant", "dp3")),
         ("canonical_group", ("se3", "so2")),

@@ -1,0 +1,96 @@
+"""A bfloat16 copy of the U-Net for sampling on CPUs (``--policy.inference_dtype=bfloat16``).
+
+At B = 1 the U-Net's solver step is bound by reading its weights (the full-size 256-512-1024 U-Net holds
+67 M parameters: 268 MB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's CPU
+bfloat16 convolution re-packs the weights on every call and measured no faster than float32; one matrix
+product over the unfolded windows (oneDNN's bfloat16 GEMM, AMX where the CPU has it) is. So the copy holds
+each convolution's weight once, reshaped for that product (``MatmulConv1d``, ``MatmulConvTranspose1d``),
+and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms and the ODE state stay in
+float32 (``CurveFlowHead.sample``). Numbers: results/README.md, chunk latency.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+INFERENCE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def _check_plain(conv: nn.Conv1d | nn.ConvTranspose1d) -> None:
+    if (
+        conv.groups != 1
+        or conv.dilation != (1,)
+        or conv.padding_mode != "zeros"
+        or isinstance(conv.padding, str)
+    ):
+        raise ValueError(
+            f"only groups=1, dilation=1, zero numeric padding convolutions are supported, got {conv}"
+        )
+
+
+class MatmulConv1d(nn.Module):
+    """``nn.Conv1d`` as one product over unfolded windows; (B, C_in, L) -> (B, C_out, L_out), same numbers."""
+
+    def __init__(self, conv: nn.Conv1d, *, dtype: torch.dtype):
+        super().__init__()
+        _check_plain(conv)
+        c_out, c_in, k = conv.weight.shape
+        self.kernel_size, self.stride, self.padding = k, conv.stride[0], conv.padding[0]
+        # column j * C_in + c of the weight multiplies input channel c at window offset j
+        weight = conv.weight.detach().permute(0, 2, 1).reshape(c_out, k * c_in)
+        self.register_buffer("weight", weight.to(dtype).contiguous())
+        bias = None if conv.bias is None else conv.bias.detach().to(dtype)
+        self.register_buffer("bias", bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = F.pad(x, (self.padding, self.padding))
+        cols = x.unfold(2, self.kernel_size, self.stride)  # (B, C_in, L_out, k)
+        batch, length = cols.shape[0], cols.shape[2]
+        cols = cols.permute(0, 2, 3, 1).reshape(batch * length, -1)  # (B L_out, k C_in), one 2-D product
+        return F.linear(cols, self.weight, self.bias).reshape(batch, length, -1).transpose(1, 2)
+
+
+class MatmulConvTranspose1d(nn.Module):
+    """``nn.ConvTranspose1d`` as one product and an overlap-add (``F.fold``); (B, C_in, L) -> (B, C_out, L_out)."""
+
+    def __init__(self, conv: nn.ConvTranspose1d, *, dtype: torch.dtype):
+        super().__init__()
+        _check_plain(conv)
+        if conv.output_padding != (0,):
+            raise ValueError(f"output_padding is not supported, got {conv}")
+        c_in, c_out, k = conv.weight.shape
+        self.out_channels, self.kernel_size = c_out, k
+        self.stride, self.padding = conv.stride[0], conv.padding[0]
+        # row o * k + j: input channel c's contribution to output channel o at offset j of its window
+        self.register_buffer(
+            "weight", conv.weight.detach().reshape(c_in, c_out * k).t().to(dtype).contiguous()
+        )
+        bias = None if conv.bias is None else conv.bias.detach().to(dtype)
+        self.register_buffer("bias", bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        length = x.shape[-1]
+        full = (length - 1) * self.stride + self.kernel_size
+        batch = x.shape[0]
+        # a 2-D product: a transposed 3-D input would go through bmm, which copies the weight per call
+        cols = F.linear(x.transpose(1, 2).reshape(batch * length, -1), self.weight)  # (B L, C_out k)
+        cols = cols.reshape(batch, length, -1).transpose(1, 2)  # (B, C_out * k, L)
+        out = F.fold(cols, output_size=(1, full), kernel_size=(1, self.kernel_size), stride=(1, self.stride))
+        out = out[:, :, 0, self.padding : full - self.padding]
+        return out if self.bias is None else out + self.bias[:, None]
+
+
+def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """A frozen copy of ``module`` in ``dtype`` with every Conv1d / ConvTranspose1d as a matrix product."""
+    out = copy.deepcopy(module).requires_grad_(False).eval()
+    for parent in list(out.modules()):
+        for attr, sub in list(parent.named_children()):
+            if isinstance(sub, nn.ConvTranspose1d):
+                setattr(parent, attr, MatmulConvTranspose1d(sub, dtype=dtype))
+            elif isinstance(sub, nn.Conv1d):
+                setattr(parent, attr, MatmulConv1d(sub, dtype=dtype))
+    return out.to(dtype)

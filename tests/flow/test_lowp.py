@@ -1,0 +1,89 @@
+"""The bfloat16 sampling copy of the U-Net: convolutions as matrix products, the cache, the head option."""
+
+import pytest
+import torch
+from torch import nn
+
+from lerobot_curveflow.flow.head import CurveFlowHead
+from lerobot_curveflow.flow.lowp import MatmulConv1d, MatmulConvTranspose1d, low_precision_copy
+from lerobot_curveflow.flow.unet import ConditionalUnet1d
+
+SMALL = dict(
+    action_dim=3, horizon=8, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16
+)
+
+
+@pytest.mark.parametrize(
+    ("c_in", "c_out", "k", "stride", "padding", "length", "bias"),
+    [(6, 5, 5, 1, 2, 8, True), (6, 6, 3, 2, 1, 8, True), (6, 4, 1, 1, 0, 7, True), (3, 4, 3, 2, 1, 5, False)],
+)
+def test_the_matrix_product_is_the_convolution(c_in, c_out, k, stride, padding, length, bias):
+    torch.manual_seed(0)
+    conv = nn.Conv1d(c_in, c_out, k, stride=stride, padding=padding, bias=bias).double()
+    x = torch.randn(3, c_in, length, dtype=torch.float64)
+    torch.testing.assert_close(MatmulConv1d(conv, dtype=torch.float64)(x), conv(x), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("k", "stride", "padding", "bias"), [(4, 2, 1, True), (3, 1, 1, True), (5, 3, 0, False)]
+)
+def test_the_product_and_overlap_add_is_the_transposed_convolution(k, stride, padding, bias):
+    torch.manual_seed(0)
+    conv = nn.ConvTranspose1d(6, 5, k, stride=stride, padding=padding, bias=bias).double()
+    x = torch.randn(2, 6, 4, dtype=torch.float64)
+    out = MatmulConvTranspose1d(conv, dtype=torch.float64)(x)
+    assert out.shape == conv(x).shape
+    torch.testing.assert_close(out, conv(x), rtol=1e-12, atol=1e-12)
+
+
+def test_unsupported_convolutions_are_refused_by_name():
+    with pytest.raises(ValueError, match="groups=1"):
+        MatmulConv1d(nn.Conv1d(4, 4, 3, groups=2), dtype=torch.float32)
+    with pytest.raises(ValueError, match="output_padding"):
+        MatmulConvTranspose1d(nn.ConvTranspose1d(4, 4, 3, stride=2, output_padding=1), dtype=torch.float32)
+
+
+def test_a_float64_copy_is_the_unet_and_a_bfloat16_copy_is_close():
+    torch.manual_seed(0)
+    unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4,
+                             time_embed_dim=16).double()  # fmt: skip
+    z, c = torch.randn(2, 8, 3, dtype=torch.float64), torch.randn(2, 5, dtype=torch.float64)
+    film = unet.film(torch.tensor([0.3, 0.9], dtype=torch.float64), c)
+    with torch.no_grad():
+        ref = unet.forward_with_film(z, film)
+        same = low_precision_copy(unet, torch.float64)
+        torch.testing.assert_close(same.forward_with_film(z, film), ref, rtol=1e-12, atol=1e-12)
+        low = low_precision_copy(unet, torch.bfloat16)
+        out = low.forward_with_film(z.bfloat16(), [f.bfloat16() for f in film]).double()
+    assert all(p.dtype == torch.bfloat16 for p in low.state_dict().values())
+    assert not any(isinstance(m, nn.Conv1d | nn.ConvTranspose1d) for m in low.modules())
+    rel = ((out - ref).norm() / ref.norm()).item()
+    assert 0 < rel < 0.05  # bfloat16 (8 mantissa bits) is not float64, and not far from it
+
+
+@pytest.mark.parametrize("objective", ["velocity", "shortcut"])
+def test_bfloat16_sampling_is_close_deterministic_and_follows_weight_changes(objective):
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective=objective, inference_dtype="bfloat16")
+    torch.manual_seed(0)
+    ref = CurveFlowHead(**SMALL, objective=objective)
+    c, noise = torch.randn(4, 5), torch.randn(4, 8, 3)
+    for steps in (1, 4):
+        low, full = head.sample(c, num_steps=steps, noise=noise), ref.sample(c, num_steps=steps, noise=noise)
+        assert low.dtype == torch.float32 and torch.equal(head.sample(c, num_steps=steps, noise=noise), low)
+        assert 0 < ((low - full).norm() / full.norm()).item() < 0.05
+    assert not any("lowp" in k for k in head.state_dict())  # the copy is not saved
+    copy_before = head._solver_network()[0]
+    assert head._solver_network()[0] is copy_before  # cached while the weights stay
+    with torch.no_grad():  # an in-place update (as the EMA's lerp_ or load_state_dict's copy_) rebuilds it
+        for p, q in zip(head.unet.parameters(), ref.unet.parameters(), strict=True):
+            p.mul_(0.5)
+            q.mul_(0.5)
+    assert head._solver_network()[0] is not copy_before
+    low, full = head.sample(c, num_steps=1, noise=noise), ref.sample(c, num_steps=1, noise=noise)
+    assert ((low - full).norm() / full.norm()).item() < 0.05
+
+
+def test_an_unknown_inference_dtype_raises():
+    with pytest.raises(ValueError, match="inference_dtype"):
+        CurveFlowHead(**SMALL, inference_dtype="float16")
