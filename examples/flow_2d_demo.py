@@ -1,5 +1,7 @@
 """2-D demonstration: linear rectified flow vs curvature-guided flow with and without eq. 23, the linear
-heads sampled on a time grid fitted to each NFE (``time_grid.py``), and the one-step mean-velocity head.
+heads sampled on a time grid fitted to each NFE (``time_grid.py``), and the one-step heads (mean velocity,
+shortcut; ``--variants`` picks variants). The shortcut head is trained on jumps 1, 1/2, ..., 2^-(levels-1):
+its NFE-10 row takes jumps of 1/10, between trained lengths (the network interpolates in h).
 
 Target: a label-conditioned mixture of isotropic Gaussians on a ring (label 0: 8 modes on radius 1.5,
 label 1: 3 modes on radius 1.0), std 0.1, so modes are separated by low-density gaps and the density is
@@ -242,7 +244,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--width", type=int, default=64, help="U-Net width (one level)")
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS), help="default: all")
+    p.add_argument(
+        "--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS), help="default: all"
+    )
     p.add_argument("--curvature-weight", type=float, default=1.0, help="lambda of the regularised variant")
     p.add_argument("--max-warp", type=float, default=0.3, help="schedule bound |g(t) - t| < max_warp")
     p.add_argument("--eval-samples", type=int, default=8000)

@@ -10,6 +10,7 @@ Every ablation of the paper is a field of this one config, so it is a flag of th
 Where the defaults depart from the paper, and why: README, "Where this departs from the paper".
 """
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -27,6 +28,8 @@ from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES, FRAME_NETWORKS
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 from lerobot_curveflow.optim import FusedAdamWConfig
+
+MAX_SHORTCUT_LEVELS = 16
 
 __all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
 
@@ -131,8 +134,9 @@ class CurveFlowConfig(PreTrainedConfig):
             head differentiates).
         inference_dtype: "float32" (default) or "bfloat16": the sampler's solver steps run a cached bfloat16
             copy of the U-Net with its convolutions as matrix products (``flow/lowp.py``; on CPUs with
-            bfloat16 GEMMs this cut the full-size chunk 1.6-1.8x, and is slower at the main job's small widths:
-            results/README.md); FiLM terms and the ODE state stay float32, training is unaffected.
+            bfloat16 GEMMs it cut the full-size chunk 1.6-1.8x, and is slower at the main job's widths:
+            results/README.md). FiLM terms are computed in float32 and rounded to bfloat16; the ODE state
+            stays float32; training is unaffected.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
@@ -270,8 +274,22 @@ class CurveFlowConfig(PreTrainedConfig):
             self._check_time_grid()
         if self.schedule_degree < 2:
             raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
-        if self.shortcut_levels < 1:
-            raise ValueError(f"`shortcut_levels` must be >= 1, got {self.shortcut_levels}.")
+        if not isinstance(self.shortcut_levels, int) or not 1 <= self.shortcut_levels <= MAX_SHORTCUT_LEVELS:
+            raise ValueError(
+                f"`shortcut_levels` must be an int in [1, {MAX_SHORTCUT_LEVELS}] (shorter jumps vanish in "
+                f"float32 next to t), got {self.shortcut_levels!r}."
+            )
+        k = self.num_inference_steps
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"`num_inference_steps` must be an int >= 1, got {k!r}.")
+        if self.head_objective == "shortcut" and (k & (k - 1) or k > 2 ** (self.shortcut_levels - 1)):
+            logging.warning(
+                "head_objective='shortcut' is trained on jumps 1, 1/2, ..., 2^-%d; num_inference_steps=%d "
+                "samples jumps between or below those (set 1, 2, 4, ... <= %d).",
+                self.shortcut_levels - 1,
+                k,
+                2 ** (self.shortcut_levels - 1),
+            )
         if not self.loss_power >= 0.0:
             raise ValueError(f"`loss_power` must be >= 0, got {self.loss_power}.")
         if not self.time_scale > 0.0:

@@ -55,7 +55,8 @@ class CurveFlowHead(nn.Module):
             rest has r = t, which is eq. 24).
         shortcut_levels: jump lengths 2^-k, k = 0 .. shortcut_levels - 1, of the shortcut objective.
         inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
-            U-Net (``lowp.py``; FiLM terms and the ODE state stay float32). Training is unaffected.
+            U-Net (``lowp.py``; FiLM terms are computed in float32 and rounded, the ODE state stays float32).
+            Training is unaffected.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -287,15 +288,42 @@ class CurveFlowHead(nn.Module):
             flow, weighted = flow.mean(), weighted.mean()
         return weighted + curv, {"flow_loss": flow, "curvature_loss": curv}
 
+    # ---- the low-precision copy's lifetime ----------------------------------------------------------
+    def clear_inference_cache(self) -> None:
+        """Drop the bfloat16 copy of the U-Net; the next ``sample`` rebuilds it from the current weights."""
+        self._lowp_cache = None
+
+    def train(self, mode: bool = True) -> CurveFlowHead:
+        self.clear_inference_cache()
+        return super().train(mode)
+
+    def _apply(self, fn, recurse: bool = True):  # .to(), .cuda(), .double(), ...
+        self.clear_inference_cache()
+        return super()._apply(fn, recurse)
+
+    def __getstate__(self) -> dict:  # deepcopy / pickle carry the weights, not the derived copy
+        state = self.__dict__.copy()
+        state["_lowp_cache"] = None
+        return state
+
     # ---- sampling -----------------------------------------------------------------------------------
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
-        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself, or
-        (inference_dtype "bfloat16") its low-precision copy, rebuilt whenever a weight changed (EMA update,
-        load, device move: each changes a parameter's version or storage)."""
+        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
+        own dtype ("float32": whatever the weights are, float64 after ``.double()``), or its bfloat16 copy.
+
+        The copy is rebuilt when a weight changed: an in-place update (the EMA's ``lerp_``,
+        ``load_state_dict``'s ``copy_``) bumps the parameter's version, a device or dtype move
+        (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write through ``p.data`` does neither:
+        call ``clear_inference_cache()`` after one.
+        """
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
             return self.unet, next(self.unet.parameters()).dtype
-        key = tuple((p.data_ptr(), p._version, p.dtype) for p in self.unet.parameters())
+        # Inference tensors (weights made under torch.inference_mode) have no version counter.
+        key = tuple(
+            (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
+            for p in self.unet.parameters()
+        )
         if self._lowp_cache is None or self._lowp_cache[0] != key:
             self._lowp_cache = (key, low_precision_copy(self.unet, dtype))
         return self._lowp_cache[1], dtype

@@ -1,12 +1,13 @@
 """A bfloat16 copy of the U-Net for sampling on CPUs (``--policy.inference_dtype=bfloat16``).
 
 At B = 1 the U-Net's solver step is bound by reading its weights (the full-size 256-512-1024 U-Net holds
-67 M parameters: 268 MB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's CPU
-bfloat16 convolution re-packs the weights on every call and measured no faster than float32; one matrix
+about 70 M parameters, ~0.27 GB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's
+CPU bfloat16 convolution re-packs the weights on every call and measured no faster than float32; one matrix
 product over the unfolded windows (oneDNN's bfloat16 GEMM, AMX where the CPU has it) is. So the copy holds
 each convolution's weight once, reshaped for that product (``MatmulConv1d``, ``MatmulConvTranspose1d``),
-and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms and the ODE state stay in
-float32 (``CurveFlowHead.sample``). Numbers: results/README.md, chunk latency.
+and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms are computed in float32
+and rounded to bfloat16, the ODE state stays in float32 (``CurveFlowHead.sample``). Numbers:
+results/README.md, chunk latency.
 """
 
 from __future__ import annotations
@@ -86,6 +87,15 @@ class MatmulConvTranspose1d(nn.Module):
 
 def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     """A frozen copy of ``module`` in ``dtype`` with every Conv1d / ConvTranspose1d as a matrix product."""
+    for sub in module.modules():
+        # a deep copy keeps instance attributes: a forward replaced by a function (e.g. a torch.compile'd
+        # bound method) would run the original float32 weights on bfloat16 inputs
+        shadowed = [name for name, v in vars(sub).items() if callable(v) and hasattr(type(sub), name)]
+        if shadowed:
+            raise ValueError(
+                f"{type(sub).__name__} has methods replaced on the instance ({shadowed}); make the "
+                "low-precision copy from the plain module"
+            )
     out = copy.deepcopy(module).requires_grad_(False).eval()
     for parent in list(out.modules()):
         for attr, sub in list(parent.named_children()):

@@ -13,7 +13,9 @@ no Jacobian. The right side, under no gradient, is the regression target of the 
 powers of two h = 2^-k, k = 0 .. levels - 1 (one and two steps are levels 0 and 1); the shortest level
 bootstraps from two Euler steps of the instantaneous velocity (interval 0), which the rest of each batch
 learns with eq. 24 exactly as the velocity head does: the learnable schedule and the curvature regulariser
-(eq. 23) compose unchanged, and the target is a property of the learned ODE, not of the schedule.
+(eq. 23) compose unchanged, and the target is a property of the learned ODE, not of the schedule. The
+prediction on jump rows is made at z_t of the learnable path, so their error reaches the schedule as the
+eq.-24 rows' does (z_t was not detached there; the difference was not measured).
 """
 
 from __future__ import annotations

@@ -1,5 +1,8 @@
 """The bfloat16 sampling copy of the U-Net: convolutions as matrix products, the cache, the head option."""
 
+import copy
+import pickle
+
 import pytest
 import torch
 from torch import nn
@@ -72,7 +75,7 @@ def test_bfloat16_sampling_is_close_deterministic_and_follows_weight_changes(obj
         low, full = head.sample(c, num_steps=steps, noise=noise), ref.sample(c, num_steps=steps, noise=noise)
         assert low.dtype == torch.float32 and torch.equal(head.sample(c, num_steps=steps, noise=noise), low)
         assert 0 < ((low - full).norm() / full.norm()).item() < 0.05
-    assert not any("lowp" in k for k in head.state_dict())  # the copy is not saved
+    assert head.state_dict().keys() == ref.state_dict().keys()  # the copy is not saved
     copy_before = head._solver_network()[0]
     assert head._solver_network()[0] is copy_before  # cached while the weights stay
     with torch.no_grad():  # an in-place update (as the EMA's lerp_ or load_state_dict's copy_) rebuilds it
@@ -87,3 +90,50 @@ def test_bfloat16_sampling_is_close_deterministic_and_follows_weight_changes(obj
 def test_an_unknown_inference_dtype_raises():
     with pytest.raises(ValueError, match="inference_dtype"):
         CurveFlowHead(**SMALL, inference_dtype="float16")
+
+
+def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_pickled():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
+    other = CurveFlowHead(**SMALL)  # other weights
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    head.sample(c, num_steps=1, noise=noise)
+    built = head._solver_network()[0]
+    head.load_state_dict(other.state_dict())  # copy_ bumps every version
+    assert head._solver_network()[0] is not built
+    low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
+    assert ((low - full).norm() / full.norm()).item() < 0.05
+    for switch in (lambda: head.double().float(), lambda: head.train(), lambda: head.eval()):
+        built = head._solver_network()[0]
+        switch()
+        assert head._solver_network()[0] is not built
+    built = head._solver_network()[0]
+    with torch.no_grad():  # a write through .data bumps no version: clear_inference_cache() is the way
+        for p in head.unet.parameters():
+            p.data.mul_(0.5)
+    assert head._solver_network()[0] is built
+    head.clear_inference_cache()
+    with torch.no_grad():
+        for p in other.unet.parameters():
+            p.mul_(0.5)
+    low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
+    assert ((low - full).norm() / full.norm()).item() < 0.05
+    assert head._lowp_cache is not None
+    assert copy.deepcopy(head)._lowp_cache is None
+    assert pickle.loads(pickle.dumps(head))._lowp_cache is None
+
+
+def test_a_head_built_under_inference_mode_samples_in_bfloat16():
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
+        out = head.sample(torch.randn(2, 5), num_steps=2, noise=torch.randn(2, 8, 3))
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+
+
+def test_a_module_with_a_replaced_method_is_refused_by_name():
+    unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4,
+                             time_embed_dim=16)  # fmt: skip
+    unet.forward_with_film = lambda z, film: z  # as torch.compile(unet.forward_with_film) would be bound
+    with pytest.raises(ValueError, match="forward_with_film"):
+        low_precision_copy(unet, torch.bfloat16)

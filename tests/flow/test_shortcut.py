@@ -9,14 +9,25 @@ from lerobot_curveflow.flow.shortcut import sample_jump, shortcut_target
 SMALL = dict(
     action_dim=3, horizon=8, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16
 )
-K = 1.7  # dz/dt = K z, so z(s) = z_t exp(K (s - t)) and the jump of length h from t is z_t exp(-K h)
+K, W = 1.7, -0.9  # dz/dt = (K + W t) z: z(s) = z_t exp(G(s) - G(t)), G(t) = K t + W t^2 / 2
+
+
+def rate(t):
+    return K + W * t
+
+
+def grow(t):
+    return K * t + W * t**2 / 2
 
 
 def u_exact(z, t, h):
-    """The exact average velocity of dz/dt = K z over [t - h, t] (K z at h = 0); z (B, ...), t, h (B,)."""
-    gap = h.reshape(-1, *([1] * (z.ndim - 1)))
+    """The exact average velocity of dz/dt = (K + W t) z over [t - h, t] ((K + W t) z at h = 0); z (B, ...),
+    t, h (B,). It depends on t, so a half jump started at the wrong time misses it."""
+    shape = (-1, *([1] * (z.ndim - 1)))
+    gap, t = h.reshape(shape), t.reshape(shape)
     safe = torch.where(gap > 0, gap, torch.ones_like(gap))
-    return torch.where(gap > 0, z * (1 - torch.exp(-K * gap)) / safe, K * z)
+    whole = z * (1 - torch.exp(grow(t - gap) - grow(t))) / safe
+    return torch.where(gap > 0, whole, rate(t) * z)
 
 
 def test_two_half_jumps_of_the_exact_average_velocity_are_the_whole_jump():
@@ -27,7 +38,8 @@ def test_two_half_jumps_of_the_exact_average_velocity_are_the_whole_jump():
     torch.testing.assert_close(target, u_exact(z, t, h), rtol=1e-13, atol=1e-13)
     # and the one jump lands on the trajectory
     end = z - h.reshape(-1, 1, 1) * target
-    torch.testing.assert_close(end, z * torch.exp(-K * h).reshape(-1, 1, 1), rtol=1e-13, atol=1e-13)
+    landed = z * torch.exp(grow(t - h) - grow(t)).reshape(-1, 1, 1)
+    torch.testing.assert_close(end, landed, rtol=1e-13, atol=1e-13)
 
 
 def test_the_shortest_jumps_bootstrap_from_two_euler_steps_of_the_velocity():
@@ -35,8 +47,9 @@ def test_the_shortest_jumps_bootstrap_from_two_euler_steps_of_the_velocity():
     h = torch.tensor([0.25, 1 / 64, 1 / 64], dtype=torch.float64)
     t = torch.tensor([0.9, 0.5, 1.0], dtype=torch.float64)
     target = shortcut_target(u_exact, z, t, h, min_jump=1 / 64)
-    step = (h / 2).reshape(-1, 1, 1)
-    euler = (K * z + K * (z - step * K * z)) / 2  # v(z_t) and v(z_m) with z_m one Euler half-step on
+    step, t_ = (h / 2).reshape(-1, 1, 1), t.reshape(-1, 1, 1)
+    z_m = z - step * rate(t_) * z  # one Euler half step from t
+    euler = (rate(t_) * z + rate(t_ - step) * z_m) / 2  # v(z_t, t) and v(z_m, t - h/2)
     torch.testing.assert_close(target[1:], euler[1:], rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(target[:1], u_exact(z, t, h)[:1], rtol=1e-13, atol=1e-13)
     assert not torch.allclose(target[1:], u_exact(z, t, h)[1:], rtol=1e-12, atol=0)  # Euler is not exact
@@ -137,6 +150,17 @@ def test_one_step_shortcut_sampling_is_the_whole_jump_and_deterministic_given_th
     torch.testing.assert_close(x, expected, rtol=1e-6, atol=1e-6)
     assert torch.equal(head.sample(c, num_steps=1, noise=noise), x)
     assert not torch.equal(head.sample(c, num_steps=1, noise=torch.randn(3, 8, 3)), x)
+
+
+def test_multi_step_shortcut_sampling_chains_jumps_of_one_over_k():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective="shortcut", schedule="linear")
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    z = noise
+    with torch.no_grad():
+        for t in (1.0, 0.75, 0.5, 0.25):  # four jumps of 1/4 from noise (t = 1) to data (t = 0)
+            z = z - 0.25 * head.unet(z, torch.full((2,), t), c, torch.full((2,), 0.25))
+    torch.testing.assert_close(head.sample(c, num_steps=4, noise=noise), z, rtol=1e-6, atol=1e-6)
 
 
 def test_bad_shortcut_levels_raise():

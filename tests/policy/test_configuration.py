@@ -65,11 +65,26 @@ def test_defaults_follow_the_paper_where_it_is_specific():
         ({"canonical_origin": "gripper"}, "canonical_origin"),
         ({"canonical_network": "pointnet++"}, "canonical_network"),
         ({"encoder_type": "pointnet"}, "encoder_type"),
+        ({"shortcut_levels": 2.5}, "`shortcut_levels` must be an int"),
+        ({"shortcut_levels": 17}, r"`shortcut_levels` must be an int in \[1, 16\]"),
+        ({"num_inference_steps": 0}, "`num_inference_steps` must be an int >= 1"),
     ],
 )
 def test_bad_values_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         CurveFlowConfig(device="cpu", **kwargs)
+
+
+def test_a_shortcut_head_sampled_off_its_trained_jumps_warns(caplog):
+    with caplog.at_level("WARNING"):
+        CurveFlowConfig(device="cpu", head_objective="shortcut", num_inference_steps=4, shortcut_levels=3)
+        CurveFlowConfig(device="cpu", head_objective="velocity", num_inference_steps=10)
+    assert not caplog.records
+    for steps, levels in ((10, 7), (8, 3)):  # between trained jumps; shorter than the shortest
+        caplog.clear()
+        with caplog.at_level("WARNING"):
+            CurveFlowConfig(device="cpu", head_objective="shortcut", num_inference_steps=steps, shortcut_levels=levels)
+        assert any(f"num_inference_steps={steps}" in r.getMessage() for r in caplog.records)
 
 
 def test_validate_features_names_what_is_missing_and_found():

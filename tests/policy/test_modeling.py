@@ -306,6 +306,20 @@ def test_save_load_is_bit_exact(tmp_path, objective):
     assert torch.equal(out, out2)
 
 
+def test_bfloat16_sampling_round_trips_and_stays_close_to_float32(tmp_path):
+    policy = CurveFlowPolicy(make_config(use_ema=True, inference_dtype="bfloat16")).eval()
+    policy.save_pretrained(tmp_path)
+    loaded = CurveFlowPolicy.from_pretrained(tmp_path)
+    assert loaded.config.inference_dtype == "bfloat16"
+    reference = CurveFlowPolicy.from_pretrained(tmp_path, config=make_config(use_ema=True)).eval()
+    assert reference.config.inference_dtype == "float32"
+    batch = make_batch()
+    low = loaded.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    full = reference.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    assert low.dtype == full.dtype == torch.float32
+    assert 0 < ((low - full).norm() / full.norm()).item() < 0.05
+
+
 @pytest.mark.parametrize(
     ("mutate", "message"),
     [
