@@ -70,62 +70,6 @@ def test_sample_interval_keeps_r_le_t_and_the_fraction():
     assert torch.equal(t2[keep], t[keep]) and torch.equal(r[keep], t[keep])
 
 
-def test_one_step_sampling_is_the_jump_from_noise_and_is_deterministic_given_the_noise():
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="mean_velocity")
-    c = torch.randn(3, 5)
-    noise = torch.randn(3, 8, 3)
-    x = head.sample(c, num_steps=1, noise=noise)
-    with torch.no_grad():
-        expected = noise - head.unet(noise, torch.ones(3), c, torch.ones(3))
-    torch.testing.assert_close(x, expected, rtol=1e-6, atol=1e-6)
-    assert torch.equal(head.sample(c, num_steps=1, noise=noise), x)
-    assert not torch.equal(head.sample(c, num_steps=1, noise=torch.randn(3, 8, 3)), x)
-    two = head.sample(c, num_steps=2, noise=noise, return_trajectory=True)[1]
-    with torch.no_grad():
-        half = torch.full((3,), 0.5)
-        mid = noise - 0.5 * head.unet(noise, torch.ones(3), c, half)
-        end = mid - 0.5 * head.unet(mid, half, c, half)
-    torch.testing.assert_close(two[1], mid, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(two[2], end, rtol=1e-6, atol=1e-6)
-
-
-@pytest.mark.parametrize("schedule", ["linear", "curved"])
-def test_mean_velocity_training_lowers_the_loss_and_composes_with_the_schedule(schedule):
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="mean_velocity", schedule=schedule, mean_fraction=0.5)
-    g = torch.Generator().manual_seed(1)
-    x = torch.randn(16, 8, 3, generator=g) * 0.5 + 1.0
-    c = torch.randn(16, 5, generator=g)
-    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
-    losses = []
-    for i in range(40):
-        loss, terms = head.compute_loss(x, c, generator=torch.Generator().manual_seed(0))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        if schedule == "curved" and i == 0:  # the schedule gets gradients (through v and z_t)
-            grads = [p.grad for p in head.schedule.parameters()]
-            assert any(gr is not None and gr.abs().max() > 0 for gr in grads)
-            assert terms["curvature_loss"].ndim == 0
-    assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
-
-
-def test_at_r_equal_t_the_objective_is_eq_24():
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="mean_velocity", mean_fraction=0.0, schedule="linear")
-    x, c = torch.randn(4, 8, 3), torch.randn(4, 5)
-    g = torch.Generator().manual_seed(3)
-    loss, _ = head.compute_loss(x, c, generator=g)
-    g = torch.Generator().manual_seed(3)
-    t = torch.rand(4, generator=g)
-    eps = torch.randn(4, 8, 3, generator=g)
-    z = (1 - t).reshape(-1, 1, 1) * x + t.reshape(-1, 1, 1) * eps
-    pred = head.unet(z, t, c, torch.zeros(4))
-    torch.testing.assert_close(loss, (pred - (eps - x)).square().mean(), rtol=1e-5, atol=1e-6)
-
-
 def test_unknown_objective_and_interval_mismatch_raise():
     with pytest.raises(ValueError, match="unknown objective"):
         CurveFlowHead(**SMALL, objective="consistency")

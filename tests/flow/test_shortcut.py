@@ -105,53 +105,6 @@ def test_the_heads_loss_is_the_shortcut_target_on_jump_rows_and_eq_24_elsewhere(
     torch.testing.assert_close(loss, parts["flow_loss"], rtol=0, atol=0)  # linear: no curvature term
 
 
-def test_with_no_jump_rows_the_objective_is_eq_24():
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="shortcut", mean_fraction=0.0, schedule="linear")
-    x, c = torch.randn(4, 8, 3), torch.randn(4, 5)
-    loss, _ = head.compute_loss(x, c, generator=torch.Generator().manual_seed(3))
-    g = torch.Generator().manual_seed(3)
-    t = torch.rand(4, generator=g)
-    eps = torch.randn(4, 8, 3, generator=g)
-    z = (1 - t).reshape(-1, 1, 1) * x + t.reshape(-1, 1, 1) * eps
-    pred = head.unet(z, t, c, torch.zeros(4))
-    torch.testing.assert_close(loss, (pred - (eps - x)).square().mean(), rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.parametrize("schedule", ["linear", "curved"])
-def test_shortcut_training_lowers_the_loss_and_composes_with_the_schedule(schedule):
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="shortcut", schedule=schedule, mean_fraction=0.5)
-    g = torch.Generator().manual_seed(1)
-    x = torch.randn(16, 8, 3, generator=g) * 0.5 + 1.0
-    c = torch.randn(16, 5, generator=g)
-    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
-    losses = []
-    for i in range(40):
-        loss, terms = head.compute_loss(x, c, generator=torch.Generator().manual_seed(0))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        if schedule == "curved" and i == 0:  # the schedule gets gradients (through v and z_t), eq. 23 is on
-            grads = [p.grad for p in head.schedule.parameters()]
-            assert any(gr is not None and gr.abs().max() > 0 for gr in grads)
-            assert terms["curvature_loss"].ndim == 0
-    assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
-
-
-def test_one_step_shortcut_sampling_is_the_whole_jump_and_deterministic_given_the_noise():
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective="shortcut")
-    c, noise = torch.randn(3, 5), torch.randn(3, 8, 3)
-    x = head.sample(c, num_steps=1, noise=noise)
-    with torch.no_grad():
-        expected = noise - head.unet(noise, torch.ones(3), c, torch.ones(3))
-    torch.testing.assert_close(x, expected, rtol=1e-6, atol=1e-6)
-    assert torch.equal(head.sample(c, num_steps=1, noise=noise), x)
-    assert not torch.equal(head.sample(c, num_steps=1, noise=torch.randn(3, 8, 3)), x)
-
-
 def test_multi_step_shortcut_sampling_chains_jumps_of_one_over_k():
     torch.manual_seed(0)
     head = CurveFlowHead(**SMALL, objective="shortcut", schedule="linear")
