@@ -23,13 +23,15 @@ from lerobot_curveflow.flow.head import OBJECTIVES
 from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
+from lerobot_curveflow.flow.shortcut import MAX_LEVELS
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS
 from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES, FRAME_NETWORKS
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 from lerobot_curveflow.optim import FusedAdamWConfig
+from lerobot_curveflow.validation import is_int
 
-MAX_SHORTCUT_LEVELS = 16
+logger = logging.getLogger(__name__)
 
 __all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
 
@@ -134,7 +136,8 @@ class CurveFlowConfig(PreTrainedConfig):
             head differentiates).
         inference_dtype: "float32" (default) or "bfloat16": the sampler's solver steps run a cached bfloat16
             copy of the U-Net with its convolutions as matrix products (``flow/lowp.py``; on CPUs with
-            bfloat16 GEMMs it cut the full-size chunk 1.6-1.8x, and is slower at the main job's widths:
+            bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower at the
+            main job's widths:
             results/README.md). FiLM terms are computed in float32 and rounded to bfloat16; the ODE state
             stays float32; training is unaffected.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
@@ -274,21 +277,19 @@ class CurveFlowConfig(PreTrainedConfig):
             self._check_time_grid()
         if self.schedule_degree < 2:
             raise ValueError(f"`schedule_degree` must be >= 2, got {self.schedule_degree}.")
-        if not isinstance(self.shortcut_levels, int) or not 1 <= self.shortcut_levels <= MAX_SHORTCUT_LEVELS:
-            raise ValueError(
-                f"`shortcut_levels` must be an int in [1, {MAX_SHORTCUT_LEVELS}] (shorter jumps vanish in "
-                f"float32 next to t), got {self.shortcut_levels!r}."
-            )
+        levels = self.shortcut_levels
+        if not is_int(levels) or (self.head_objective == "shortcut" and not 1 <= levels <= MAX_LEVELS):
+            raise ValueError(f"`shortcut_levels` must be an int in [1, {MAX_LEVELS}], got {levels!r}.")
         k = self.num_inference_steps
-        if not isinstance(k, int) or k < 1:
+        if not is_int(k) or k < 1:
             raise ValueError(f"`num_inference_steps` must be an int >= 1, got {k!r}.")
-        if self.head_objective == "shortcut" and (k & (k - 1) or k > 2 ** (self.shortcut_levels - 1)):
-            logging.warning(
+        if self.head_objective == "shortcut" and (k & (k - 1) or k > 2 ** (levels - 1)):
+            logger.warning(
                 "head_objective='shortcut' is trained on jumps 1, 1/2, ..., 2^-%d; num_inference_steps=%d "
                 "samples jumps between or below those (set 1, 2, 4, ... <= %d).",
-                self.shortcut_levels - 1,
+                levels - 1,
                 k,
-                2 ** (self.shortcut_levels - 1),
+                2 ** (levels - 1),
             )
         if not self.loss_power >= 0.0:
             raise ValueError(f"`loss_power` must be >= 0, got {self.loss_power}.")

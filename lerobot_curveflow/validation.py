@@ -1,4 +1,5 @@
-"""The one finite-value check, run where data enters the policy (processor steps, the policy API).
+"""The one finite-value check, run where data enters the policy (processor steps, the policy API), and a
+strict int test for options.
 
 Inside the model there are only shape contracts: every NaN scan of a GPU tensor is a device sync, so it is
 done once per batch at the boundary, not per layer.
@@ -41,3 +42,8 @@ def check_all_finite(tensors: dict[str, torch.Tensor]) -> None:
         return
     for key, value in floats.items():
         check_finite(value, key)
+
+
+def is_int(value) -> bool:
+    """An int and not a bool (``True`` is an ``int`` to ``isinstance``)."""
+    return isinstance(value, int) and not isinstance(value, bool)

@@ -19,15 +19,21 @@ from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES, low_precision_copy
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
-from lerobot_curveflow.flow.shortcut import sample_jump, shortcut_target
+from lerobot_curveflow.flow.shortcut import MAX_LEVELS, sample_jump, shortcut_target
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
+from lerobot_curveflow.validation import is_int
 
 if TYPE_CHECKING:
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
 OBJECTIVES = ("velocity", "mean_velocity", "shortcut")
 JUMP_OBJECTIVES = ("mean_velocity", "shortcut")  # the network is an average velocity u(z, r, t)
+
+
+def _drop_inference_copy(head: CurveFlowHead, _incompatible_keys) -> None:
+    """A load_state_dict post hook (module level, so that the head still pickles)."""
+    head.clear_inference_cache()
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
@@ -105,14 +111,16 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
         if not 0.0 <= mean_fraction <= 1.0:
             raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
-        if not isinstance(shortcut_levels, int) or shortcut_levels < 1:
-            raise ValueError(f"shortcut_levels must be an int >= 1, got {shortcut_levels!r}")
+        if not is_int(shortcut_levels) or (objective == "shortcut" and not 1 <= shortcut_levels <= MAX_LEVELS):
+            raise ValueError(f"shortcut_levels must be an int in [1, {MAX_LEVELS}], got {shortcut_levels!r}")
         if inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(
                 f"unknown inference_dtype {inference_dtype!r}; expected one of {tuple(INFERENCE_DTYPES)}"
             )
         self.inference_dtype = inference_dtype
         self._lowp_cache: tuple[tuple, nn.Module] | None = None
+        # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
+        self.register_load_state_dict_post_hook(_drop_inference_copy)
         self.objective = objective
         self.mean_fraction = float(mean_fraction)
         self.shortcut_levels = shortcut_levels
@@ -302,7 +310,7 @@ class CurveFlowHead(nn.Module):
         return super()._apply(fn, recurse)
 
     def __getstate__(self) -> dict:  # deepcopy / pickle carry the weights, not the derived copy
-        state = self.__dict__.copy()
+        state = super().__getstate__()
         state["_lowp_cache"] = None
         return state
 
@@ -311,10 +319,11 @@ class CurveFlowHead(nn.Module):
         """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
         own dtype ("float32": whatever the weights are, float64 after ``.double()``), or its bfloat16 copy.
 
-        The copy is rebuilt when a weight changed: an in-place update (the EMA's ``lerp_``,
-        ``load_state_dict``'s ``copy_``) bumps the parameter's version, a device or dtype move
-        (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write through ``p.data`` does neither:
-        call ``clear_inference_cache()`` after one.
+        The copy is rebuilt when a weight or buffer changed: an in-place update (the EMA's ``lerp_``) bumps
+        its version; ``load_state_dict``, a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop
+        the copy. A write through ``p.data``, or an in-place update of weights made under
+        ``torch.inference_mode`` (inference tensors have no version), does neither: call
+        ``clear_inference_cache()`` after one.
         """
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
@@ -322,7 +331,7 @@ class CurveFlowHead(nn.Module):
         # Inference tensors (weights made under torch.inference_mode) have no version counter.
         key = tuple(
             (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
-            for p in self.unet.parameters()
+            for p in (*self.unet.parameters(), *self.unet.buffers())
         )
         if self._lowp_cache is None or self._lowp_cache[0] != key:
             self._lowp_cache = (key, low_precision_copy(self.unet, dtype))

@@ -90,7 +90,11 @@ def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     for sub in module.modules():
         # a deep copy keeps instance attributes: a forward replaced by a function (e.g. a torch.compile'd
         # bound method) would run the original float32 weights on bfloat16 inputs
-        shadowed = [name for name, v in vars(sub).items() if callable(v) and hasattr(type(sub), name)]
+        shadowed = [
+            name
+            for name, v in vars(sub).items()
+            if callable(v) and callable(getattr(type(sub), name, None))
+        ]
         if shadowed:
             raise ValueError(
                 f"{type(sub).__name__} has methods replaced on the instance ({shadowed}); make the "

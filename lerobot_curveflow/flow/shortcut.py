@@ -25,6 +25,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+MAX_LEVELS = 16
+"""Most jump levels: 2^-15 is 1/32768 of the path, and each further level thins every level's share of the batch."""
+
 JumpFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 """u(z, t, h): z (B, ...), start time t (B,), jump length h = t - r (B,) -> average velocity (B, ...)."""
 

@@ -234,8 +234,18 @@ def test_one_step_training_lowers_the_loss_and_composes_with_the_schedule(object
         if schedule == "curved" and i == 0:  # the schedule gets gradients (through v and z_t), eq. 23 is on
             grads = [p.grad for p in head.schedule.parameters()]
             assert any(gr is not None and gr.abs().max() > 0 for gr in grads)
-            assert terms["curvature_loss"].ndim == 0
     assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
+    if schedule == "curved":  # straight at the start (eq. 23 = 0 there); trained, the path bends and eq. 23 acts
+        assert terms["curvature_loss"] > 0
+
+
+@pytest.mark.parametrize("objective", ["mean_velocity", "shortcut"])
+def test_interval_rows_alone_send_gradient_to_the_schedule(objective):
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective=objective, schedule="curved", mean_fraction=1.0, curvature_weight=0.0)
+    loss, _ = head.compute_loss(torch.randn(8, 8, 3), torch.randn(8, 5), generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().max() > 0 for p in head.schedule.parameters())
 
 
 @pytest.mark.parametrize("objective", ["mean_velocity", "shortcut"])

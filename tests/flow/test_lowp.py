@@ -103,7 +103,7 @@ def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_p
     assert head._solver_network()[0] is not built
     low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
     assert ((low - full).norm() / full.norm()).item() < 0.05
-    for switch in (lambda: head.double().float(), lambda: head.train(), lambda: head.eval()):
+    for switch in (lambda: head.to("cpu"), lambda: head.double().float(), lambda: head.train(), lambda: head.eval()):
         built = head._solver_network()[0]
         switch()
         assert head._solver_network()[0] is not built
@@ -123,12 +123,30 @@ def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_p
     assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
-def test_a_head_built_under_inference_mode_samples_in_bfloat16():
+def test_a_head_built_under_inference_mode_samples_in_bfloat16_and_follows_a_load():
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    torch.manual_seed(1)
+    other = CurveFlowHead(**SMALL)
     with torch.inference_mode():
         torch.manual_seed(0)
         head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
-        out = head.sample(torch.randn(2, 5), num_steps=2, noise=torch.randn(2, 8, 3))
-    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+        torch.manual_seed(0)
+        ref = CurveFlowHead(**SMALL)
+        for _ in range(2):
+            low, full = head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
+            assert low.dtype == torch.float32
+            assert 0 < ((low - full).norm() / full.norm()).item() < 0.05
+            head.load_state_dict(other.state_dict())  # in place, no version counter: the hook drops the copy
+            ref.load_state_dict(other.state_dict())
+
+
+def test_a_compiled_module_is_copied_and_a_compiled_head_pickles():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
+    head.unet.compile()  # stores _compiled_call_impl on the instance; nothing is compiled until called
+    assert not any(isinstance(m, nn.Conv1d) for m in low_precision_copy(head.unet, torch.bfloat16).modules())
+    head.compile()
+    assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
 def test_a_module_with_a_replaced_method_is_refused_by_name():

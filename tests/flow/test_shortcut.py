@@ -122,4 +122,6 @@ def test_bad_shortcut_levels_raise():
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
     with pytest.raises(ValueError, match="shortcut_levels"):
-        CurveFlowConfig(device="cpu", shortcut_levels=0)
+        CurveFlowHead(**SMALL, objective="shortcut", shortcut_levels=17)
+    with pytest.raises(ValueError, match="shortcut_levels"):
+        CurveFlowConfig(device="cpu", head_objective="shortcut", shortcut_levels=0)

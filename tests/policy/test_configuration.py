@@ -66,13 +66,19 @@ def test_defaults_follow_the_paper_where_it_is_specific():
         ({"canonical_network": "pointnet++"}, "canonical_network"),
         ({"encoder_type": "pointnet"}, "encoder_type"),
         ({"shortcut_levels": 2.5}, "`shortcut_levels` must be an int"),
-        ({"shortcut_levels": 17}, r"`shortcut_levels` must be an int in \[1, 16\]"),
+        ({"shortcut_levels": True}, "`shortcut_levels` must be an int"),
+        ({"shortcut_levels": 17, "head_objective": "shortcut"}, r"`shortcut_levels` must be an int in \[1, 16\]"),
+        ({"shortcut_levels": 0, "head_objective": "shortcut"}, "`shortcut_levels` must be an int"),
         ({"num_inference_steps": 0}, "`num_inference_steps` must be an int >= 1"),
     ],
 )
 def test_bad_values_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         CurveFlowConfig(device="cpu", **kwargs)
+
+
+def test_shortcut_levels_out_of_range_only_matter_to_the_shortcut_head():
+    assert CurveFlowConfig(device="cpu", shortcut_levels=20).shortcut_levels == 20  # a velocity head's config
 
 
 def test_a_shortcut_head_sampled_off_its_trained_jumps_warns(caplog):
