@@ -15,7 +15,6 @@ Run: ``uv run python benchmarks/chunk_error.py --dataset-root ROOT --checkpoint 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
@@ -24,26 +23,19 @@ def chunk_errors(
     path: str, dataset_root: str, *, windows: int, nfes: list[int], seed: int
 ) -> dict[int, tuple[float, float]]:
     """{NFE: (chunk MSE, executed-actions MSE)} of the checkpoint at ``path``."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
     import lerobot_curveflow  # noqa: F401  (registers the policy type and processor steps)
     from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+    from lerobot_curveflow.sampler_grid import dataset_windows
 
     policy = CurveFlowPolicy.from_pretrained(path).eval()
     pre, _ = make_pre_post_processors(
         policy.config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": "cpu"}}
     )
-    repo_id = f"local/{Path(dataset_root).name}"
-    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    dataset = LeRobotDataset(
-        repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta)
-    )
-    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:windows]
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order.tolist()), batch_size=64)
-    batches = [pre(b) for b in loader]
-    start, count = policy.config.n_obs_steps - 1, policy.config.n_action_steps
+    batches = [pre(b) for b in dataset_windows(policy, dataset_root, windows=windows, seed=seed)]
+    start = policy.config.n_obs_steps - 1
+    executed_slice = slice(start, start + policy.config.n_action_steps)
     head = policy._inference_model().head
     out = {}
     for nfe in nfes:
@@ -57,9 +49,8 @@ def chunk_errors(
                 err = (policy.predict_action_chunk(batch, noise=noise) - batch["action"]).square().mean(-1)
                 keep = ~batch["action_is_pad"]
                 total, steps = total + float(err[keep].sum()), steps + int(keep.sum())
-                sl = slice(start, start + count)
-                executed += float(err[:, sl][keep[:, sl]].sum())
-                executed_steps += int(keep[:, sl].sum())
+                executed += float(err[:, executed_slice][keep[:, executed_slice]].sum())
+                executed_steps += int(keep[:, executed_slice].sum())
         out[nfe] = (total / steps, executed / executed_steps)
     return out
 

@@ -136,10 +136,9 @@ class CurveFlowConfig(PreTrainedConfig):
             head differentiates).
         inference_dtype: "float32" (default) or "bfloat16": the sampler's solver steps run a cached bfloat16
             copy of the U-Net with its convolutions as matrix products (``flow/lowp.py``; on CPUs with
-            bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower at the
-            main job's widths:
-            results/README.md). FiLM terms are computed in float32 and rounded to bfloat16; the ODE state
-            stays float32; training is unaffected.
+            bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower
+            at the main job's widths: results/README.md). FiLM terms are computed in float32 and rounded to
+            bfloat16; the ODE state stays float32; training is unaffected.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves

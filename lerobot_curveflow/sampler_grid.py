@@ -26,10 +26,10 @@ from torch import Tensor
 from lerobot_curveflow.flow.time_grid import fit_time_grid
 
 
-def dataset_conditions(
-    policy, preprocessor, dataset_root: str | Path, *, windows: int, seed: int, repo_id: str | None = None
-) -> Tensor:
-    """Encoder conditions (W, C) of ``windows`` random observation windows of a LeRobotDataset."""
+def dataset_windows(
+    policy, dataset_root: str | Path, *, windows: int, seed: int, repo_id: str | None = None, batch_size: int = 64
+) -> torch.utils.data.DataLoader:
+    """``windows`` random observation windows (with the policy's delta timestamps) of a LeRobotDataset."""
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
@@ -41,7 +41,14 @@ def dataset_conditions(
     if len(dataset) == 0:
         raise ValueError(f"the dataset at {dataset_root} has no frames")
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:windows]
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order.tolist()), batch_size=64)
+    return torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order.tolist()), batch_size=batch_size)
+
+
+def dataset_conditions(
+    policy, preprocessor, dataset_root: str | Path, *, windows: int, seed: int, repo_id: str | None = None
+) -> Tensor:
+    """Encoder conditions (W, C) of ``windows`` random observation windows of a LeRobotDataset."""
+    loader = dataset_windows(policy, dataset_root, windows=windows, seed=seed, repo_id=repo_id)
     model = policy._inference_model()
     conds = []
     with torch.no_grad():

@@ -328,7 +328,6 @@ class CurveFlowHead(nn.Module):
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
             return self.unet, next(self.unet.parameters()).dtype
-        # Inference tensors (weights made under torch.inference_mode) have no version counter.
         key = tuple(
             (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
             for p in (*self.unet.parameters(), *self.unet.buffers())
@@ -403,10 +402,11 @@ class CurveFlowHead(nn.Module):
         grid = torch.tensor([b[0] for b in bounds] + [0.0], dtype=cond.dtype, device=cond.device)
         net, dtype = self._solver_network()
         film = self.unet.precompute_film(cond, grid[:-1], grid[:-1] - grid[1:])
+        film = [[f.to(dtype) for f in fs] for fs in film]
         z = noise
         states = [z]
         for k in range(num_steps):
-            u = net.forward_with_film(z.to(dtype), [f.to(dtype) for f in film[k]]).to(z.dtype)
+            u = net.forward_with_film(z.to(dtype), film[k]).to(z.dtype)
             z = z - (grid[k] - grid[k + 1]) * u
             states.append(z)
         return (z, torch.stack(states)) if return_trajectory else z
