@@ -46,6 +46,78 @@ def _empty_rows(batch: dict[str, Tensor]) -> Tensor | None:
     return empty.reshape(empty.shape[0], -1).any(dim=1) if empty.ndim > 1 else empty.reshape(-1)
 
 
+def _encoder_from_config(config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
+    """The encoder ``config`` describes, for a state of size ``state_dim``.
+
+    The config's ``state_layout`` must be set (``data/layouts.resolve_layouts`` fills it from a dataset).
+    """
+    if config.state_layout is None:
+        raise ValueError(
+            "config.state_layout is None: give --policy.state_layout or build the policy with its dataset "
+            "(lerobot_curveflow.data.layouts.resolve_layouts takes it from the dataset's metadata)"
+        )
+    return CurveFlowEncoder(
+        n_obs_steps=config.n_obs_steps,
+        state_dim=state_dim,
+        state_layout=config.state_layout,
+        encoder_type=config.encoder_type,
+        use_temporal=config.use_temporal,
+        use_canonical=config.use_canonical,
+        canonical_group=config.canonical_group,
+        canonical_origin=config.canonical_origin,
+        canonical_network=config.canonical_network,
+        canonical_window=config.canonical_window,
+        canonical_num_points=config.canonical_num_points,
+        position_scale=config.position_scale,
+        scalar_dim=config.encoder_scalar_dim,
+        vector_dim=config.encoder_vector_dim,
+        num_layers=config.encoder_num_layers,
+        num_heads=config.encoder_num_heads,
+        k_neighbors=config.encoder_k_neighbors,
+        k_temporal=config.encoder_k_temporal,
+        num_rbf=config.encoder_num_rbf,
+        rbf_cutoff=config.encoder_rbf_cutoff,
+        feature_attention=config.encoder_feature_attention,
+        temporal_consensus=config.encoder_temporal_consensus,
+        point_coords=config.encoder_point_coords,
+        canonical_channels=config.canonical_channels,
+        canonical_layers=config.canonical_layers,
+        dp3_channels=tuple(config.dp3_channels),
+        dp3_out_channels=config.dp3_out_channels,
+    )
+
+
+def _head_from_config(config: CurveFlowConfig, *, action_dim: int, cond_dim: int) -> CurveFlowHead:
+    """The head ``config`` describes, for actions of size ``action_dim`` and a condition of size
+    ``cond_dim`` (the encoder's ``out_dim``)."""
+    return CurveFlowHead(
+        action_dim=action_dim,
+        horizon=config.horizon,
+        cond_dim=cond_dim,
+        schedule=config.flow_schedule,
+        curvature_weight=config.curvature_weight,
+        curvature_grid_size=config.curvature_grid_size,
+        curvature_method=config.curvature_method,
+        time_sampling=config.time_sampling,
+        num_inference_steps=config.num_inference_steps,
+        solver=config.solver,
+        time_grid=config.inference_time_grid,
+        down_dims=tuple(config.down_dims),
+        kernel_size=config.kernel_size,
+        n_groups=config.n_groups,
+        time_embed_dim=config.time_embed_dim,
+        objective=config.head_objective,
+        mean_fraction=config.mean_fraction,
+        loss_power=config.loss_power,
+        shortcut_levels=config.shortcut_levels,
+        inference_dtype=config.inference_dtype,
+        time_scale=config.time_scale,
+        degree=config.schedule_degree,
+        max_warp=config.schedule_max_warp,
+        init_std=config.schedule_init_std,
+    )
+
+
 class CurveFlowModel(nn.Module):
     """Encoder + flow head, operating in the canonical frame. Everything here is differentiable."""
 
@@ -53,8 +125,8 @@ class CurveFlowModel(nn.Module):
         super().__init__()
         self.config = config
         self.action_slices = parse_layout(config.action_layout, size=action_dim, name="action_layout")
-        self.encoder = CurveFlowEncoder.from_config(config, state_dim=state_dim)
-        self.head = CurveFlowHead.from_config(config, action_dim=action_dim, cond_dim=self.encoder.out_dim)
+        self.encoder = _encoder_from_config(config, state_dim=state_dim)
+        self.head = _head_from_config(config, action_dim=action_dim, cond_dim=self.encoder.out_dim)
 
     def compute_loss(
         self,

@@ -9,7 +9,6 @@ Sampling (``sample``): integrate dz/dt = v(z, t, c) from eps at t = 1 to t = 0 w
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -23,9 +22,6 @@ from lerobot_curveflow.flow.shortcut import MAX_LEVELS, sample_jump, shortcut_ta
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP, evaluation_times, integrate, step_bounds
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
 from lerobot_curveflow.validation import is_int
-
-if TYPE_CHECKING:
-    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
 OBJECTIVES = ("velocity", "mean_velocity", "shortcut")
 JUMP_OBJECTIVES = ("mean_velocity", "shortcut")  # the network is an average velocity u(z, r, t)
@@ -157,37 +153,6 @@ class CurveFlowHead(nn.Module):
             interval_input=objective in JUMP_OBJECTIVES,
         )
         self.unet.check_horizon(horizon)
-
-    @classmethod
-    def from_config(cls, config: CurveFlowConfig, *, action_dim: int, cond_dim: int) -> CurveFlowHead:
-        """The head a ``CurveFlowConfig`` describes, for actions of size ``action_dim`` and a condition of
-        size ``cond_dim`` (the encoder's ``out_dim``)."""
-        return cls(
-            action_dim=action_dim,
-            horizon=config.horizon,
-            cond_dim=cond_dim,
-            schedule=config.flow_schedule,
-            curvature_weight=config.curvature_weight,
-            curvature_grid_size=config.curvature_grid_size,
-            curvature_method=config.curvature_method,
-            time_sampling=config.time_sampling,
-            num_inference_steps=config.num_inference_steps,
-            solver=config.solver,
-            time_grid=config.inference_time_grid,
-            down_dims=tuple(config.down_dims),
-            kernel_size=config.kernel_size,
-            n_groups=config.n_groups,
-            time_embed_dim=config.time_embed_dim,
-            objective=config.head_objective,
-            mean_fraction=config.mean_fraction,
-            loss_power=config.loss_power,
-            shortcut_levels=config.shortcut_levels,
-            inference_dtype=config.inference_dtype,
-            time_scale=config.time_scale,
-            degree=config.schedule_degree,
-            max_warp=config.schedule_max_warp,
-            init_std=config.schedule_init_std,
-        )
 
     # ---- checks (shapes only: values are checked once where data enters, ``validation.py``) -----------
     def _check_cond(self, cond: Tensor) -> None:

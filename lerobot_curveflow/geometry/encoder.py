@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -34,9 +33,6 @@ from lerobot_curveflow.geometry.layout import parse_layout
 from lerobot_curveflow.geometry.rotations import yaw_frame
 from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
-
-if TYPE_CHECKING:
-    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
 ENCODER_TYPES = ("equivariant", "dp3")
 CANONICAL_ORIGINS = ("state", "centroid")
@@ -190,47 +186,6 @@ class CurveFlowEncoder(nn.Module):
             self.backbone = DP3Encoder(channels=dp3_channels, out_channels=dp3_out_channels)
             per_frame = dp3_out_channels
         self.out_dim = n_obs_steps * (per_frame + state_dim)
-
-    @classmethod
-    def from_config(cls, config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
-        """The encoder a ``CurveFlowConfig`` describes, for a state of size ``state_dim``.
-
-        The config's ``state_layout`` must be set (``data/layouts.resolve_layouts`` fills it from a dataset).
-        """
-        if config.state_layout is None:
-            raise ValueError(
-                "config.state_layout is None: give --policy.state_layout or build the policy with its dataset "
-                "(lerobot_curveflow.data.layouts.resolve_layouts takes it from the dataset's metadata)"
-            )
-        return cls(
-            n_obs_steps=config.n_obs_steps,
-            state_dim=state_dim,
-            state_layout=config.state_layout,
-            encoder_type=config.encoder_type,
-            use_temporal=config.use_temporal,
-            use_canonical=config.use_canonical,
-            canonical_group=config.canonical_group,
-            canonical_origin=config.canonical_origin,
-            canonical_network=config.canonical_network,
-            canonical_window=config.canonical_window,
-            canonical_num_points=config.canonical_num_points,
-            position_scale=config.position_scale,
-            scalar_dim=config.encoder_scalar_dim,
-            vector_dim=config.encoder_vector_dim,
-            num_layers=config.encoder_num_layers,
-            num_heads=config.encoder_num_heads,
-            k_neighbors=config.encoder_k_neighbors,
-            k_temporal=config.encoder_k_temporal,
-            num_rbf=config.encoder_num_rbf,
-            rbf_cutoff=config.encoder_rbf_cutoff,
-            feature_attention=config.encoder_feature_attention,
-            temporal_consensus=config.encoder_temporal_consensus,
-            point_coords=config.encoder_point_coords,
-            canonical_channels=config.canonical_channels,
-            canonical_layers=config.canonical_layers,
-            dp3_channels=tuple(config.dp3_channels),
-            dp3_out_channels=config.dp3_out_channels,
-        )
 
     def _validate(self, points: Tensor, state: Tensor) -> None:
         """Shape contracts only: values are checked once where data enters (``validation.py``)."""

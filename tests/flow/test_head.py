@@ -157,6 +157,7 @@ def test_from_config_passes_every_head_field():
     from types import SimpleNamespace
 
     from lerobot_curveflow.flow.unet import SinusoidalTimeEmbedding
+    from lerobot_curveflow.modeling_curveflow import _head_from_config
 
     cfg = SimpleNamespace(
         horizon=8, flow_schedule="curved", curvature_weight=0.3, curvature_grid_size=16,
@@ -165,7 +166,7 @@ def test_from_config_passes_every_head_field():
         mean_fraction=0.5, schedule_degree=4, schedule_max_warp=0.2, schedule_init_std=0.5, loss_power=0.5,
         time_scale=10.0, inference_time_grid=None, shortcut_levels=3, inference_dtype="bfloat16",
     )  # fmt: skip
-    head = CurveFlowHead.from_config(cfg, action_dim=3, cond_dim=5)
+    head = _head_from_config(cfg, action_dim=3, cond_dim=5)
     assert head.time_grid is None  # a grid is for Euler steps of the velocity head (passed: test_configuration)
     assert (head.horizon, head.action_dim, head.cond_dim) == (8, 3, 5)
     assert (head.curvature_weight, head.curvature_grid_size, head.curvature_method) == (0.3, 16, "analytic")
@@ -180,7 +181,7 @@ def test_from_config_passes_every_head_field():
         assert warp.logits.abs().sum() > 0  # init_std > 0: a random start, not the linear path
     # The same numbers as the keyword constructor (same modules, same order, same initialisation).
     torch.manual_seed(0)
-    a = CurveFlowHead.from_config(cfg, action_dim=3, cond_dim=5)
+    a = _head_from_config(cfg, action_dim=3, cond_dim=5)
     torch.manual_seed(0)
     b = CurveFlowHead(
         action_dim=3, horizon=8, cond_dim=5, curvature_weight=0.3, curvature_grid_size=16,

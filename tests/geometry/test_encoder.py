@@ -233,6 +233,7 @@ def test_bad_input_raises_named_errors():
 
 def test_from_config_builds_what_the_keyword_constructor_builds():
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+    from lerobot_curveflow.modeling_curveflow import _encoder_from_config
 
     cfg = CurveFlowConfig(
         device="cpu", encoder_type="equivariant", canonical_network="dgcnn", canonical_window=True,
@@ -243,7 +244,7 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
         encoder_temporal_consensus=False, canonical_layers=1,
     )  # fmt: skip
     torch.manual_seed(0)
-    enc = CurveFlowEncoder.from_config(cfg, state_dim=8)
+    enc = _encoder_from_config(cfg, state_dim=8)
     torch.manual_seed(0)
     ref = CurveFlowEncoder(
         n_obs_steps=2, state_dim=8, state_layout=FETCH, encoder_type="equivariant", canonical_group="so2",
@@ -261,7 +262,7 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
     torch.testing.assert_close(
         enc.float()(pts.float(), state.float()).cond, ref.float()(pts.float(), state.float()).cond
     )
-    dp3 = CurveFlowEncoder.from_config(
+    dp3 = _encoder_from_config(
         CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12, state_layout=FETCH), state_dim=8
     )
     assert dp3.backbone.out_channels == 12 and dp3.backbone.mlp[3].out_features == 16
@@ -279,9 +280,10 @@ def test_values_are_not_scanned_inside_the_encoder():
 
 def test_from_config_needs_a_resolved_state_layout():
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+    from lerobot_curveflow.modeling_curveflow import _encoder_from_config
 
     with pytest.raises(ValueError, match="state_layout is None"):
-        CurveFlowEncoder.from_config(CurveFlowConfig(device="cpu"), state_dim=8)
+        _encoder_from_config(CurveFlowConfig(device="cpu"), state_dim=8)
 
 
 @pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
