@@ -20,6 +20,7 @@ import os
 import re
 import subprocess
 import sys
+from collections import Counter
 from datetime import datetime
 from pathlib import Path
 
@@ -105,7 +106,36 @@ def curve(args: argparse.Namespace) -> None:
     out.write_text(json.dumps(data, indent=2))
 
 
-def plot(path: Path, png: Path) -> None:
+# One colour per method, the same in every panel and file; a method's runs differ by line style. A label
+# belongs to the longest key it starts with; other labels get the colours no method uses.
+METHOD_COLOURS = {
+    "CurveFlow, state frame": "tab:blue",
+    "CurveFlow, VN frame network": "tab:green",
+    "CurveFlow, equivariant transformer": "tab:purple",
+    "LeRobot diffusion": "tab:red",
+}
+SPARE_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+RUN_STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"))
+THREADS_IN_LABEL = re.compile(r",?\s*\b(\d+) (?:torch )?threads?\b")
+
+
+def _method(label: str) -> str:
+    keys = [k for k in METHOD_COLOURS if label.startswith(k)]
+    return max(keys, key=len) if keys else label
+
+
+def _threads(record: dict) -> tuple[int | None, str]:
+    """A curve's torch threads (its ``threads`` field, else a "N thread(s)" in its label) and its label without them."""
+    label = record["label"]
+    m = THREADS_IN_LABEL.search(label)
+    if m:
+        label = THREADS_IN_LABEL.sub("", label).replace("()", "").replace("( ", "(").strip(" ,")
+    threads = record.get("threads", int(m.group(1)) if m else None)
+    return threads, label
+
+
+def plot(path: Path, png: Path, title: str | None = None) -> None:
+    """Draw every curve of a results file, one panel per task; needs no run, checkpoint or evaluation."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,19 +143,40 @@ def plot(path: Path, png: Path) -> None:
 
     data = json.loads(path.read_text())
     tasks = sorted({d["task"] for d in data}, key=lambda t: (t != "push", t))  # Push first
+    spare = iter(SPARE_COLOURS)
+    colours = dict(METHOD_COLOURS)
+    for d in data:
+        if _method(d["label"]) not in colours:
+            colours[_method(d["label"])] = next(spare, "black")
+    # The thread count is said once, on the axis; a curve trained with another count says so in its label.
+    counts = Counter(_threads(d)[0] for d in data if _threads(d)[0] is not None)
+    usual = counts.most_common(1)[0][0] if counts else None
+    if usual is None:
+        xlabel = "training wall-clock (min)"
+    else:
+        xlabel = f"training wall-clock (min; {usual} torch thread{'s' if usual != 1 else ''} per run"
+        xlabel += ")" if len(counts) == 1 else " unless marked)"
     fig, axes = plt.subplots(1, len(tasks), figsize=(6.5 * len(tasks), 6), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        floor = None
+        floor, runs = None, Counter()
         for d in (d for d in data if d["task"] == task):
+            threads, label = _threads(d)
+            if threads is not None and threads != usual:
+                label += f" [{threads} thread{'s' if threads != 1 else ''}]"
+            method = _method(d["label"])
+            ls, marker = RUN_STYLES[runs[method] % len(RUN_STYLES)]
+            runs[method] += 1
             xs = [p["minutes"] for p in d["points"]]
-            ax.plot(xs, [p["success_pct"] for p in d["points"]], marker="o", label=d["label"])
+            ax.plot(xs, [p["success_pct"] for p in d["points"]], color=colours[method], ls=ls, marker=marker,
+                    label=label)  # fmt: skip
             floor = d["zero_action_pct"]
         if floor is not None:
             ax.axhline(floor, color="grey", ls="--", label=f"doing nothing ({floor:.0f}%)")
-        ax.set(title=f"Fetch {task} (50 held-out seeds)", ylabel="success (%)", ylim=(0, 103),
-               xlabel="training wall-clock (min; threads per run: see the labels)")  # fmt: skip
+        ax.set(title=f"Fetch {task} (50 held-out seeds)", ylabel="success (%)", ylim=(0, 103), xlabel=xlabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: curves stay visible
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -153,11 +204,16 @@ def main(argv: list[str] | None = None) -> None:
         help="folder of the run that holds each evaluation (another name keeps the earlier evaluations, e.g. "
         "when re-evaluating with other lerobot-eval flags)",
     )
-    p.add_argument("--plot", default=None, help="draw the curves of this JSON file instead")
+    p.add_argument(
+        "--plot",
+        default=None,
+        help="plot only: draw the curves of this JSON file into --png (no training, no evaluation)",
+    )
     p.add_argument("--png", default="results/learning_curve.png")
+    p.add_argument("--title", default=None, help="figure title of --plot (e.g. the evaluation setting)")
     a, a.extra = p.parse_known_args(argv)  # anything else goes to lerobot-eval (e.g. --env.sector=test)
     if a.plot:
-        plot(Path(a.plot), Path(a.png))
+        plot(Path(a.plot), Path(a.png), a.title)
     elif a.run:
         curve(a)
     else:
