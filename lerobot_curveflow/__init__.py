@@ -23,3 +23,4 @@ from lerobot_curveflow.data.fast_reader import install_from_env as _install_fast
 
 _install_from_env()
 _install_fast_reader()
+__import__("lerobot_curveflow.data.video_backend").data.video_backend.install()  # quiet pyav fallback
