@@ -1,4 +1,4 @@
-"""`--env.type=curveflow_fetch`: the Fetch point-cloud envs as a LeRobot EnvConfig for lerobot-eval.
+"""`--env.type=curveflow_fetch` and `--env.type=curveflow_metaworld`: the point-cloud envs as LeRobot EnvConfigs.
 
 The env outputs `agent_pos` -> `observation.state` (8,), `points` -> `observation.points` (N, 3) and,
 with a block, `environment_state` -> `observation.environment_state` (6,, privileged object pose)
@@ -91,13 +91,86 @@ class CurveFlowFetchEnvConfig(EnvConfig):
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        from gymnasium.vector import AutoresetMode
+        return {ENV_TYPE: {0: _vector_env(self.make_env, n_envs, use_async_envs)}}
 
-        make_one = self.make_env
-        if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv(
-                [make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver"
-            )
-        else:
-            vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP)
-        return {ENV_TYPE: {0: vec}}
+
+METAWORLD_ENV_TYPE = "curveflow_metaworld"
+
+
+@EnvConfig.register_subclass(METAWORLD_ENV_TYPE)
+@dataclass
+class CurveFlowMetaWorldEnvConfig(EnvConfig):
+    """Any of the 50 Meta-World v3 tasks with DP3's point-cloud observation (see envs/metaworld.py).
+
+    ``--env.task=pick-place`` (``pick-place-v3`` and ``pick_place`` work too). ``observation.state`` is the
+    9-D end-effector and finger positions; ``observation.environment_state`` (17,) is privileged (object
+    poses and goal), for state-based reference policies only. ``render_rgb``: lerobot-eval's videos from
+    the RGB camera (~600 ms a frame here) instead of the depth frame the observation already rendered.
+    """
+
+    task: str | None = "reach"
+    fps: int = 80
+    episode_length: int = 200
+    num_points: int = 512
+    image_size: int = 128
+    terminate_on_success: bool = True
+    render_rgb: bool = False
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            "action": "action",
+            "agent_pos": "observation.state",
+            "points": "observation.points",
+            "environment_state": "observation.environment_state",
+        }
+    )
+
+    def __post_init__(self):
+        from .metaworld import canonical_task
+        from .metaworld_schema import ACTION_DIM as MW_ACTION_DIM
+        from .metaworld_schema import ENV_STATE_DIM as MW_ENV_STATE_DIM
+        from .metaworld_schema import STATE_DIM as MW_STATE_DIM
+
+        self.task = canonical_task(self.task)
+        if self.episode_length < 1 or self.num_points < 1 or self.image_size < 8:
+            raise ValueError("episode_length and num_points must be >= 1 and image_size >= 8")
+        self.features = {
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(MW_ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(MW_STATE_DIM,)),
+            "points": PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(MW_ENV_STATE_DIM,)),
+        }
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "task": self.task,
+            "num_points": self.num_points,
+            "image_size": self.image_size,
+            "terminate_on_success": self.terminate_on_success,
+            "render_rgb": self.render_rgb,
+            "render_mode": self.render_mode,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def make_env(self) -> gym.Env:
+        from .metaworld import make_metaworld_env
+
+        return make_metaworld_env(**self.gym_kwargs)
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        return {METAWORLD_ENV_TYPE: {0: _vector_env(self.make_env, n_envs, use_async_envs)}}
+
+
+def _vector_env(make_one, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
+    """n_envs copies of an env in LeRobot's vector env (same-step autoreset), async only when asked."""
+    from gymnasium.vector import AutoresetMode
+
+    if use_async_envs and n_envs > 1:
+        return gym.vector.AsyncVectorEnv(
+            [make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver"
+        )
+    return gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP)
