@@ -43,7 +43,10 @@ import argparse
 import json
 import os
 import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -61,6 +64,97 @@ DEPTH_VIDEO_MAX_M = 4.095
 DEPTH_MASK_MARGIN_M = 1e-3
 DEPTH_VIDEO_GOP = 1  # all-intra: 2 windowed frames decode 3 frames (measured fastest)
 END_AFTER_SUCCESS = 10  # frames kept after the first solved frame (0.4 s at 25 Hz)
+SUITES = ("fetch", "metaworld")
+FETCH_TASKS = ("push", "pick_and_place", "reach")
+DP3_MIN_SUCCESS_STEPS = 5  # DP3 keeps a Meta-World demonstration only with this many solved steps
+
+
+@dataclass
+class _Suite:
+    """What the collector needs of a benchmark: its env, expert, schema, crop and how a demo is judged."""
+
+    env: Any
+    expert: Callable[[Any], np.ndarray]
+    reset_expert: Callable[[], None]
+    task_string: str
+    schema: Any
+    crop_min: tuple
+    crop_max: tuple
+    robot_type: str
+    min_success_steps: int  # 0: the state after the last recorded action must be solved (Fetch)
+    extra_meta: dict
+
+
+def _make_suite(
+    *, suite: str, task: str, num_points: int, image_size: int, sector: str, camera_orbit_deg: float, max_steps: int
+) -> _Suite:
+    if suite == "fetch":
+        from lerobot_curveflow.envs import fetch_schema
+        from lerobot_curveflow.envs.experts import make_expert
+        from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, TASK_STRINGS, FetchPointCloudEnv
+
+        if task not in FETCH_TASKS:
+            raise ValueError(f"Fetch task must be one of {FETCH_TASKS}, got '{task}'")
+        env = FetchPointCloudEnv(
+            task=task,
+            num_points=num_points,
+            image_size=image_size,
+            sector=sector,
+            camera_orbit_deg=camera_orbit_deg,
+            render_mode=None,
+            bad_frames="error",  # a demo frame with no point in the crop is an error naming the camera key
+        )
+        expert = make_expert(task)
+        return _Suite(
+            env=env,
+            expert=lambda e: expert(e.privileged_obs()),
+            reset_expert=expert.reset,
+            task_string=TASK_STRINGS[task],
+            schema=fetch_schema,
+            crop_min=CROP_MIN,
+            crop_max=CROP_MAX,
+            robot_type="fetch",
+            min_success_steps=0,
+            extra_meta={"sector": sector, "camera_orbit_deg": camera_orbit_deg},
+        )
+    if suite == "metaworld":
+        from lerobot_curveflow.envs import metaworld_schema
+        from lerobot_curveflow.envs.metaworld import CROP_MAX, CROP_MIN, MetaWorldPointCloudEnv, env_info
+        from lerobot_curveflow.envs.metaworld import make_expert as make_mw_expert
+
+        if sector != "all" or camera_orbit_deg:
+            raise ValueError("--sector and --camera-orbit-deg are Fetch variants")
+        env = MetaWorldPointCloudEnv(
+            task=task,
+            num_points=num_points,
+            image_size=image_size,
+            max_episode_steps=max_steps,
+            terminate_on_success=False,  # the collector decides when a demonstration ends
+            render_mode=None,
+            bad_frames="error",
+        )
+        expert = make_mw_expert(task)
+        return _Suite(
+            env=env,
+            expert=lambda e: np.clip(np.asarray(expert(e.privileged_obs()), dtype=np.float32), -1.0, 1.0),
+            reset_expert=lambda: None,
+            task_string=env.task_description,
+            schema=metaworld_schema,
+            crop_min=CROP_MIN,
+            crop_max=CROP_MAX,
+            robot_type="sawyer",
+            min_success_steps=DP3_MIN_SUCCESS_STEPS,
+            extra_meta={"env": env_info(env), "min_success_steps": DP3_MIN_SUCCESS_STEPS},
+        )
+    raise ValueError(f"suite must be one of {SUITES}, got '{suite}'")
+
+
+def keep_demo(*, success_last: bool, success_steps: int, min_success_steps: int) -> bool:
+    """Whether a demonstration is kept: Fetch (``min_success_steps`` 0) needs the state after its last
+    recorded action solved; Meta-World needs ``min_success_steps`` solved steps (DP3's filter)."""
+    if min_success_steps <= 0:
+        return bool(success_last)
+    return int(success_steps) >= int(min_success_steps)
 
 
 def depth_video_encoder(*, gop: int = DEPTH_VIDEO_GOP):
@@ -144,12 +238,20 @@ def depth_layout_meta(*, layout: str, gop: int, mask_depth: bool) -> dict:
 
 
 def dataset_features(
-    *, layout: str, camera_key: str, image_size: int, num_points: int, env_state: bool = False
+    *,
+    layout: str,
+    camera_key: str,
+    image_size: int,
+    num_points: int,
+    env_state: bool = False,
+    schema: Any = None,
 ) -> dict:
     """LeRobot feature dict for a layout (state, action, the layout's observation key, and with
-    ``env_state`` the block's pose as ``observation.environment_state``)."""
+    ``env_state`` the privileged object pose as ``observation.environment_state``). ``schema``: the
+    module with the names and sizes (``envs/fetch_schema.py``, the default, or ``envs/metaworld_schema.py``)."""
     from lerobot_curveflow.envs import fetch_schema
 
+    fetch_schema = schema or fetch_schema
     features = {
         "observation.state": {
             "dtype": "float32",
@@ -182,6 +284,7 @@ def dataset_features(
 def collect(
     *,
     task: str = "push",
+    suite: str = "fetch",
     episodes: int = 100,
     root: str | Path,
     repo_id: str | None = None,
@@ -208,6 +311,9 @@ def collect(
     is kept when the state after its last recorded action is still solved (else its seed is listed as
     failed). `None`: all `max_steps` frames, judged after the last one.
     `keep_unsolved`: keep episodes that end unsolved too (tests record episodes too short to be solved).
+    `suite`: "fetch" (``task`` push / pick_and_place / reach) or "metaworld" (any of the 50 v3 tasks, e.g.
+    "pick-place"; Meta-World's scripted experts; a demonstration is kept with >= 5 solved steps, DP3's
+    filter, and its layout, camera and episode length go into the meta JSON).
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
     if end_after_success is not None and end_after_success < 0:
@@ -215,9 +321,6 @@ def collect(
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_curveflow.envs import fetch_schema
-    from lerobot_curveflow.envs.experts import make_expert
-    from lerobot_curveflow.envs.fetch import CROP_MAX, CROP_MIN, TASK_STRINGS, FetchPointCloudEnv
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 
     root = Path(root)
@@ -225,17 +328,18 @@ def collect(
         if not overwrite:
             raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
         shutil.rmtree(root)
-    repo_id = repo_id or f"local/curveflow_fetch_{task}"
-    env = FetchPointCloudEnv(
+    src = _make_suite(
+        suite=suite,
         task=task,
         num_points=num_points,
         image_size=image_size,
         sector=sector,
         camera_orbit_deg=camera_orbit_deg,
-        render_mode=None,
-        bad_frames="error",  # a demo frame with no point in the crop is an error naming the camera key
+        max_steps=max_steps,
     )
-    expert = make_expert(task)
+    env, fetch_schema, CROP_MIN, CROP_MAX = src.env, src.schema, src.crop_min, src.crop_max
+    task_name = getattr(env, "task", task)
+    repo_id = repo_id or f"local/curveflow_{suite}_{task_name}"
     # The dataset is read back in millimetres (LeRobot's default depth_output_unit).
     spec_mm = env.camera_spec(depth_scale=1e-3)
     spec_m = env.camera_spec(depth_scale=1.0)  # the renderer's depth is in metres
@@ -245,25 +349,26 @@ def collect(
         camera_key=camera_key,
         image_size=image_size,
         num_points=num_points,
-        env_state=env.has_object,
+        env_state="environment_state" in env.observation_space.spaces,
+        schema=fetch_schema,
     )
     ds = LeRobotDataset.create(
         repo_id=repo_id,
         fps=env.metadata["render_fps"],
         features=features,
         root=root,
-        robot_type="fetch",
+        robot_type=src.robot_type,
         use_videos=layout == "depth_video",
         depth_encoder=depth_video_encoder(gop=depth_video_gop) if layout == "depth_video" else None,
     )
     max_failures = episodes if max_failures is None else max_failures
     kept, failed, s = [], [], seed
-    bar = tqdm(total=episodes, desc=f"collect {task}", disable=not progress)
+    bar = tqdm(total=episodes, desc=f"collect {task_name}", disable=not progress)
     try:
         while len(kept) < episodes:
             obs, _ = env.reset(seed=s)
-            expert.reset()
-            success, solved_at = False, None
+            src.reset_expert()
+            success, solved_at, success_steps = False, None, 0
             for t in range(max_steps):
                 if (
                     end_after_success is not None
@@ -271,11 +376,11 @@ def collect(
                     and t > solved_at + end_after_success
                 ):
                     break  # frames solved_at .. solved_at + end_after_success are recorded
-                action = expert(env.privileged_obs())
+                action = src.expert(env)
                 frame = {
                     "observation.state": obs["agent_pos"].astype(np.float32),
                     "action": action,
-                    "task": TASK_STRINGS[task],
+                    "task": src.task_string,
                 }
                 if "environment_state" in obs:
                     frame["observation.environment_state"] = obs["environment_state"].astype(np.float32)
@@ -289,12 +394,17 @@ def collect(
                 elif layout == "points_flat":
                     frame["observation.points_flat"] = obs["points"].reshape(-1)
                 ds.add_frame(frame)
-                obs, _, _, _, info = env.step(action)
+                obs, _, terminated, truncated, info = env.step(action)
                 success = info["is_success"]
+                success_steps += int(success)
                 if success and solved_at is None:
                     solved_at = t + 1  # the observation after this step is solved
-            # Kept when the state after the last recorded action is solved (Fetch judges success per step).
-            if success or keep_unsolved:
+                if terminated or truncated:
+                    break
+            kept_ok = keep_demo(
+                success_last=success, success_steps=success_steps, min_success_steps=src.min_success_steps
+            )
+            if kept_ok or keep_unsolved:
                 ds.save_episode()
                 kept.append(s)
                 bar.update(1)
@@ -318,11 +428,11 @@ def collect(
         {
             "layout": layout,
             **depth_layout_meta(layout=layout, gop=depth_video_gop, mask_depth=mask_depth),
-            "task": task,
+            "suite": suite,
+            "task": task_name,
             "seeds": kept,
             "failed_seeds": failed,
-            "sector": sector,
-            "camera_orbit_deg": camera_orbit_deg,
+            **src.extra_meta,
             "end_after_success": end_after_success,
             "state_layout": list(fetch_schema.STATE_LAYOUT),
             "action_layout": list(fetch_schema.ACTION_LAYOUT),
@@ -334,13 +444,18 @@ def collect(
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="push", choices=["push", "pick_and_place", "reach"])
+    p.add_argument("--suite", default="fetch", choices=SUITES, help="fetch, or metaworld (DP3's observation)")
+    p.add_argument(
+        "--task",
+        default="push",
+        help=f"fetch: one of {FETCH_TASKS}; metaworld: any v3 task, e.g. pick-place (see envs/metaworld.py)",
+    )
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--root", required=True)
     p.add_argument("--repo-id", default=None)
     p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=LAYOUTS)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=50)
+    p.add_argument("--max-steps", type=int, default=None, help="episode cap (default: fetch 50, metaworld 200)")
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--sector", default="all", choices=["all", "train", "test"])
@@ -360,14 +475,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
+    if a.suite == "fetch" and a.task not in FETCH_TASKS:
+        p.error(f"--task for fetch must be one of {FETCH_TASKS}, got '{a.task}'")
+    max_steps = a.max_steps or (50 if a.suite == "fetch" else 200)
     ds = collect(
         task=a.task,
+        suite=a.suite,
         episodes=a.episodes,
         root=a.root,
         repo_id=a.repo_id,
         layout=a.layout,
         seed=a.seed,
-        max_steps=a.max_steps,
+        max_steps=max_steps,
         num_points=a.num_points,
         image_size=a.image_size,
         sector=a.sector,

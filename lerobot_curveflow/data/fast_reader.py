@@ -16,8 +16,10 @@ back-projects and farthest-point-samples every frame again, at every training st
   compute from the depth at every step; ``tests/data/test_fast_reader.py`` checks it item by item). With
   another N the step resamples them (farthest point sampling of the cached cloud).
 
-Other datasets (no ``meta/curveflow_pointcloud.json`` or depth not stored as video: RGB images in parquet,
-this package's ``points``/``depth`` layouts) get LeRobot's ``get_item`` unchanged, and nothing of them is
+Datasets with no image or video key at all (state-only, e.g. what a state-based reference policy trains on)
+get the same in-memory path without clouds, so that a reference reads its demos as fast as CurveFlow reads
+its own. Other datasets (RGB images or videos without this package's depth meta, depth in parquet, this
+package's ``points``/``depth`` layouts) get LeRobot's ``get_item`` unchanged, and nothing of them is
 cached. Image and video columns are never read into memory. The files stay plain LeRobot v3 datasets.
 
 It is off by default (it replaces a LeRobot method at run time). Turn it on for the LeRobot CLIs with
@@ -62,6 +64,12 @@ def _points_step(reader):
     return step
 
 
+def _media_free(reader) -> bool:
+    """Whether the dataset stores no image and no video (state, action and other small columns only)."""
+    meta = reader._meta
+    return not meta.video_keys and not meta.image_keys
+
+
 class _ReaderCache:
     """What the fast path keeps per reader: small columns, and the cloud of every relative row.
 
@@ -70,14 +78,16 @@ class _ReaderCache:
     """
 
     def __init__(self, reader, step):
+        """``step`` None: a media-free dataset, nothing but the small columns (no clouds)."""
         self.hf_dataset = reader.hf_dataset
         media = set(reader._meta.video_keys) | set(reader._meta.image_keys)
         columns = [c for c in reader.hf_dataset.column_names if c not in media]
         rows = reader.hf_dataset.select_columns(columns)[:]  # LeRobot's torch transform, all rows at once
         self.columns = {k: torch.stack(v) for k, v in rows.items() if v and isinstance(v[0], torch.Tensor)}
         self.other = {k: v for k, v in rows.items() if k not in self.columns}
-        self.points_key, self.depth_keys = step.points_key, list(step.camera_keys)
-        self.points = self._build_points(reader, step)
+        self.points_key = step.points_key if step is not None else None
+        self.depth_keys = list(step.camera_keys) if step is not None else []
+        self.points = self._build_points(reader, step) if step is not None else None
 
     def _build_points(self, reader, step) -> torch.Tensor:
         """(rows, N, 3): the step's cloud of every frame, from LeRobot's own decoding of the depth video."""
@@ -105,13 +115,13 @@ class _ReaderCache:
 
 
 def _cache(reader) -> _ReaderCache | None:
-    """The reader's cache; None for datasets this package did not write with depth videos."""
+    """The reader's cache; None for datasets with media other than this package's depth videos."""
     cache = getattr(reader, "_curveflow_cache", None)
     if cache is False:
         return None
     if cache is None or cache.hf_dataset is not reader.hf_dataset:
         step = _points_step(reader)
-        cache = _ReaderCache(reader, step) if step is not None else None
+        cache = _ReaderCache(reader, step) if step is not None or _media_free(reader) else None
         reader._curveflow_cache = cache if cache is not None else False
     return cache
 
@@ -145,7 +155,9 @@ def fast_get_item(reader, idx) -> dict:
                 continue
             item[key] = c.columns[key][_relative(reader, q_idx)]
 
-    if query_indices is not None and c.depth_keys[0] in query_indices:
+    if c.points is None:  # a media-free dataset: nothing else to add
+        pass
+    elif query_indices is not None and c.depth_keys[0] in query_indices:
         window = query_indices[c.depth_keys[0]]
         if any(query_indices.get(k) != window for k in c.depth_keys[1:]):
             raise ValueError(f"fast reader: the depth keys {c.depth_keys} have different windows")

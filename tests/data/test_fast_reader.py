@@ -109,3 +109,16 @@ def test_environment_switch(monkeypatch, restore, value, expect):
     monkeypatch.setenv(fast_reader.ENV_VAR, value)
     assert fast_reader.install_from_env() is expect
     assert fast_reader.installed() is expect
+
+
+def test_state_only_datasets_are_read_from_memory(tmp_path, restore, make_tiny_dataset):
+    """A media-free dataset (a state-based reference's demos) gets the in-memory path, items unchanged."""
+    root = tmp_path / "state_only"
+    make_tiny_dataset(root, layout="state_only", episodes=2, max_steps=6)
+    ds = _windowed(root, depth=False)
+    stock = [ds[i] for i in range(len(ds))]
+    fast_reader.install()
+    for i in [*range(len(ds)), 0, 6]:
+        _assert_same_item(stock[i], ds[i])
+    assert fast_reader._cache(ds.reader) is not None  # the memory path, not LeRobot's get_item
+    assert POINTS_KEY not in ds[2]
