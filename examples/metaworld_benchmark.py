@@ -1,0 +1,525 @@
+"""Meta-World under DP3's protocol: collect 10 demonstrations per task, train for a wall-clock budget, evaluate.
+
+    uv run python examples/metaworld_benchmark.py --tasks reach push --minutes 30 --seeds 0
+    uv run --extra reference python examples/metaworld_benchmark.py --policies diffusion --tasks reach push
+
+Per task, policy, frame variant and training seed (a "run"):
+
+1. ``curveflow-collect --suite metaworld``: 10 scripted-expert demonstrations (DP3's filter: >= 5 solved
+   steps) on layouts 0.., shared by every run of the task (a depth-video dataset for CurveFlow and, with the
+   same seeds and so the same trajectories, a state-only copy for state-based references).
+2. ``lerobot-train`` for a wall-clock budget: a short pilot run measures the seconds per step on this
+   machine, and the run's step count is the budget divided by it (so the learning-rate schedule ends with
+   the budget). Both policies read their demos through the package's in-memory reader
+   (``CURVEFLOW_FAST_READER=1``, which also serves state-only datasets).
+3. ``lerobot-eval`` of the checkpoints: ``--protocol-checkpoints`` regular checkpoints on 20 episodes each
+   (layouts 1000-1019), DP3's number being the mean of the best 5 evaluations; the final checkpoint on
+   ``--eval-episodes`` (50) layouts 1000.., whose first 20 are its protocol evaluation. Doing nothing on the
+   same layouts is the floor.
+
+The table is ``--results``.json / .md / .png (default ``results/metaworld``). A finished run is never
+redone: the command resumes a partly finished table (its training and evaluations are kept under
+``--output``), so the suite can run across days and several commands can share one table (a file lock
+guards it). The published numbers are DP3's paper table (10 demos, 3 seeds, Meta-World v2 with older
+experts and 84-128 px cameras): references, not the same simulator.
+
+Policies: ``curveflow`` (the frame: ``--frame``) and ``diffusion`` (LeRobot's own, on the state and the
+privileged object and goal poses, which the points do not give; needs ``--extra reference``). Diffusion
+runs at LeRobot's defaults (learning rate 1e-4, its warmup and cosine schedule, min-max normalisation,
+8 executed actions) except where this CPU forces a change, which the table says: CurveFlow's U-Net widths
+(64, 128, 256) instead of (512, 1024, 2048) (at (256, 512, 1024) one step took 5.9 s on one thread, 200
+steps in 20 minutes) and DDIM with 10 steps instead of DDPM with 100 (DP3's own sampler).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from main_job import _bin, _run  # noqa: E402
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+# DP3 paper (arXiv 2403.03954), per-task table: 10 demos, 3 seeds, mean of the best 5 of 20-episode evaluations.
+PUBLISHED = {
+    "reach": {"DP3": 24, "Diffusion Policy": 18},
+    "dial-turn": {"DP3": 66, "Diffusion Policy": 63},
+    "lever-pull": {"DP3": 79, "Diffusion Policy": 49},
+    "hammer": {"DP3": 76, "Diffusion Policy": 15},
+    "peg-insert-side": {"DP3": 69, "Diffusion Policy": 34},
+    "assembly": {"DP3": 99, "Diffusion Policy": 15},
+    "pick-place": {"DP3": 12, "Diffusion Policy": 0},
+    "push": {"DP3": 51, "Diffusion Policy": 30},
+    "stick-pull": {"DP3": 27, "Diffusion Policy": 11},
+    "pick-place-wall": {"DP3": 35, "Diffusion Policy": 5},
+}
+PROTOCOL_EPISODES = 20
+PROTOCOL_BEST = 5
+EVAL_SEED = 1000
+PILOT_STEPS = 30
+
+# CurveFlow at the main job's CPU sizes, N = 512 points (DP3's), replanning every 4.
+CURVEFLOW_FLAGS = [
+    "--policy.type=curveflow",
+    "--policy.down_dims=[64,128,256]",
+    "--policy.dp3_channels=[32,64,128]",
+    "--policy.encoder_num_layers=1",
+    "--policy.num_points=512",
+    "--policy.time_embed_dim=64",
+    "--policy.optimizer_lr=1e-3",
+    "--policy.scheduler_warmup_steps=200",
+]
+# The frame of the canonical point cloud (README, "The frame"):
+FRAMES = {
+    "none": ["--policy.use_canonical=false"],  # translation to the end-effector, no rotation
+    "vn": ["--policy.canonical_network=pointnet"],  # the VN frame network (yaw about gravity)
+    "gripper": ["--policy.canonical_network=state"],  # yaw of end-effector -> right finger pad
+}
+# LeRobot's diffusion at its defaults, except the two changes this CPU forces (module docstring).
+DIFFUSION_FLAGS = [
+    "--policy.type=diffusion",
+    "--policy.down_dims=[64,128,256]",
+    "--policy.noise_scheduler_type=DDIM",
+    "--policy.num_inference_steps=10",
+]
+DIFFUSION_CPU_CHANGES = (
+    "U-Net (256, 512, 1024) instead of (512, 1024, 2048); DDIM 10 steps instead of DDPM 100"
+)
+
+
+def _git_commit() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True
+        )
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except OSError:
+        return "unknown"
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def load_table(results: Path) -> dict:
+    path = results.with_suffix(".json")
+    return json.loads(path.read_text()) if path.exists() else {"runs": {}}
+
+
+def save_run(results: Path, key: str, run: dict) -> dict:
+    """Add one run to the table under the file lock (other commands may write other runs) and redraw it."""
+    with _locked(results):
+        table = load_table(results)
+        table["runs"][key] = run
+        results.with_suffix(".json").write_text(json.dumps(table, indent=2))
+        write_markdown(table, results.with_suffix(".md"))
+        plot(table, results.with_suffix(".png"))
+    return table
+
+
+def run_key(*, task: str, policy: str, variant: str, seed: int) -> str:
+    return f"{task}|{policy}|{variant}|seed{seed}"
+
+
+def protocol_number(evaluations: list[float], *, best: int = PROTOCOL_BEST) -> float:
+    """DP3's score: the mean of the best ``best`` evaluations (all of them when there are fewer)."""
+    if not evaluations:
+        raise ValueError("no evaluation")
+    top = sorted(evaluations, reverse=True)[:best]
+    return sum(top) / len(top)
+
+
+def step_seconds(log_text: str) -> float:
+    """Mean update + data seconds per step of a lerobot-train log, from its logged lines after the first."""
+    rows = re.findall(r"updt_s:([0-9.]+) data_s:([0-9.]+)", log_text)
+    if not rows:
+        raise ValueError("no 'updt_s:' line in the training log")
+    rows = rows[1:] or rows  # the first logged window holds the warm-up steps
+    return sum(float(u) + float(d) for u, d in rows) / len(rows)
+
+
+def _successes(eval_dir: Path) -> list[bool]:
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    return [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+
+
+def collect_demos(*, task: str, root: Path, layout: str, episodes: int, num_points: int, log: Path) -> Path:
+    """The task's demonstrations (layouts 0..), collected once and reused; returns the dataset root."""
+    if (root / "meta" / "curveflow_pointcloud.json").exists():
+        return root
+    cmd = [
+        _bin("curveflow-collect"),
+        "--suite=metaworld",
+        f"--task={task}",
+        f"--episodes={episodes}",
+        f"--root={root}",
+        f"--layout={layout}",
+        f"--num-points={num_points}",
+        "--overwrite",
+    ]
+    _run(cmd, log=log)
+    return root
+
+
+def train(
+    *, flags: list[str], data: Path, out: Path, steps: int, save_every: int, seed: int, env: dict, log: Path
+):
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [
+        _bin("lerobot-train"),
+        *flags,
+        f"--dataset.repo_id=local/{data.name}",
+        f"--dataset.root={data}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        "--batch_size=32",
+        f"--save_freq={save_every}",
+        f"--log_freq={max(1, min(steps // 20, 200))}" if steps > PILOT_STEPS else "--log_freq=5",
+        "--env_eval_freq=0",
+        "--num_workers=0",
+        f"--seed={seed}",
+        "--wandb.enable=false",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+    ]
+    return _run(cmd, log=log, env=env)
+
+
+def evaluate(*, checkpoint: Path, task: str, episodes: int, out: Path, env: dict, log: Path) -> list[bool]:
+    """Per-episode successes of ``lerobot-eval`` on layouts EVAL_SEED.. (kept: a rerun reads them back)."""
+    if (out / "eval_info.json").exists():
+        return _successes(out)
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    cmd = [
+        _bin("lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--env.type=curveflow_metaworld",
+        f"--env.task={task}",
+        f"--eval.n_episodes={episodes}",
+        "--eval.batch_size=1",
+        f"--seed={EVAL_SEED}",
+        f"--output_dir={tmp}",
+        "--policy.device=cpu",
+    ]
+    _run(cmd, log=log, env=env)
+    tmp.rename(out)
+    return _successes(out)
+
+
+def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: float) -> dict:
+    from lerobot_curveflow.envs.metaworld import task_level
+
+    commit = _git_commit()  # the code the run starts with
+    base = args.output / task
+    run_dir = base / f"{policy}_{variant}_seed{seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    threads = {"OMP_NUM_THREADS": str(args.threads)} if args.threads else {}
+    env = {"CURVEFLOW_FAST_READER": "1", **threads}
+    if policy == "curveflow":
+        data = collect_demos(
+            task=task,
+            root=base / "data" / f"metaworld_{task}",
+            layout="depth_video",
+            episodes=args.demos,
+            num_points=512,
+            log=base / "collect.log",
+        )
+        flags = [*CURVEFLOW_FLAGS, *FRAMES[variant], *args.extra]
+    else:
+        data = collect_demos(
+            task=task,
+            root=base / "data" / f"metaworld_{task}_state",
+            layout="state_only",
+            episodes=args.demos,
+            num_points=512,
+            log=base / "collect_state.log",
+        )
+        flags = [*DIFFUSION_FLAGS, *args.extra]
+    if args.lr is not None:
+        key = "--policy.optimizer_lr"
+        flags = [f for f in flags if not f.startswith(key)] + [f"{key}={args.lr}"]
+    budget_s = 60.0 * args.minutes
+    train_dir = run_dir / "train"
+    done_marker = run_dir / "train_done.json"
+    if done_marker.exists():
+        trained = json.loads(done_marker.read_text())
+    else:
+        print(
+            f"[{task} {policy} {variant} seed {seed}] pilot: {PILOT_STEPS} steps to time a step", flush=True
+        )
+        train(
+            flags=flags,
+            data=data,
+            out=run_dir / "pilot",
+            steps=PILOT_STEPS,
+            save_every=PILOT_STEPS,
+            seed=seed,
+            env=env,
+            log=run_dir / "pilot.log",
+        )
+        sec = step_seconds((run_dir / "pilot.log").read_text())
+        shutil.rmtree(run_dir / "pilot", ignore_errors=True)
+        steps = max(args.protocol_checkpoints * 10, int(budget_s / sec))
+        steps -= steps % args.protocol_checkpoints
+        print(f"[{task} {policy}] {sec:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
+        wall = train(
+            flags=flags,
+            data=data,
+            out=train_dir,
+            steps=steps,
+            save_every=steps // args.protocol_checkpoints,
+            seed=seed,
+            env=env,
+            log=run_dir / "train.log",
+        )
+        trained = {"steps": steps, "pilot_step_s": sec, "train_wall_s": wall}
+        done_marker.write_text(json.dumps(trained))
+    steps = trained["steps"]
+    every = steps // args.protocol_checkpoints
+    evaluations = []
+    for k in range(1, args.protocol_checkpoints + 1):
+        step = every * k
+        ckpt = train_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        final = k == args.protocol_checkpoints
+        n = args.eval_episodes if final else PROTOCOL_EPISODES
+        print(f"[{task} {policy} {variant}] evaluating step {step} on {n} episodes", flush=True)
+        succ = evaluate(
+            checkpoint=ckpt,
+            task=task,
+            episodes=n,
+            out=run_dir / f"eval_{step:06d}",
+            env=threads,
+            log=run_dir / f"eval_{step:06d}.log",
+        )
+        evaluations.append(
+            {
+                "step": step,
+                "minutes": round(trained["train_wall_s"] / 60.0 * k / args.protocol_checkpoints, 2),
+                "success_20": 100.0 * sum(succ[:PROTOCOL_EPISODES]) / min(len(succ), PROTOCOL_EPISODES),
+                "episodes": len(succ),
+                "success": 100.0 * sum(succ) / len(succ),
+            }
+        )
+    return {
+        "task": task,
+        "level": task_level(task),
+        "policy": policy,
+        "variant": variant,
+        "train_seed": seed,
+        "demos": args.demos,
+        "minutes_budget": args.minutes,
+        **trained,
+        "flags": flags,
+        "cpu_changes": DIFFUSION_CPU_CHANGES if policy == "diffusion" else None,
+        "threads": args.threads or os.cpu_count(),
+        "evaluations": evaluations,
+        "final_success": evaluations[-1]["success"],
+        "final_episodes": evaluations[-1]["episodes"],
+        "protocol": protocol_number([e["success_20"] for e in evaluations]),
+        "zero_action": floor,
+        "commit": commit,
+        "date": datetime.now(UTC).strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
+    }
+
+
+# ---------- the table ----------
+def _label(policy: str, variant: str) -> str:
+    return (
+        "CurveFlow" + (f" ({variant} frame)" if variant != "-" else "")
+        if policy == "curveflow"
+        else {"diffusion": "LeRobot diffusion (state + object poses)"}.get(policy, policy)
+    )
+
+
+def _grouped(table: dict) -> dict[tuple[str, str], dict[str, list[dict]]]:
+    """{(policy, variant): {task: [runs over seeds]}}."""
+    out: dict = {}
+    for run in table["runs"].values():
+        out.setdefault((run["policy"], run["variant"]), {}).setdefault(run["task"], []).append(run)
+    return out
+
+
+def _mean(xs: list[float]) -> float:
+    return sum(xs) / len(xs)
+
+
+def write_markdown(table: dict, path: Path) -> None:
+    from lerobot_curveflow.envs.metaworld import task_level
+
+    groups = _grouped(table)
+    tasks = [t for t in PUBLISHED if any(t in g for g in groups.values())]
+    tasks += sorted({t for g in groups.values() for t in g} - set(tasks))
+    methods = sorted(groups)
+    lines = [
+        "# Meta-World under DP3's protocol",
+        "",
+        "Written by `examples/metaworld_benchmark.py` (do not edit by hand). Each cell: **DP3's protocol number**"
+        " (mean of the best 5 of the 20-episode evaluations at regular checkpoints) / success of the final"
+        " checkpoint on its episodes; the mean over training seeds when there are several (n = seeds)."
+        " Published numbers: DP3 paper, Meta-World v2, 3 seeds, the same protocol.",
+        "",
+        "| task | level | doing nothing | DP3 (published) | Diffusion Policy (published, 2-D) | "
+        + " | ".join(_label(*m) for m in methods)
+        + " |",
+        "|---|---|---|---|---|" + "---|" * len(methods),
+    ]
+    for t in tasks:
+        floor = next((r["zero_action"] for g in groups.values() for r in g.get(t, [])), None)
+        pub = PUBLISHED.get(t, {})
+        cells = []
+        for m in methods:
+            runs = groups[m].get(t, [])
+            if not runs:
+                cells.append("-")
+                continue
+            p = _mean([r["protocol"] for r in runs])
+            f = _mean([r["final_success"] for r in runs])
+            n = len(runs)
+            mins = _mean([r["train_wall_s"] / 60 for r in runs])
+            cells.append(f"**{p:.0f}** / {f:.0f}% ({mins:.0f} min{'' if n == 1 else f', n={n}'})")
+        lines.append(
+            f"| {t} | {task_level(t)} | {'-' if floor is None else f'{floor:.0f}%'} | {pub.get('DP3', '-')} | "
+            f"{pub.get('Diffusion Policy', '-')} | " + " | ".join(cells) + " |"
+        )
+    lines += ["", "Runs (one line each):", ""]
+    for key, r in sorted(table["runs"].items()):
+        evals = ", ".join(f"{e['step']}: {e['success_20']:.0f}%" for e in r["evaluations"])
+        lines.append(
+            f"- `{key}`: {r['steps']} steps in {r['train_wall_s'] / 60:.1f} min ({r['pilot_step_s']:.3f} s/step in "
+            f"the pilot), {r['threads']} thread(s); 20-episode evaluations {evals}; final {r['final_success']:.0f}% "
+            f"on {r['final_episodes']}; commit {r['commit']}, {r['date']}, {r['machine']}"
+            + (f"; CPU changes to the defaults: {r['cpu_changes']}" if r.get("cpu_changes") else "")
+        )
+    path.write_text("\n".join(lines) + "\n")
+
+
+COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
+VARIANT_SHADES = {"gripper": 1.0, "none": 0.65, "vn": 0.4, "-": 1.0}
+
+
+def plot(table: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.colors as mcolors
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    groups = _grouped(table)
+    tasks = [t for t in PUBLISHED if any(t in g for g in groups.values())]
+    tasks += sorted({t for g in groups.values() for t in g} - set(tasks))
+    if not tasks:
+        return
+    methods = sorted(groups)
+    series = [
+        (
+            "DP3 (published)",
+            [PUBLISHED.get(t, {}).get("DP3", np.nan) for t in tasks],
+            COLOURS["DP3 (published)"],
+        )
+    ]
+    for pol, var in methods:
+        vals = [
+            _mean([r["protocol"] for r in groups[(pol, var)][t]]) if t in groups[(pol, var)] else np.nan
+            for t in tasks
+        ]
+        base = np.array(mcolors.to_rgb(COLOURS.get(pol, "#2ca02c")))
+        shade = VARIANT_SHADES.get(var, 0.8)
+        series.append((_label(pol, var), vals, tuple(1 - shade * (1 - base))))
+    fig, ax = plt.subplots(figsize=(max(7, 1.1 * len(tasks) + 3), 4.5))
+    width = 0.8 / len(series)
+    x = np.arange(len(tasks))
+    for i, (name, vals, colour) in enumerate(series):
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, label=name, color=colour)
+    ax.set_xticks(x, tasks, rotation=30, ha="right")
+    ax.set_ylabel("success (%), DP3's protocol number")
+    ax.set_ylim(0, 105)
+    ax.set_title(
+        "Meta-World, 10 demos per task (this package: 2-core CPU, v3; DP3: published, v2)", fontsize=10
+    )
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=min(len(series), 3))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from lerobot_curveflow.envs.metaworld import canonical_task, zero_action_success
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--tasks", nargs="+", default=list(PUBLISHED), help="Meta-World v3 tasks (default: the ten)"
+    )
+    p.add_argument("--policies", nargs="+", default=["curveflow"], choices=["curveflow", "diffusion"])
+    p.add_argument(
+        "--frame", nargs="+", default=["gripper"], choices=sorted(FRAMES), help="CurveFlow's frame(s)"
+    )
+    p.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per run")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds")
+    p.add_argument("--demos", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=50, help="episodes of the final checkpoint (>= 20)")
+    p.add_argument("--protocol-checkpoints", type=int, default=10, help="evaluations over the run (DP3: 15)")
+    p.add_argument("--threads", type=int, default=None, help="OMP_NUM_THREADS of each process (default: all)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate override (a sweep's point)")
+    p.add_argument("--tag", default=None, help="suffix of the run's variant name (e.g. lr3e-4)")
+    p.add_argument("--output", type=Path, default=Path("outputs/metaworld"))
+    p.add_argument("--results", type=Path, default=Path("results/metaworld"))
+    p.add_argument("extra", nargs="*", help="more lerobot-train flags for every run")
+    args = p.parse_args(argv)
+    if args.eval_episodes < PROTOCOL_EPISODES or args.protocol_checkpoints < 1:
+        p.error(f"--eval-episodes must be >= {PROTOCOL_EPISODES} and --protocol-checkpoints >= 1")
+    tasks = [canonical_task(t) for t in args.tasks]
+    seeds = list(range(EVAL_SEED, EVAL_SEED + args.eval_episodes))
+    for task in tasks:
+        floor = None
+        for policy in args.policies:
+            for variant in args.frame if policy == "curveflow" else ["-"]:
+                name = variant if args.tag is None else f"{variant}+{args.tag}"
+                for seed in args.seeds:
+                    key = run_key(task=task, policy=policy, variant=name, seed=seed)
+                    if key in load_table(args.results)["runs"]:
+                        print(f"[{key}] in the table already: skipped", flush=True)
+                        continue
+                    if floor is None:
+                        floor = 100.0 * zero_action_success(task=task, seeds=seeds)
+                    start = time.perf_counter()
+                    run = one_run(
+                        args, task=task, policy=policy, variant=name.split("+")[0], seed=seed, floor=floor
+                    )
+                    run["variant"] = name
+                    run["wall_s"] = round(time.perf_counter() - start, 1)
+                    save_run(args.results, key, run)
+                    print(
+                        f"RESULT {key}: DP3 protocol {run['protocol']:.1f}%, final {run['final_success']:.1f}% "
+                        f"on {run['final_episodes']} episodes (doing nothing {floor:.1f}%)",
+                        flush=True,
+                    )
+
+
+if __name__ == "__main__":
+    main()
