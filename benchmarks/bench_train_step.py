@@ -45,7 +45,9 @@ ROWS = {
         False,
     ),
     "after, AdamW loop": (
-        dict(encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state", optimizer_fused=False),
+        dict(
+            encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state", optimizer_fused=False
+        ),
         True,
     ),
     "after": (dict(encoder_type="dp3", dp3_channels=(32, 64, 128), canonical_network="state"), True),
@@ -114,7 +116,10 @@ def main(argv: list[str] | None = None) -> None:
             d, u = run_row(a.root, overrides, fast, a.steps, seed=r)
             res[name][0].extend(d)
             res[name][1].extend(u)
-            print(f"round {r + 1}: {name} step {statistics.median(x + y for x, y in zip(d, u)):.3f} s", flush=True)
+            print(
+                f"round {r + 1}: {name} step {statistics.median(x + y for x, y in zip(d, u)):.3f} s",
+                flush=True,
+            )
     print(f"\ntorch threads: {torch.get_num_threads()}, batch 32, {a.rounds} rounds x {a.steps} steps\n")
     print("| configuration | step (s, median) | data (s) | update (s) | data share | x faster than before |")
     print("| --- | --- | --- | --- | --- | --- |")

@@ -38,8 +38,12 @@ def windows(task: str, episodes: int, num_points: int, seed: int = 700) -> list[
                 if t % 3 == 0:
                     out.append(
                         {
-                            "observation.points": torch.from_numpy(np.stack([prev["points"], obs["points"]]))[None],
-                            "observation.state": torch.from_numpy(np.stack([prev["agent_pos"], obs["agent_pos"]]))[None],
+                            "observation.points": torch.from_numpy(np.stack([prev["points"], obs["points"]]))[
+                                None
+                            ],
+                            "observation.state": torch.from_numpy(
+                                np.stack([prev["agent_pos"], obs["agent_pos"]])
+                            )[None],
                         }
                     )
                 prev = obs
@@ -83,7 +87,10 @@ def main(argv: list[str] | None = None) -> None:
 
             def run(x, dtype=dtype):
                 x = pre({k: v.to(dtype) for k, v in x.items()})
-                x = {k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
+                x = {
+                    k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v
+                    for k, v in x.items()
+                }
                 noise = torch.randn(1, policy.config.horizon, 4, generator=torch.Generator().manual_seed(1))
                 return post(policy.predict_action_chunk(x, noise=noise.to(dtype))).double()
 

@@ -22,27 +22,45 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 CONFIGS = {
     "paper: se3, centroid, dgcnn, latest frame": dict(
-        canonical_group="se3", canonical_origin="centroid", canonical_network="dgcnn", canonical_window=False,
+        canonical_group="se3",
+        canonical_origin="centroid",
+        canonical_network="dgcnn",
+        canonical_window=False,
         canonical_num_points=None,
     ),
     "so2, centroid, dgcnn, latest frame": dict(
-        canonical_group="so2", canonical_origin="centroid", canonical_network="dgcnn", canonical_window=False,
+        canonical_group="so2",
+        canonical_origin="centroid",
+        canonical_network="dgcnn",
+        canonical_window=False,
         canonical_num_points=None,
     ),
     "so2, gripper, pointnet, window, 64 pts by distance": dict(
-        canonical_group="so2", canonical_origin="state", canonical_network="pointnet", canonical_window=True,
+        canonical_group="so2",
+        canonical_origin="state",
+        canonical_network="pointnet",
+        canonical_window=True,
         canonical_num_points=64,
     ),
     "se3, gripper, pointnet, latest frame": dict(
-        canonical_group="se3", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
+        canonical_group="se3",
+        canonical_origin="state",
+        canonical_network="pointnet",
+        canonical_window=False,
         canonical_num_points=None,
     ),
     "so2, gripper, pointnet, latest frame: config default": dict(
-        canonical_group="so2", canonical_origin="state", canonical_network="pointnet", canonical_window=False,
+        canonical_group="so2",
+        canonical_origin="state",
+        canonical_network="pointnet",
+        canonical_window=False,
         canonical_num_points=None,
     ),
     "so2, gripper, state (gripper -> goal yaw): main job": dict(
-        canonical_group="so2", canonical_origin="state", canonical_network="state", canonical_window=False,
+        canonical_group="so2",
+        canonical_origin="state",
+        canonical_network="state",
+        canonical_window=False,
         canonical_num_points=None,
     ),
 }

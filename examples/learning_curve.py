@@ -29,7 +29,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 # lerobot-train's log lines carry a timestamp; "Checkpoint policy after step N" carries the exact step (its
 # periodic "step:4K" lines round the step).
-STAMP = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) .*?(Start offline training|Checkpoint policy after step (\d+))")
+STAMP = re.compile(
+    r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) .*?(Start offline training|Checkpoint policy after step (\d+))"
+)
 
 
 def minutes_at_steps(log: Path) -> dict[int, float]:
@@ -96,7 +98,9 @@ def curve(args: argparse.Namespace) -> None:
                        out=run / args.eval_dir / f"{step:06d}", extra=args.extra)  # fmt: skip
         mins = minutes.get(step, float("nan"))
         points.append({"step": step, "minutes": round(mins, 2), "success_pct": pct})
-        print(f"{args.label}: step {step} ({mins:.1f} min) {pct:.1f}% (doing nothing {floor:.1f}%)", flush=True)
+        print(
+            f"{args.label}: step {step} ({mins:.1f} min) {pct:.1f}% (doing nothing {floor:.1f}%)", flush=True
+        )
     record = {"label": args.label, "task": args.task, "seeds": [seeds[0], seeds[-1]], "zero_action_pct": floor,
               "points": points, "run": str(run), "eval_dir": args.eval_dir, "extra": args.extra}  # fmt: skip
     out = Path(args.out)

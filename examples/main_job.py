@@ -58,7 +58,11 @@ def _run(cmd: list[str], *, log: Path, env: dict[str, str] | None = None) -> flo
     start = time.perf_counter()
     with log.open("w") as fh:
         proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, **(env or {})}
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, **(env or {})},
         )
         assert proc.stdout is not None
         for line in proc.stdout:
@@ -198,7 +202,9 @@ def main(argv: list[str] | None = None) -> None:
     info = json.loads((eval_dir / "eval_info.json").read_text())
     success = float(info["overall"]["pc_success"])
     seeds = list(range(args.seed, args.seed + args.eval_episodes))
-    floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=num_points, sector=eval_sector)
+    floor = 100.0 * zero_action_success(
+        task=args.task, seeds=seeds, num_points=num_points, sector=eval_sector
+    )
 
     from lerobot_curveflow import hub
 

@@ -169,7 +169,9 @@ class CurveFlowConfig(PreTrainedConfig):
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 4  # replan every 4 steps (measured; Diffusion Policy: 8)
-    drop_n_last_frames: int = 7  # horizon - 8 - n_obs_steps + 1 at n_obs_steps 2 (Diffusion Policy, 8 executed)
+    drop_n_last_frames: int = (
+        7  # horizon - 8 - n_obs_steps + 1 at n_obs_steps 2 (Diffusion Policy, 8 executed)
+    )
 
     # All normalisation is done by the rotation-commuting ``curveflow_normalizer`` step; LeRobot's own
     # normalizer stays in the pipeline as identity so that lerobot-train/eval overrides find it.
@@ -188,7 +190,9 @@ class CurveFlowConfig(PreTrainedConfig):
     use_canonical: bool = True
     canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
     canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
-    canonical_network: str = "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs) | "state"
+    canonical_network: str = (
+        "pointnet"  # "pointnet" (per-point VN layers) | "dgcnn" (VN edge convs) | "state"
+    )
     canonical_window: bool = False  # every frame of the window defines the rotation (False: the latest)
     canonical_num_points: int | None = None  # points per cloud the frame network sees (None: all)
     position_scale: float = 0.1

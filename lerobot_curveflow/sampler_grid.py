@@ -27,7 +27,13 @@ from lerobot_curveflow.flow.time_grid import fit_time_grid
 
 
 def dataset_windows(
-    policy, dataset_root: str | Path, *, windows: int, seed: int, repo_id: str | None = None, batch_size: int = 64
+    policy,
+    dataset_root: str | Path,
+    *,
+    windows: int,
+    seed: int,
+    repo_id: str | None = None,
+    batch_size: int = 64,
 ) -> torch.utils.data.DataLoader:
     """``windows`` random observation windows (with the policy's delta timestamps) of a LeRobotDataset."""
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -41,7 +47,9 @@ def dataset_windows(
     if len(dataset) == 0:
         raise ValueError(f"the dataset at {dataset_root} has no frames")
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:windows]
-    return torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order.tolist()), batch_size=batch_size)
+    return torch.utils.data.DataLoader(
+        torch.utils.data.Subset(dataset, order.tolist()), batch_size=batch_size
+    )
 
 
 def dataset_conditions(

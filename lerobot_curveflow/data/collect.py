@@ -86,7 +86,14 @@ class _Suite:
 
 
 def _make_suite(
-    *, suite: str, task: str, num_points: int, image_size: int, sector: str, camera_orbit_deg: float, max_steps: int
+    *,
+    suite: str,
+    task: str,
+    num_points: int,
+    image_size: int,
+    sector: str,
+    camera_orbit_deg: float,
+    max_steps: int,
 ) -> _Suite:
     if suite == "fetch":
         from lerobot_curveflow.envs import fetch_schema
@@ -455,7 +462,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repo-id", default=None)
     p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=LAYOUTS)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=None, help="episode cap (default: fetch 50, metaworld 200)")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="episode cap (default: fetch 50, metaworld 200)"
+    )
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--sector", default="all", choices=["all", "train", "test"])

@@ -29,7 +29,9 @@ STATE_KEY = "_curveflow_speedups"  # key of the hand-over object in a pickled Da
 _PER_PROCESS = ("_curveflow_cache",)  # reader attributes of the speed-ups that stay in their process
 
 _lock = threading.Lock()
-_installed: dict[str, dict] = {}  # module of each installed speed-up -> the keyword arguments of its install()
+_installed: dict[
+    str, dict
+] = {}  # module of each installed speed-up -> the keyword arguments of its install()
 
 
 def env_flag(name: str) -> bool:

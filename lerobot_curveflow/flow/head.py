@@ -107,7 +107,9 @@ class CurveFlowHead(nn.Module):
             raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
         if not 0.0 <= mean_fraction <= 1.0:
             raise ValueError(f"mean_fraction must be in [0, 1], got {mean_fraction}")
-        if not is_int(shortcut_levels) or (objective == "shortcut" and not 1 <= shortcut_levels <= MAX_LEVELS):
+        if not is_int(shortcut_levels) or (
+            objective == "shortcut" and not 1 <= shortcut_levels <= MAX_LEVELS
+        ):
             raise ValueError(f"shortcut_levels must be an int in [1, {MAX_LEVELS}], got {shortcut_levels!r}")
         if inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(

@@ -91,9 +91,7 @@ def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
         # a deep copy keeps instance attributes: a forward replaced by a function (e.g. a torch.compile'd
         # bound method) would run the original float32 weights on bfloat16 inputs
         shadowed = [
-            name
-            for name, v in vars(sub).items()
-            if callable(v) and callable(getattr(type(sub), name, None))
+            name for name, v in vars(sub).items() if callable(v) and callable(getattr(type(sub), name, None))
         ]
         if shadowed:
             raise ValueError(

@@ -221,8 +221,12 @@ def test_bad_gop_is_rejected():
 def test_unsolved_episodes_are_dropped_unless_kept(tmp_path):
     # 3 frames are too few for the Push expert: each seed fails, and the collector gives up after max_failures.
     with pytest.raises(RuntimeError, match="expert failed on 2 seeds: \\[0, 1\\]"):
-        collect(task="push", episodes=1, root=tmp_path / "d", layout="state_only", max_steps=3, max_failures=1)
-    collect(task="push", episodes=1, root=tmp_path / "k", layout="state_only", max_steps=3, keep_unsolved=True)
+        collect(
+            task="push", episodes=1, root=tmp_path / "d", layout="state_only", max_steps=3, max_failures=1
+        )
+    collect(
+        task="push", episodes=1, root=tmp_path / "k", layout="state_only", max_steps=3, keep_unsolved=True
+    )
     assert LeRobotDataset("local/x", root=tmp_path / "k").meta.total_frames == 3
 
 

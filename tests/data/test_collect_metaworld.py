@@ -23,10 +23,14 @@ def test_keep_rules():
 
 def test_reach_demos_and_meta(tmp_path):
     root = tmp_path / "reach"
-    collect(suite="metaworld", task="reach", episodes=2, root=root, num_points=64, max_steps=200, progress=False)
+    collect(
+        suite="metaworld", task="reach", episodes=2, root=root, num_points=64, max_steps=200, progress=False
+    )
     meta = json.loads((root / "meta" / "curveflow_pointcloud.json").read_text())
     assert meta["suite"] == "metaworld" and meta["task"] == "reach" and meta["seeds"] == [0, 1]
-    assert meta["env"]["camera"] == "corner2" and meta["env"]["camera_pos"] == pytest.approx([0.6, 0.295, 0.8])
+    assert meta["env"]["camera"] == "corner2" and meta["env"]["camera_pos"] == pytest.approx(
+        [0.6, 0.295, 0.8]
+    )
     assert meta["env"]["max_episode_steps"] == 200 and meta["min_success_steps"] == 5
     assert meta["state_layout"] == list(metaworld_schema.STATE_LAYOUT)
     ds = LeRobotDataset("local/x", root=root)

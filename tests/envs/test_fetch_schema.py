@@ -63,4 +63,6 @@ def tiny_meta(tmp_path_factory, make_tiny_dataset):
     """(info.json, curveflow_pointcloud.json) of a 1-episode, 3-step points dataset."""
     root = tmp_path_factory.mktemp("schema") / "push"
     make_tiny_dataset(root, task="push", episodes=1, layout="points", max_steps=3, num_points=64)
-    return tuple(json.loads((root / "meta" / n).read_text()) for n in ("info.json", "curveflow_pointcloud.json"))
+    return tuple(
+        json.loads((root / "meta" / n).read_text()) for n in ("info.json", "curveflow_pointcloud.json")
+    )

@@ -174,7 +174,9 @@ def test_env_config_for_lerobot_eval():
     vec = envs["curveflow_metaworld"][0]
     try:
         obs, _ = vec.reset(seed=[1000])
-        assert obs["points"].shape == (1, 128, 3) and vec.envs[0]._max_episode_steps == 200  # what lerobot-eval reads
+        assert (
+            obs["points"].shape == (1, 128, 3) and vec.envs[0]._max_episode_steps == 200
+        )  # what lerobot-eval reads
     finally:
         vec.close()
 

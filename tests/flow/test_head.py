@@ -167,7 +167,9 @@ def test_from_config_passes_every_head_field():
         time_scale=10.0, inference_time_grid=None, shortcut_levels=3, inference_dtype="bfloat16",
     )  # fmt: skip
     head = _head_from_config(cfg, action_dim=3, cond_dim=5)
-    assert head.time_grid is None  # a grid is for Euler steps of the velocity head (passed: test_configuration)
+    assert (
+        head.time_grid is None
+    )  # a grid is for Euler steps of the velocity head (passed: test_configuration)
     assert (head.horizon, head.action_dim, head.cond_dim) == (8, 3, 5)
     assert (head.curvature_weight, head.curvature_grid_size, head.curvature_method) == (0.3, 16, "analytic")
     assert (head.time_sampling, head.num_inference_steps, head.solver) == ("stratified", 4, "heun")
@@ -205,7 +207,9 @@ def test_the_heads_time_grid_is_used_at_its_own_step_count_only():
     assert not torch.allclose(default, plain.sample(c, noise=noise))  # the uniform grid differs
     assert torch.equal(head.sample(c, noise=noise, num_steps=4), plain.sample(c, noise=noise, num_steps=4))
     assert torch.equal(head.sample(c, noise=noise, grid=[1.0, 0.5, 0.0]), plain.sample(c, noise=noise))
-    assert torch.equal(head.sample(c, noise=noise, method="heun"), plain.sample(c, noise=noise, method="heun"))
+    assert torch.equal(
+        head.sample(c, noise=noise, method="heun"), plain.sample(c, noise=noise, method="heun")
+    )
     with pytest.raises(ValueError, match="Euler steps of the velocity head"):
         make_head(num_inference_steps=2, time_grid=grid, solver="heun")
     with pytest.raises(ValueError, match="Euler steps of the velocity head"):
@@ -236,15 +240,21 @@ def test_one_step_training_lowers_the_loss_and_composes_with_the_schedule(object
             grads = [p.grad for p in head.schedule.parameters()]
             assert any(gr is not None and gr.abs().max() > 0 for gr in grads)
     assert sum(losses[-5:]) / 5 < 0.6 * sum(losses[:5]) / 5
-    if schedule == "curved":  # straight at the start (eq. 23 = 0 there); trained, the path bends and eq. 23 acts
+    if (
+        schedule == "curved"
+    ):  # straight at the start (eq. 23 = 0 there); trained, the path bends and eq. 23 acts
         assert terms["curvature_loss"] > 0
 
 
 @pytest.mark.parametrize("objective", ["mean_velocity", "shortcut"])
 def test_interval_rows_alone_send_gradient_to_the_schedule(objective):
     torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective=objective, schedule="curved", mean_fraction=1.0, curvature_weight=0.0)
-    loss, _ = head.compute_loss(torch.randn(8, 8, 3), torch.randn(8, 5), generator=torch.Generator().manual_seed(0))
+    head = CurveFlowHead(
+        **SMALL, objective=objective, schedule="curved", mean_fraction=1.0, curvature_weight=0.0
+    )
+    loss, _ = head.compute_loss(
+        torch.randn(8, 8, 3), torch.randn(8, 5), generator=torch.Generator().manual_seed(0)
+    )
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().max() > 0 for p in head.schedule.parameters())
 

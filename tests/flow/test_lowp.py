@@ -103,7 +103,12 @@ def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_p
     assert head._solver_network()[0] is not built
     low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
     assert ((low - full).norm() / full.norm()).item() < 0.05
-    for switch in (lambda: head.to("cpu"), lambda: head.double().float(), lambda: head.train(), lambda: head.eval()):
+    for switch in (
+        lambda: head.to("cpu"),
+        lambda: head.double().float(),
+        lambda: head.train(),
+        lambda: head.eval(),
+    ):
         built = head._solver_network()[0]
         switch()
         assert head._solver_network()[0] is not built

@@ -263,7 +263,8 @@ def test_from_config_builds_what_the_keyword_constructor_builds():
         enc.float()(pts.float(), state.float()).cond, ref.float()(pts.float(), state.float()).cond
     )
     dp3 = _encoder_from_config(
-        CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12, state_layout=FETCH), state_dim=8
+        CurveFlowConfig(device="cpu", dp3_channels=[8, 16], dp3_out_channels=12, state_layout=FETCH),
+        state_dim=8,
     )
     assert dp3.backbone.out_channels == 12 and dp3.backbone.mlp[3].out_features == 16
 
@@ -298,7 +299,9 @@ def test_state_direction_frame_is_exact_and_equivariant(encoder_type):
     heading = state[:, -1, 3:6] - state[:, -1, 0:3]
     heading[:, 2] = 0
     torch.testing.assert_close(out.rotation[..., 0], heading / heading.norm(dim=-1, keepdim=True))
-    torch.testing.assert_close(out.rotation[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(3, 3))
+    torch.testing.assert_close(
+        out.rotation[..., 2], torch.tensor([0.0, 0, 1], dtype=torch.float64).expand(3, 3)
+    )
     g, t = random_yaw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
     out_g = enc(*_move(pts, state, FETCH, g, t))
     assert (out_g.cond - out.cond).norm() / out.cond.norm() < 1e-12

@@ -91,7 +91,9 @@ def test_non_finite_depth_raises_naming_key(bad):
     cam = _camera(np.random.default_rng(3))
     depth = torch.ones(1, cam.height, cam.width)
     depth[0, 3, 3] = bad
-    with pytest.raises(ValueError, match=r"observation.images.cam_depth. contains \d+ NaN and \d+ inf values"):
+    with pytest.raises(
+        ValueError, match=r"observation.images.cam_depth. contains \d+ NaN and \d+ inf values"
+    ):
         backproject(depth=depth, camera=cam)
 
 

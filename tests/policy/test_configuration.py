@@ -18,7 +18,9 @@ from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.optim import FusedAdamWConfig
 
-FETCH_LAYOUTS = dict(state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT))
+FETCH_LAYOUTS = dict(
+    state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT)
+)
 
 
 def _features(points=(512, 3), state=(8,), action=(4,)):
@@ -67,7 +69,10 @@ def test_defaults_follow_the_paper_where_it_is_specific():
         ({"encoder_type": "pointnet"}, "encoder_type"),
         ({"shortcut_levels": 2.5}, "`shortcut_levels` must be an int"),
         ({"shortcut_levels": True}, "`shortcut_levels` must be an int"),
-        ({"shortcut_levels": 17, "head_objective": "shortcut"}, r"`shortcut_levels` must be an int in \[1, 16\]"),
+        (
+            {"shortcut_levels": 17, "head_objective": "shortcut"},
+            r"`shortcut_levels` must be an int in \[1, 16\]",
+        ),
         ({"shortcut_levels": 0, "head_objective": "shortcut"}, "`shortcut_levels` must be an int"),
         ({"num_inference_steps": 0}, "`num_inference_steps` must be an int >= 1"),
     ],
@@ -89,7 +94,9 @@ def test_a_shortcut_head_sampled_off_its_trained_jumps_warns(caplog):
     for steps, levels in ((10, 7), (8, 3)):  # between trained jumps; shorter than the shortest
         caplog.clear()
         with caplog.at_level("WARNING"):
-            CurveFlowConfig(device="cpu", head_objective="shortcut", num_inference_steps=steps, shortcut_levels=levels)
+            CurveFlowConfig(
+                device="cpu", head_objective="shortcut", num_inference_steps=steps, shortcut_levels=levels
+            )
         assert any(f"num_inference_steps={steps}" in r.getMessage() for r in caplog.records)
 
 

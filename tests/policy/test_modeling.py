@@ -32,7 +32,9 @@ SMALL = dict(
 
 def make_config(**overrides) -> CurveFlowConfig:
     """A small config with Fetch's feature sizes and layouts (given: no dataset to take them from)."""
-    layouts = dict(state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT))
+    layouts = dict(
+        state_layout=list(fetch_schema.STATE_LAYOUT), action_layout=list(fetch_schema.ACTION_LAYOUT)
+    )
     kwargs = {**layouts, **SMALL, **overrides}
     return CurveFlowConfig(
         device="cpu",

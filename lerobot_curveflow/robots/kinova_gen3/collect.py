@@ -63,7 +63,9 @@ def dataset_features(*, config: KinovaGen3Config, rgb: bool, layout: str = DEFAU
     features = {
         "observation.state": {"dtype": "float32", "shape": (len(STATE_KEYS),), "names": list(STATE_KEYS)},
         "action": {"dtype": "float32", "shape": (len(ACTION_KEYS),), "names": list(ACTION_KEYS)},
-        f"observation.images.{cam.name}_depth": depth_feature(layout=layout, height=cam.height, width=cam.width),
+        f"observation.images.{cam.name}_depth": depth_feature(
+            layout=layout, height=cam.height, width=cam.width
+        ),
     }
     if rgb:
         features[f"observation.images.{cam.name}"] = {

@@ -32,7 +32,6 @@ from .schema import ACTION_KEYS, EE_POSITION_KEYS, EE_ROTATION_KEYS, GRIPPER_KEY
 logger = logging.getLogger(__name__)
 
 
-
 def make_backend(config: KinovaGen3Config) -> ArmBackend:
     """The backend named by ``config.backend`` (imports MuJoCo or kortex_api only here)."""
     if config.backend == "twin":
@@ -359,7 +358,9 @@ class KinovaGen3(Robot):
             with self._lock:
                 self._ensure_ok()
                 if (twin := self._synchronous_twin()) is None:
-                    raise KinovaGen3Error(f"advance_twin(): {type(self.backend).__name__} is not a simulated arm")
+                    raise KinovaGen3Error(
+                        f"advance_twin(): {type(self.backend).__name__} is not a simulated arm"
+                    )
                 twin.step_period()
             self.poll()
 

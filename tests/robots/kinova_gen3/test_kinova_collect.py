@@ -36,7 +36,15 @@ def twin_datasets(tmp_path_factory):
     for layout in ("depth_video", "depth"):
         config = KinovaGen3Config(twin_realtime=False, calibration_dir=base / f"calib_{layout}")
         roots[layout] = base / layout
-        collect(episodes=1, root=roots[layout], seed=5, progress=False, config=config, num_points=256, layout=layout)
+        collect(
+            episodes=1,
+            root=roots[layout],
+            seed=5,
+            progress=False,
+            config=config,
+            num_points=256,
+            layout=layout,
+        )
     return roots
 
 
@@ -79,7 +87,9 @@ def test_the_default_layout_is_the_masked_depth_video(twin_datasets):
     assert cam["max_depth"] < 4.095  # the quantiser's clamped far end is masked
     # The same seed gives the same episode (the twin is deterministic).
     assert len(video) == len(image)
-    torch.testing.assert_close(video.hf_dataset["observation.state"][-1], image.hf_dataset["observation.state"][-1])
+    torch.testing.assert_close(
+        video.hf_dataset["observation.state"][-1], image.hf_dataset["observation.state"][-1]
+    )
 
 
 def _preprocessor(root):
@@ -120,7 +130,10 @@ def test_the_preprocessor_reads_the_depth_video_back_to_the_image_layouts_points
         assert torch.equal(a[DEPTH][kept], a[DEPTH][kept].round())
         torch.testing.assert_close(a[DEPTH][kept], b[DEPTH][kept], rtol=0, atol=1e-3)
         # The clouds the step crops from the two are the same points (the mask only removed what it drops).
-        cloud_video, cloud_image = _cloud(twin_datasets["depth_video"], a[DEPTH]), _cloud(twin_datasets["depth"], b[DEPTH])
+        cloud_video, cloud_image = (
+            _cloud(twin_datasets["depth_video"], a[DEPTH]),
+            _cloud(twin_datasets["depth"], b[DEPTH]),
+        )
         assert len(cloud_video) == len(cloud_image) > 100
         torch.testing.assert_close(cloud_video, cloud_image, rtol=0, atol=1e-5)
         out = {}
@@ -129,9 +142,18 @@ def test_the_preprocessor_reads_the_depth_video_back_to_the_image_layouts_points
             out[name] = pre(batch)["observation.points"][0]
         assert out["video"].shape == (256, 3)
         for pts in out.values():  # every sampled point is a point of that cloud
-            assert float(torch.cdist(pts, cloud_image, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values.max()) < 1e-5
+            assert (
+                float(
+                    torch.cdist(pts, cloud_image, compute_mode="donot_use_mm_for_euclid_dist")
+                    .min(dim=1)
+                    .values.max()
+                )
+                < 1e-5
+            )
         same = (out["video"] - out["image"]).abs().amax(dim=1) < 1e-5
-        assert float(same.float().mean()) > 0.9, f"frame {i}: {int((~same).sum())} of 256 sampled points differ"
+        assert float(same.float().mean()) > 0.9, (
+            f"frame {i}: {int((~same).sum())} of 256 sampled points differ"
+        )
 
 
 def test_kinova_dataset_gives_its_layouts_and_a_wrong_one_is_named(twin_datasets):

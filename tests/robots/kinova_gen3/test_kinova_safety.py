@@ -187,7 +187,9 @@ def test_rotation6d_is_the_policys_convention_and_gram_schmidt():
     rng = np.random.default_rng(7)
     for _ in range(200):
         rot = random_rotation(rng)
-        np.testing.assert_array_equal(rotation_to_6d(rot), matrix_to_rotation6d(torch.from_numpy(rot)).numpy())
+        np.testing.assert_array_equal(
+            rotation_to_6d(rot), matrix_to_rotation6d(torch.from_numpy(rot)).numpy()
+        )
         # Arbitrary (non-orthonormal, unnormalised) predictions, columns from 1e-3 to 1e2 in length.
         r6 = rng.normal(size=6) * np.repeat(10.0 ** rng.uniform(-3, 2, size=2), 3)
         np.testing.assert_allclose(
