@@ -31,6 +31,9 @@ from .schema import ACTION_KEYS, EE_POSITION_KEYS, EE_ROTATION_KEYS, GRIPPER_KEY
 
 logger = logging.getLogger(__name__)
 
+# Name of the supervisor thread (one per connected robot, suffixed with the robot's id in hex).
+SUPERVISOR_THREAD_NAME = "kinova_gen3_supervisor"
+
 
 def make_backend(config: KinovaGen3Config) -> ArmBackend:
     """The backend named by ``config.backend`` (imports MuJoCo or kortex_api only here)."""
@@ -67,7 +70,8 @@ class KinovaGen3(Robot):
         self._camera_ok = True
         self._camera_frames = 0  # frames read since connect()
         self._supervisor: threading.Thread | None = None
-        self._stop_supervisor = threading.Event()
+        self._stop_supervisor = threading.Event()  # a new one per connection: set once, never cleared
+        self.supervisor_name = f"{SUPERVISOR_THREAD_NAME}-{id(self):x}"
 
     # --- features ---
     @cached_property
@@ -102,8 +106,19 @@ class KinovaGen3(Robot):
 
     # --- connection ---
     def connect(self, calibrate: bool = True) -> None:
+        """Open the session, stop the arm and start this connection's supervisor thread.
+
+        Also the way back after a lost connection (``disconnect()`` first is optional): the supervisor of
+        the previous connection is stopped and joined before the new one starts, so there is never more
+        than one.
+        """
         if self._connected:
             raise KinovaGen3Error(f"{self} is already connected")
+        if not self._end_supervisor():
+            raise KinovaGen3Error(
+                f"{self}: the supervisor thread of the previous connection did not stop within 2 s (a call "
+                "into the arm is blocked); not connecting a second one"
+            )
         with self._lock:
             if self.backend is None:
                 self.backend = make_backend(self.config)
@@ -117,19 +132,13 @@ class KinovaGen3(Robot):
             self.watchdog = Watchdog(periods=self.config.watchdog_periods, period_s=self.config.period_s)
             if (twin := self._synchronous_twin()) is not None:
                 self._clock = lambda: twin.sim_time  # the synchronous twin's clock is simulated time
-        self._stop_supervisor.clear()
-        self._supervisor = threading.Thread(
-            target=self._supervise, name="kinova_gen3_supervisor", daemon=True
-        )
-        self._supervisor.start()
+        self._start_supervisor()
         logger.info("%s connected (backend=%s)", self, self.config.backend)
 
     def disconnect(self) -> None:
         """Stop the arm, then close the session. Safe to call after a fault or a lost connection."""
-        self._stop_supervisor.set()
-        if self._supervisor is not None and self._supervisor is not threading.current_thread():
-            self._supervisor.join(timeout=2.0)
-        self._supervisor = None
+        if not self._end_supervisor():
+            logger.warning("%s: the supervisor thread did not stop within 2 s", self)
         with self._lock:
             if self.backend is not None:
                 self.backend.stop()
@@ -146,9 +155,29 @@ class KinovaGen3(Robot):
         )
 
     # --- supervision ---
-    def _supervise(self) -> None:
+    def _start_supervisor(self) -> None:
+        stop = threading.Event()
+        thread = threading.Thread(
+            target=self._supervise, args=(stop,), name=self.supervisor_name, daemon=True
+        )
+        self._stop_supervisor, self._supervisor = stop, thread
+        thread.start()
+
+    def _end_supervisor(self, timeout_s: float = 2.0) -> bool:
+        """Tell the supervisor thread to end and join it; True when none of this robot's is left running."""
+        self._stop_supervisor.set()
+        thread = self._supervisor
+        if thread is None or thread is threading.current_thread():
+            return thread is None
+        thread.join(timeout=timeout_s)
+        if thread.is_alive():
+            return False
+        self._supervisor = None
+        return True
+
+    def _supervise(self, stop: threading.Event) -> None:
         period = self.config.period_s
-        while not self._stop_supervisor.wait(period):
+        while not stop.wait(period):
             try:
                 self.poll()
             except Exception as e:  # the next get_observation/send_action raises it

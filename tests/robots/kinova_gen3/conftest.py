@@ -19,11 +19,9 @@ def make_twin_robot(tmp_path):
         return robot
 
     yield make
-    for r in made:
-        if r.is_connected:
+    for r in made:  # disconnect() also ends the supervisor of a robot whose connection was lost
+        if r.is_connected or r.backend is not None:
             r.disconnect()
-        elif r.backend is not None:
-            r.backend.close()
 
 
 @pytest.fixture

@@ -1,6 +1,7 @@
 """The Kinova Gen3 adapter on the MuJoCo twin: features, reaching, every safety case, faults."""
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 
 from lerobot_curveflow.robots.kinova_gen3 import ACTION_KEYS, STATE_KEYS
 from lerobot_curveflow.robots.kinova_gen3.backend import ArmConnectionError, ArmFaultError, KinovaGen3Error
+from lerobot_curveflow.robots.kinova_gen3.kinova_gen3 import SUPERVISOR_THREAD_NAME
 from lerobot_curveflow.robots.kinova_gen3.safety import (
     UnsafeActionError,
     axis_angle_matrix,
@@ -255,3 +257,31 @@ def test_disconnect_leaves_arm_stopped(robot):
     assert np.linalg.norm(ee_position(robot) - held) < 5e-4
     with pytest.raises(KinovaGen3Error, match="not connected"):
         robot.get_observation()
+
+
+def supervisor_threads(robot) -> int:
+    return sum(t.name == robot.supervisor_name and t.is_alive() for t in threading.enumerate())
+
+
+def test_one_supervisor_per_connection(robot):
+    assert supervisor_threads(robot) == 1
+    robot.disconnect()
+    assert supervisor_threads(robot) == 0
+    robot.connect()
+    assert supervisor_threads(robot) == 1
+    # A lost connection, then connect() again without disconnect(): the old supervisor is ended first.
+    obs = robot.get_observation()
+    robot.send_action(pose_action(obs, x=0.01))
+    robot.backend.inject_connection_loss()
+    with pytest.raises(ArmConnectionError):
+        robot.get_observation()
+    assert not robot.is_connected
+    robot.backend.restore_connection()
+    robot.connect()
+    assert supervisor_threads(robot) == 1
+    robot.get_observation()
+    robot.disconnect()
+    assert supervisor_threads(robot) == 0
+    assert not [t for t in threading.enumerate() if t.name.startswith(SUPERVISOR_THREAD_NAME)], (
+        "a supervisor thread of another robot outlived its test"
+    )
