@@ -25,10 +25,16 @@ experts and 84-128 px cameras): references, not the same simulator.
 
 Policies: ``curveflow`` (the frame: ``--frame``) and ``diffusion`` (LeRobot's own, on the state and the
 privileged object and goal poses, which the points do not give; needs ``--extra reference``). Diffusion
-runs at LeRobot's defaults (learning rate 1e-4, its warmup and cosine schedule, min-max normalisation,
-8 executed actions) except where this CPU forces a change, which the table says: CurveFlow's U-Net widths
-(64, 128, 256) instead of (512, 1024, 2048) (at (256, 512, 1024) one step took 5.9 s on one thread, 200
-steps in 20 minutes) and DDIM with 10 steps instead of DDPM with 100 (DP3's own sampler).
+runs at LeRobot's defaults (learning rate 1e-4, its warmup and cosine schedule, min-max normalisation of
+state and action; LeRobot's mapping leaves ``observation.environment_state`` unnormalised, metres and
+quaternions) except for what is stated in each run (``DIFFUSION_CHANGES``): Diffusion Policy's own horizon 16
+with 8 executed actions (its paper's and DP3's Meta-World setting) instead of LeRobot's 64 / 32, which on
+these 50-110-frame demonstrations would be mostly padding; CurveFlow's U-Net widths (64, 128, 256) instead
+of (512, 1024, 2048) (at (256, 512, 1024) one step took 5.9 s on one thread: 200 steps in 20 minutes); DDIM
+with 10 steps instead of DDPM with 100 (DP3's own sampler).
+
+Demonstrations end 10 frames after their first solved frame, so DP3's ">= 5 solved steps" is judged over
+those frames (DP3 records up to 200 steps); evaluation episodes end at the first success.
 """
 
 from __future__ import annotations
@@ -89,15 +95,18 @@ FRAMES = {
     "vn": ["--policy.canonical_network=pointnet"],  # the VN frame network (yaw about gravity)
     "gripper": ["--policy.canonical_network=state"],  # yaw of end-effector -> right finger pad
 }
-# LeRobot's diffusion at its defaults, except the two changes this CPU forces (module docstring).
+# LeRobot's diffusion at its defaults, except the changes the module docstring gives reasons for.
 DIFFUSION_FLAGS = [
     "--policy.type=diffusion",
+    "--policy.horizon=16",
+    "--policy.n_action_steps=8",
     "--policy.down_dims=[64,128,256]",
     "--policy.noise_scheduler_type=DDIM",
     "--policy.num_inference_steps=10",
 ]
-DIFFUSION_CPU_CHANGES = (
-    "U-Net (256, 512, 1024) instead of (512, 1024, 2048); DDIM 10 steps instead of DDPM 100"
+DIFFUSION_CHANGES = (
+    "horizon 16 / 8 executed (Diffusion Policy's) instead of 64 / 32; U-Net widths (64, 128, 256) (CurveFlow's) "
+    "instead of (512, 1024, 2048); DDIM 10 steps instead of DDPM 100"
 )
 
 
@@ -134,10 +143,29 @@ def save_run(results: Path, key: str, run: dict) -> dict:
     with _locked(results):
         table = load_table(results)
         table["runs"][key] = run
-        results.with_suffix(".json").write_text(json.dumps(table, indent=2))
+        tmp = results.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(table, indent=2))
+        os.replace(tmp, results.with_suffix(".json"))  # a reader never sees half a file
         write_markdown(table, results.with_suffix(".md"))
         plot(table, results.with_suffix(".png"))
     return table
+
+
+def claim_run(results: Path, key: str, claim: Path) -> bool:
+    """Under the table's lock: False when the run is in the table or another live command has claimed it;
+    else claim it (a file with this process's id, removed when the run is saved)."""
+    with _locked(results):
+        if key in load_table(results)["runs"]:
+            return False
+        if claim.exists():
+            try:
+                os.kill(int(claim.read_text()), 0)
+                return False  # another command is running it
+            except (ValueError, ProcessLookupError, PermissionError):
+                pass  # a stale claim of a command that died: take it over (its training is resumed or redone)
+        claim.parent.mkdir(parents=True, exist_ok=True)
+        claim.write_text(str(os.getpid()))
+        return True
 
 
 def run_key(*, task: str, policy: str, variant: str, seed: int) -> str:
@@ -230,7 +258,16 @@ def evaluate(*, checkpoint: Path, task: str, episodes: int, out: Path, env: dict
     return _successes(out)
 
 
-def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: float) -> dict:
+def get_step_identifier(step: int, total_steps: int) -> str:
+    """LeRobot's checkpoint folder name of a step."""
+    from lerobot.common.train_utils import get_step_identifier as lerobot_identifier
+
+    return lerobot_identifier(step, total_steps)
+
+
+def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int, floor: float) -> dict:
+    """Collect (once per task), train and evaluate one run; ``variant`` names its folder and table key,
+    ``frame`` is CurveFlow's frame ("-" for other policies)."""
     from lerobot_curveflow.envs.metaworld import task_level
 
     commit = _git_commit()  # the code the run starts with
@@ -248,7 +285,7 @@ def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: flo
             num_points=512,
             log=base / "collect.log",
         )
-        flags = [*CURVEFLOW_FLAGS, *FRAMES[variant], *args.extra]
+        flags = [*CURVEFLOW_FLAGS, *FRAMES[frame], *args.extra]
     else:
         data = collect_demos(
             task=task,
@@ -265,8 +302,14 @@ def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: flo
     budget_s = 60.0 * args.minutes
     train_dir = run_dir / "train"
     done_marker = run_dir / "train_done.json"
+    settings = {"flags": flags, "minutes": args.minutes, "protocol_checkpoints": args.protocol_checkpoints}
     if done_marker.exists():
         trained = json.loads(done_marker.read_text())
+        if trained.get("settings") != settings:
+            raise SystemExit(
+                f"{run_dir} was trained with other settings ({trained.get('settings')}); give this run "
+                "another --tag, or delete the folder to train it again"
+            )
     else:
         print(
             f"[{task} {policy} {variant} seed {seed}] pilot: {PILOT_STEPS} steps to time a step", flush=True
@@ -296,14 +339,14 @@ def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: flo
             env=env,
             log=run_dir / "train.log",
         )
-        trained = {"steps": steps, "pilot_step_s": sec, "train_wall_s": wall}
+        trained = {"steps": steps, "pilot_step_s": sec, "train_wall_s": wall, "settings": settings}
         done_marker.write_text(json.dumps(trained))
     steps = trained["steps"]
     every = steps // args.protocol_checkpoints
     evaluations = []
     for k in range(1, args.protocol_checkpoints + 1):
         step = every * k
-        ckpt = train_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        ckpt = train_dir / "checkpoints" / get_step_identifier(step, steps) / "pretrained_model"
         final = k == args.protocol_checkpoints
         n = args.eval_episodes if final else PROTOCOL_EPISODES
         print(f"[{task} {policy} {variant}] evaluating step {step} on {n} episodes", flush=True)
@@ -329,12 +372,13 @@ def one_run(args, *, task: str, policy: str, variant: str, seed: int, floor: flo
         "level": task_level(task),
         "policy": policy,
         "variant": variant,
+        "frame": frame,
         "train_seed": seed,
         "demos": args.demos,
         "minutes_budget": args.minutes,
-        **trained,
+        **{k: v for k, v in trained.items() if k != "settings"},
         "flags": flags,
-        "cpu_changes": DIFFUSION_CPU_CHANGES if policy == "diffusion" else None,
+        "changes_to_defaults": DIFFUSION_CHANGES if policy == "diffusion" else None,
         "threads": args.threads or os.cpu_count(),
         "evaluations": evaluations,
         "final_success": evaluations[-1]["success"],
@@ -413,7 +457,11 @@ def write_markdown(table: dict, path: Path) -> None:
             f"- `{key}`: {r['steps']} steps in {r['train_wall_s'] / 60:.1f} min ({r['pilot_step_s']:.3f} s/step in "
             f"the pilot), {r['threads']} thread(s); 20-episode evaluations {evals}; final {r['final_success']:.0f}% "
             f"on {r['final_episodes']}; commit {r['commit']}, {r['date']}, {r['machine']}"
-            + (f"; CPU changes to the defaults: {r['cpu_changes']}" if r.get("cpu_changes") else "")
+            + (
+                f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
+                if r.get("changes_to_defaults")
+                else ""
+            )
         )
     path.write_text("\n".join(lines) + "\n")
 
@@ -502,18 +550,19 @@ def main(argv: list[str] | None = None) -> None:
                 name = variant if args.tag is None else f"{variant}+{args.tag}"
                 for seed in args.seeds:
                     key = run_key(task=task, policy=policy, variant=name, seed=seed)
-                    if key in load_table(args.results)["runs"]:
-                        print(f"[{key}] in the table already: skipped", flush=True)
+                    claim = args.output / task / f"{policy}_{name}_seed{seed}" / "claimed_by_pid"
+                    if not claim_run(args.results, key, claim):
+                        print(f"[{key}] in the table already (or running elsewhere): skipped", flush=True)
                         continue
                     if floor is None:
                         floor = 100.0 * zero_action_success(task=task, seeds=seeds)
                     start = time.perf_counter()
                     run = one_run(
-                        args, task=task, policy=policy, variant=name.split("+")[0], seed=seed, floor=floor
+                        args, task=task, policy=policy, variant=name, frame=variant, seed=seed, floor=floor
                     )
-                    run["variant"] = name
                     run["wall_s"] = round(time.perf_counter() - start, 1)
                     save_run(args.results, key, run)
+                    claim.unlink(missing_ok=True)
                     print(
                         f"RESULT {key}: DP3 protocol {run['protocol']:.1f}%, final {run['final_success']:.1f}% "
                         f"on {run['final_episodes']} episodes (doing nothing {floor:.1f}%)",

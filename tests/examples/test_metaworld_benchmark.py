@@ -96,4 +96,70 @@ def test_finished_runs_are_skipped(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(bench, "one_run", fail)
     monkeypatch.setattr(metaworld, "zero_action_success", fail)
     bench.main(["--tasks", "reach", "--results", str(results), "--output", str(tmp_path / "out")])
-    assert "in the table already: skipped" in capsys.readouterr().out
+    assert "in the table already (or running elsewhere): skipped" in capsys.readouterr().out
+
+
+def _fake_pipeline(monkeypatch, calls):
+    monkeypatch.setattr(bench, "collect_demos", lambda *, root, **kw: root)
+
+    def train(*, out, steps, save_every, flags, log, **kw):
+        calls.append(("train", out.name, steps, save_every, tuple(flags)))
+        log.write_text("step:5 updt_s:1.000 data_s:0.000\nstep:10 updt_s:0.100 data_s:0.000\n")
+        return 61.0
+
+    def evaluate(*, checkpoint, episodes, out, **kw):
+        calls.append(("eval", checkpoint.parent.name, episodes))
+        return [True] * (episodes // 2) + [False] * (episodes - episodes // 2)
+
+    monkeypatch.setattr(bench, "train", train)
+    monkeypatch.setattr(bench, "evaluate", evaluate)
+
+
+def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
+    calls = []
+    _fake_pipeline(monkeypatch, calls)
+    args = bench.argparse.Namespace(
+        output=tmp_path,
+        threads=1,
+        demos=10,
+        extra=[],
+        lr=None,
+        minutes=1.0,
+        protocol_checkpoints=3,
+        eval_episodes=50,
+    )
+    run = bench.one_run(
+        args, task="reach", policy="curveflow", variant="gripper", frame="gripper", seed=0, floor=0.0
+    )
+    # 60 s at 0.1 s/step -> 600 steps, checkpoints every 200; the final one evaluated on 50 episodes.
+    assert [c[2] for c in calls if c[0] == "train"] == [bench.PILOT_STEPS, 600]
+    assert [c[1:] for c in calls if c[0] == "eval"] == [("000200", 20), ("000400", 20), ("000600", 50)]
+    # The final checkpoint's protocol evaluation is its first 20 episodes (here all solved: 100%).
+    assert run["steps"] == 600 and run["final_episodes"] == 50 and run["final_success"] == 50.0
+    assert run["protocol"] == pytest.approx((50 + 50 + 100) / 3)
+    assert (
+        run["frame"] == "gripper"
+        and (tmp_path / "reach" / "curveflow_gripper_seed0" / "train_done.json").exists()
+    )
+    # A tagged variant (a sweep point) trains in its own folder, never on the untagged run's results.
+    args.lr = 3e-4
+    calls.clear()
+    bench.one_run(
+        args, task="reach", policy="curveflow", variant="gripper+lr3e-4", frame="gripper", seed=0, floor=0.0
+    )
+    assert [c[1] for c in calls if c[0] == "train"] == ["pilot", "train"]
+    assert "--policy.optimizer_lr=0.0003" in calls[0][4]
+    assert (tmp_path / "reach" / "curveflow_gripper+lr3e-4_seed0" / "train_done.json").exists()
+    # Other settings on a finished folder are refused, not silently reused.
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(
+            args, task="reach", policy="curveflow", variant="gripper", frame="gripper", seed=0, floor=0.0
+        )
+
+
+def test_diffusion_runs_at_diffusion_policys_horizon():
+    assert (
+        "--policy.horizon=16" in bench.DIFFUSION_FLAGS
+        and "--policy.n_action_steps=8" in bench.DIFFUSION_FLAGS
+    )
+    assert "64 / 32" in bench.DIFFUSION_CHANGES and "(64, 128, 256)" in bench.DIFFUSION_CHANGES
