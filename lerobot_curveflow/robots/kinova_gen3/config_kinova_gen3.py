@@ -172,6 +172,9 @@ class KinovaGen3Config(RobotConfig):
     gripper_max: float = 1.0
     # No command for this many periods -> the arm stops.
     watchdog_periods: int = 5
+    # How many safety events the robot keeps in ``safety_events`` (the oldest go first);
+    # ``safety_event_count`` counts all of them.
+    safety_event_log_size: int = 1000
     home_joints_deg: list[float] = field(default_factory=lambda: list(KORTEX_HOME_DEG))
     # Move to home_joints_deg on connect (real arm: a Kortex joint-angle action, waited for; the twin
     # starts at its own ready pose and would be teleported). Kortex "Home" points the tool forward,
@@ -198,6 +201,8 @@ class KinovaGen3Config(RobotConfig):
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.camera_failure not in ("blank", "error"):
             raise ValueError(f"camera_failure must be 'blank' or 'error', got '{self.camera_failure}'")
+        if self.safety_event_log_size < 1:
+            raise ValueError(f"safety_event_log_size must be >= 1, got {self.safety_event_log_size}")
         if len(self.home_joints_deg) != 7:
             raise ValueError(f"home_joints_deg needs 7 values, got {len(self.home_joints_deg)}")
         if self.backend == "twin":

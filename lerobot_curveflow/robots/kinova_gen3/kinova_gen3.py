@@ -18,6 +18,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from functools import cached_property
 from typing import Any
 
@@ -33,6 +34,32 @@ logger = logging.getLogger(__name__)
 
 # Name of the supervisor thread (one per connected robot, suffixed with the robot's id in hex).
 SUPERVISOR_THREAD_NAME = "kinova_gen3_supervisor"
+
+
+class SafetyEventLog(deque):
+    """The newest safety events: a bounded ``collections.deque`` (``maxlen``) whose ``total`` counts every
+    event appended, including those pushed out. Appends, iteration and ``in`` hold a lock (iteration walks
+    a copy), so a caller may read the log while the supervisor thread appends to it."""
+
+    def __init__(self, *, maxlen: int):
+        super().__init__(maxlen=maxlen)
+        self.total = 0
+        self._lock = threading.Lock()
+
+    def append(self, msg: str) -> None:
+        with self._lock:
+            super().append(msg)
+            self.total += 1
+
+    def snapshot(self) -> list[str]:
+        with self._lock:
+            return list(super().__iter__())
+
+    def __iter__(self):
+        return iter(self.snapshot())
+
+    def __contains__(self, msg: object) -> bool:
+        return msg in self.snapshot()
 
 
 def make_backend(config: KinovaGen3Config) -> ArmBackend:
@@ -63,7 +90,8 @@ class KinovaGen3(Robot):
         self._clock = time.monotonic
         self.watchdog = Watchdog(periods=config.watchdog_periods, period_s=config.period_s)
         self.last_clamps: dict[str, str] = {}
-        self.safety_events: list[str] = []
+        # The last ``config.safety_event_log_size`` events; ``safety_event_count`` counts every one.
+        self.safety_events = SafetyEventLog(maxlen=config.safety_event_log_size)
         self.commands_sent = 0
         self.commands_clamped = 0
         self.camera_failures = 0
@@ -145,11 +173,12 @@ class KinovaGen3(Robot):
                 self.backend.close()
             self._connected = False
         logger.info(
-            "%s disconnected (arm stopped): %d commands sent, %d clamped, %d safety events, %d failed camera "
-            "reads",
+            "%s disconnected (arm stopped): %d commands sent, %d clamped, %d safety events (last %d kept in "
+            "safety_events), %d failed camera reads",
             self,
             self.commands_sent,
             self.commands_clamped,
+            self.safety_event_count,
             len(self.safety_events),
             self.camera_failures,
         )
@@ -200,8 +229,16 @@ class KinovaGen3(Robot):
                     f"watchdog: no command for {self.config.watchdog_periods} periods "
                     f"({self.watchdog.timeout_s:.3f} s): arm stopped"
                 )
-                self.safety_events.append(msg)
+                self._record_event(msg)
                 logger.warning(msg)
+
+    @property
+    def safety_event_count(self) -> int:
+        """Safety events since this robot was built, also those no longer kept in ``safety_events``."""
+        return self.safety_events.total
+
+    def _record_event(self, msg: str) -> None:
+        self.safety_events.append(msg)
 
     def _fail(self, err: KinovaGen3Error) -> KinovaGen3Error:
         """Stop the arm and keep a clear error for every later call."""
@@ -220,7 +257,7 @@ class KinovaGen3(Robot):
                 "clear_fault() (or clear it in the Kortex web app) before sending actions again."
             )
         self._error = wrapped
-        self.safety_events.append(str(wrapped))
+        self._record_event(str(wrapped))
         logger.error(str(wrapped))
         return wrapped
 
@@ -335,7 +372,7 @@ class KinovaGen3(Robot):
                 pos, rot, grip = self._parse_action(action)
             except UnsafeActionError:
                 backend.stop()
-                self.safety_events.append("rejected action: arm holds")
+                self._record_event("rejected action: arm holds")
                 raise
             try:
                 backend.tick()

@@ -69,6 +69,8 @@ def test_bad_settings_raise():
         KinovaGen3Config(backend="ros")
     with pytest.raises(ValueError, match="empty workspace"):
         KinovaGen3Config(workspace_min=[0.5, 0, 0], workspace_max=[0.4, 1, 1])
+    with pytest.raises(ValueError, match="safety_event_log_size"):
+        KinovaGen3Config(safety_event_log_size=0)
     cfg = KinovaGen3Config()
     cfg.camera.camera_to_base = [1.0] * 16
     with pytest.raises(ValueError, match="not a proper rotation"):

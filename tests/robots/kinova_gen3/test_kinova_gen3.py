@@ -1,5 +1,6 @@
 """The Kinova Gen3 adapter on the MuJoCo twin: features, reaching, every safety case, faults."""
 
+import collections
 import math
 import threading
 import time
@@ -285,3 +286,39 @@ def test_one_supervisor_per_connection(robot):
     assert not [t for t in threading.enumerate() if t.name.startswith(SUPERVISOR_THREAD_NAME)], (
         "a supervisor thread of another robot outlived its test"
     )
+
+
+def test_safety_event_log_is_bounded_and_counts_everything(make_twin_robot):
+    robot = make_twin_robot(safety_event_log_size=3)
+    obs = robot.get_observation()
+    for i in range(5):
+        bad = pose_action(obs)
+        bad["ee.x.pos"] = float("nan")
+        with pytest.raises(UnsafeActionError):
+            robot.send_action(bad)
+        robot._record_event(f"event {i}")
+    assert isinstance(robot.safety_events, collections.deque)
+    assert len(robot.safety_events) == 3 and robot.safety_event_count == 10
+    assert list(robot.safety_events) == ["event 3", "rejected action: arm holds", "event 4"]  # the newest 3
+    assert robot.safety_events[-1] == "event 4" and "event 4" in robot.safety_events
+    assert any("rejected" in e for e in robot.safety_events)  # the sequence use of existing callers
+
+
+def test_safety_events_can_be_iterated_while_appended(make_twin_robot):
+    robot = make_twin_robot(safety_event_log_size=50)
+    done = threading.Event()
+
+    def append():
+        while not done.is_set():
+            robot._record_event("x")
+
+    writer = threading.Thread(target=append)
+    writer.start()
+    try:
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            assert all(e == "x" for e in robot.safety_events)  # a list-like read never raises
+    finally:
+        done.set()
+        writer.join()
+    assert robot.safety_event_count >= len(robot.safety_events) == 50
