@@ -63,6 +63,17 @@ class ArmBackend(abc.ABC):
     def stop(self) -> None:
         """Stop the arm where it is, best effort: never raises."""
 
+    def halt(self) -> None:
+        """Stop the arm from any thread, also while another thread is inside a call of this backend (the
+        supervisor uses it when a deadline passed and the adapter's lock is held). Never raises."""
+        self.stop()
+
+    def enforce_deadline(self) -> str | None:
+        """Stop the arm (``halt``) when the backend's own command deadline passed; what happened, or None.
+
+        Called from the supervisor thread without the adapter's lock. The default has no deadline."""
+        return None
+
     @abc.abstractmethod
     def clear_fault(self) -> None: ...
 

@@ -20,6 +20,12 @@ from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
 BACKENDS = ("twin", "kortex")
+# The real arm stops by itself within this many milliseconds of the last command it received, whatever
+# happens to the sending process (twist lifetime, Kortex connection inactivity timeout: see the config).
+MAX_UNATTENDED_MOTION_MS = 200
+# kortex_api's SessionManager thread sends a KeepAlive after 150 ms without a request (SessionManager.py,
+# m_keepAliveInterval_ms): a shorter connection inactivity timeout would stop an idle session.
+KORTEX_KEEPALIVE_MS = 150
 # Kortex "Home" pose of the 7-DoF arm (degrees), as in Kinova's user guide.
 KORTEX_HOME_DEG = (0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0)
 
@@ -151,7 +157,17 @@ class KinovaGen3Config(RobotConfig):
     username: str = "admin"
     password: str = "admin"
     session_timeout_ms: int = 60000
-    connection_timeout_ms: int = 2000
+    # Kortex ``connection_inactivity_timeout``: "inactivity period (ms) allowed before the robot stops any
+    # movements initiated from this session". This is the arm's own stop when the process dies, freezes or
+    # loses the network (kortex_api keeps a live process's session active with a KeepAlive every 150 ms).
+    # In (KORTEX_KEEPALIVE_MS, MAX_UNATTENDED_MOTION_MS] = (150, 200].
+    connection_timeout_ms: int = 200
+    # Lifetime of every twist (Kortex ``TwistCommand.duration``, ms): the servo re-sends the twist every
+    # period; once it is this old without a new one the arm must be stopped. Kinova's API reference
+    # documents the field as "not implemented yet", so the supervisor thread also sends Stop when the last
+    # twist is this old, and the servo's RPCs time out after this long (a servo RPC that hangs fails as a
+    # lost connection, which stops the arm). In (period, MAX_UNATTENDED_MOTION_MS] = (50, 200] ms at 20 Hz.
+    twist_duration_ms: int = 150
     # Proportional gain (1/s) of the Cartesian servo that turns pose targets into twist commands.
     servo_gain: float = 4.0
 
@@ -201,6 +217,20 @@ class KinovaGen3Config(RobotConfig):
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.camera_failure not in ("blank", "error"):
             raise ValueError(f"camera_failure must be 'blank' or 'error', got '{self.camera_failure}'")
+        period_ms = 1000.0 / self.fps
+        if not period_ms < self.twist_duration_ms <= MAX_UNATTENDED_MOTION_MS:
+            raise ValueError(
+                f"twist_duration_ms must be longer than the servo period ({period_ms:.1f} ms at "
+                f"fps={self.fps}) and at most {MAX_UNATTENDED_MOTION_MS} ms (the arm must stop within "
+                f"{MAX_UNATTENDED_MOTION_MS} ms of the last twist), got {self.twist_duration_ms}"
+            )
+        if not KORTEX_KEEPALIVE_MS < self.connection_timeout_ms <= MAX_UNATTENDED_MOTION_MS:
+            raise ValueError(
+                f"connection_timeout_ms must be in ({KORTEX_KEEPALIVE_MS}, {MAX_UNATTENDED_MOTION_MS}] ms: "
+                f"above kortex_api's {KORTEX_KEEPALIVE_MS} ms KeepAlive (or an idle session times out) and "
+                f"at most {MAX_UNATTENDED_MOTION_MS} ms (the arm's own stop when the process dies), got "
+                f"{self.connection_timeout_ms}"
+            )
         if self.safety_event_log_size < 1:
             raise ValueError(f"safety_event_log_size must be >= 1, got {self.safety_event_log_size}")
         if len(self.home_joints_deg) != 7:

@@ -13,6 +13,20 @@ every command sets a pose target and each period (``tick``) a twist proportional
 gripper goes through ``SendGripperCommand`` (position mode; Kortex: 0 = open, 1 = closed). Faults are
 read from the arm state each period; a fault or a failed RPC stops the arm and raises.
 
+The arm stops by itself when the twists stop coming, whatever happens to this process:
+
+* every twist carries ``TwistCommand.duration = config.twist_duration_ms`` (ms, as Kinova's API reference
+  gives the unit); the servo re-sends it every period, so an arm that honours it stops that long after
+  the last twist. Kinova documents the field as "not implemented yet", hence the next two;
+* the session's ``connection_inactivity_timeout`` (``config.connection_timeout_ms``, <= 200 ms) is the
+  arm's own watchdog: it stops every movement of the session when nothing at all arrives from it (the
+  process was killed or froze, the cable was pulled);
+* while the process lives (kortex_api's KeepAlive thread then keeps the connection active) the
+  adapter's supervisor thread calls :meth:`KortexBackend.enforce_deadline`, which sends ``Stop`` once
+  the last twist is ``twist_duration_ms`` old, without waiting for a caller that is stuck inside the
+  adapter; and every servo RPC has a ``twist_duration_ms`` timeout, so one that hangs fails as a lost
+  connection (which stops the arm) instead of holding the servo for kortex_api's default 10 s.
+
 NOT TESTED against a real arm or the real ``kortex_api`` package in this project (neither is available
 here); the twin covers the adapter and safety code paths that both backends share.
 """
@@ -43,7 +57,7 @@ def import_kortex() -> dict[str, Any]:
         from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
         from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
         from kortex_api.autogen.messages import Base_pb2, Session_pb2
-        from kortex_api.RouterClient import RouterClient
+        from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
         from kortex_api.SessionManager import SessionManager
         from kortex_api.TCPTransport import TCPTransport
     except ImportError as e:  # includes protobuf version clashes surfacing as ImportError
@@ -54,6 +68,7 @@ def import_kortex() -> dict[str, Any]:
         "Base_pb2": Base_pb2,
         "Session_pb2": Session_pb2,
         "RouterClient": RouterClient,
+        "RouterClientSendOptions": RouterClientSendOptions,
         "SessionManager": SessionManager,
         "TCPTransport": TCPTransport,
     }
@@ -109,6 +124,8 @@ class KortexBackend(ArmBackend):
         self._max_speed = config.max_ee_speed_m_s
         self._max_ang = math.radians(config.max_ee_angular_speed_deg_s)
         self._rpc_error: str | None = None
+        self.clock = time.monotonic  # for the twist lifetime (tests put a fake clock here)
+        self._twist_sent_at: float | None = None  # when the last twist was sent; None once stopped
 
     # --- session ---
     def _on_router_error(self, err) -> None:
@@ -159,8 +176,16 @@ class KortexBackend(ArmBackend):
         self.camera = make_cameras_from_configs({cam.name: rs})[cam.name]
         self.camera.connect()
 
-    def _rpc(self, what: str, fn, *args):
+    def _servo_options(self):
+        """RPC options of the servo's calls: a reply later than a twist's lifetime is a lost connection."""
+        options = self.k["RouterClientSendOptions"]()
+        options.timeout_ms = self.config.twist_duration_ms
+        return options
+
+    def _rpc(self, what: str, fn, *args, servo: bool = True):
         try:
+            if servo:
+                return fn(*args, options=self._servo_options())
             return fn(*args)
         except Exception as e:
             raise ArmConnectionError(f"Kortex {what} failed: {e}") from e
@@ -219,16 +244,18 @@ class KortexBackend(ArmBackend):
         self.tick()
 
     def tick(self) -> None:
-        """One servo period: twist towards the target (or nothing when stopped)."""
-        if self._target is None or self.base is None:
+        """One servo period: a twist towards the target that expires after ``twist_duration_ms`` (or
+        nothing when stopped)."""
+        target = self._target  # halt() may clear it from another thread meanwhile
+        if target is None or self.base is None:
             return
         self._check_fault()
         st = self.read_state()
         v, w = cartesian_servo_twist(
             position=st.position,
             rotation=st.rotation,
-            target_position=self._target[0],
-            target_rotation=self._target[1],
+            target_position=target[0],
+            target_rotation=target[1],
             gain=self.config.servo_gain,
             max_speed=self._max_speed,
             max_angular_speed=self._max_ang,
@@ -236,11 +263,32 @@ class KortexBackend(ArmBackend):
         bp = self.k["Base_pb2"]
         cmd = bp.TwistCommand()
         cmd.reference_frame = bp.CARTESIAN_REFERENCE_FRAME_BASE
-        cmd.duration = 0
+        cmd.duration = int(self.config.twist_duration_ms)  # ms; 0 would mean "until the next command"
         t = cmd.twist
         t.linear_x, t.linear_y, t.linear_z = (float(x) for x in v)
         t.angular_x, t.angular_y, t.angular_z = (float(math.degrees(x)) for x in w)  # Kortex: deg/s
-        self._rpc("SendTwistCommand", self.base.SendTwistCommand, cmd)
+        if self._target is not target:  # halted while the state was read: send nothing
+            return
+        sent_at = self.clock()
+        try:
+            self._rpc("SendTwistCommand", self.base.SendTwistCommand, cmd)
+        finally:
+            # Also after a halt() that ran during the call: this twist may have reached the arm after the
+            # Stop, so enforce_deadline() stops it again once it is twist_duration_ms old.
+            self._twist_sent_at = sent_at
+
+    def enforce_deadline(self) -> str | None:
+        """Send ``Stop`` when the last twist is ``twist_duration_ms`` old (the twist lifetime on the client
+        side, for an arm that ignores ``TwistCommand.duration``). Safe from another thread."""
+        sent_at = self._twist_sent_at
+        if sent_at is None:
+            return None
+        age = self.clock() - sent_at
+        if age < self.config.twist_duration_ms / 1000.0:
+            return None
+        self.halt()
+        limit = self.config.twist_duration_ms
+        return f"no twist for {age * 1000:.0f} ms (twist_duration_ms={limit}): arm stopped"
 
     def move_joints(self, joints: np.ndarray, *, timeout_s: float = 30.0) -> None:
         bp = self.k["Base_pb2"]
@@ -251,7 +299,8 @@ class KortexBackend(ArmBackend):
             ja.joint_identifier = i
             ja.value = float(q % 360.0)
         self._target = None
-        self._rpc("ExecuteAction", self.base.ExecuteAction, action)
+        self._twist_sent_at = None  # the action replaces the twist
+        self._rpc("ExecuteAction", self.base.ExecuteAction, action, servo=False)
         # ExecuteAction returns at once: wait until the joints are there (or fail loudly).
         goal = (np.asarray(joints) + math.pi) % (2 * math.pi) - math.pi
         deadline = time.monotonic() + timeout_s
@@ -266,15 +315,22 @@ class KortexBackend(ArmBackend):
         )
 
     def stop(self) -> None:
+        self.halt()
+
+    def halt(self) -> None:
+        """Clear the target and send ``Stop``; from any thread (kortex_api's own SessionManager thread sends
+        its KeepAlive through the same router while other threads call RPCs)."""
         self._target = None
+        self._twist_sent_at = None
+        base = self.base
         try:
-            if self.base is not None:
-                self.base.Stop()
+            if base is not None:
+                base.Stop(options=self._servo_options())
         except Exception:  # best effort: a lost session is stopped by the arm's own timeout
             pass
 
     def clear_fault(self) -> None:
-        self._rpc("ClearFaults", self.base.ClearFaults)
+        self._rpc("ClearFaults", self.base.ClearFaults, servo=False)
         self._rpc_error = None
 
     def close(self) -> None:

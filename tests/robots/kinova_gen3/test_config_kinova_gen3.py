@@ -69,6 +69,15 @@ def test_bad_settings_raise():
         KinovaGen3Config(backend="ros")
     with pytest.raises(ValueError, match="empty workspace"):
         KinovaGen3Config(workspace_min=[0.5, 0, 0], workspace_max=[0.4, 1, 1])
+    for bad in (0, 50, 201):  # must be longer than the 50 ms period at 20 Hz and at most 200 ms
+        with pytest.raises(ValueError, match="twist_duration_ms"):
+            KinovaGen3Config(twist_duration_ms=bad)
+    with pytest.raises(ValueError, match="twist_duration_ms.*period"):
+        KinovaGen3Config(fps=5)  # a 200 ms period leaves no valid twist lifetime
+    assert KinovaGen3Config(fps=50, twist_duration_ms=30).twist_duration_ms == 30
+    for bad in (150, 2000):  # must outlast kortex_api's 150 ms KeepAlive and be at most 200 ms
+        with pytest.raises(ValueError, match="connection_timeout_ms"):
+            KinovaGen3Config(connection_timeout_ms=bad)
     with pytest.raises(ValueError, match="safety_event_log_size"):
         KinovaGen3Config(safety_event_log_size=0)
     cfg = KinovaGen3Config()
