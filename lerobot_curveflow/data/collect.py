@@ -1,6 +1,12 @@
-"""Collect scripted-expert demonstrations on the Fetch point-cloud envs into a LeRobotDataset v3.
+"""Collect scripted-expert demonstrations on the point-cloud envs into a LeRobotDataset v3.
 
     python -m lerobot_curveflow.data.collect --task push --episodes 100 --root <dir>
+    curveflow-collect --suite metaworld --task pick-place --episodes 10 --root <dir>
+
+Suites: ``fetch`` (Push / PickAndPlace / Reach, this package's experts, 50 steps) and ``metaworld`` (the 50
+v3 tasks, Meta-World's own experts, 200 steps, DP3's filter: a demonstration is kept with >= 5 solved steps;
+``envs/metaworld.py``). What follows is written for Fetch; Meta-World's names and sizes are in
+``envs/metaworld_schema.py`` and its camera and env in the meta JSON's ``env``.
 
 Layouts (`--layout`):
 - `depth_video` (default): the camera's depth as a LeRobot depth VIDEO feature
@@ -297,7 +303,7 @@ def collect(
     repo_id: str | None = None,
     layout: str = DEFAULT_LAYOUT,
     seed: int = 0,
-    max_steps: int = 50,
+    max_steps: int | None = None,
     num_points: int = 512,
     image_size: int = 128,
     sector: str = "all",
@@ -314,15 +320,17 @@ def collect(
 
     `mask_depth` (depth layouts): store 0 (invalid) for the pixels outside the workspace crop box grown by
     `DEPTH_MASK_MARGIN_M`; the step's exact crop then gives the same points as from the full image.
-    `end_after_success`: frames recorded after the first solved frame before the episode ends; the episode
-    is kept when the state after its last recorded action is still solved (else its seed is listed as
-    failed). `None`: all `max_steps` frames, judged after the last one.
+    `max_steps`: the episode cap (None: Fetch 50, Meta-World 200, the envs' own lengths).
+    `end_after_success`: frames recorded after the first solved frame before the episode ends; a Fetch
+    episode is kept when the state after its last recorded action is still solved, a Meta-World one with
+    >= 5 solved steps among its frames (else its seed is listed as failed). `None`: all `max_steps` frames.
     `keep_unsolved`: keep episodes that end unsolved too (tests record episodes too short to be solved).
     `suite`: "fetch" (``task`` push / pick_and_place / reach) or "metaworld" (any of the 50 v3 tasks, e.g.
     "pick-place"; Meta-World's scripted experts; a demonstration is kept with >= 5 solved steps, DP3's
     filter, and its layout, camera and episode length go into the meta JSON).
     Returns the (finalised, write-mode) LeRobotDataset; reopen it with `LeRobotDataset(repo_id, root=root)`.
     """
+    max_steps = max_steps or (200 if suite == "metaworld" else 50)
     if end_after_success is not None and end_after_success < 0:
         raise ValueError(f"end_after_success must be >= 0 or None, got {end_after_success}")
     os.environ.setdefault("MUJOCO_GL", "egl")

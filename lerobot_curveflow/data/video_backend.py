@@ -76,10 +76,18 @@ def _replace_in_dataclass(cls: type, old, new) -> bool:
 
 
 def install() -> bool:
-    """Make :func:`default_video_backend` LeRobot's default choice; False where LeRobot has no such function."""
+    """Make :func:`default_video_backend` LeRobot's default choice; False on another LeRobot version than the
+    one it was written against (``opt_in.SUPPORTED_LEROBOT``: LeRobot's own choice is left alone, quietly) or
+    where LeRobot has no such function."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from lerobot_curveflow.data.opt_in import SUPPORTED_LEROBOT
+
     try:
+        if version("lerobot") != SUPPORTED_LEROBOT:
+            return False
         from lerobot.utils import import_utils
-    except ImportError:
+    except (ImportError, PackageNotFoundError):
         return False
     old = getattr(import_utils, "get_safe_default_video_backend", None)
     if old is None:

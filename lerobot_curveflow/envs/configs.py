@@ -1,7 +1,8 @@
 """`--env.type=curveflow_fetch` and `--env.type=curveflow_metaworld`: the point-cloud envs as LeRobot EnvConfigs.
 
-The env outputs `agent_pos` -> `observation.state` (8,), `points` -> `observation.points` (N, 3) and,
-with a block, `environment_state` -> `observation.environment_state` (6,, privileged object pose)
+The envs output `agent_pos` -> `observation.state` (Fetch (8,), Meta-World (9,)), `points` ->
+`observation.points` (N, 3) and `environment_state` -> `observation.environment_state` (privileged object
+poses: Fetch (6,) where there is a block, Meta-World (17,))
 directly (computed with the same DepthToPointsStep code the policy preprocessor runs on depth datasets);
 the preprocessor's `curveflow_depth_to_points` step passes points through unchanged.
 """

@@ -100,6 +100,8 @@ class FetchPointCloudEnv(DepthCloudEnv):
     ):
         if sector not in SECTORS:
             raise ValueError(f"sector must be one of {sorted(SECTORS)}, got '{sector}'")
+        if bad_frames not in BAD_FRAMES:  # before the inner env is built, so that nothing leaks
+            raise ValueError(f"bad_frames must be one of {BAD_FRAMES}, got '{bad_frames}'")
         if not 0.0 <= drop_fraction < 1.0 or noise_std < 0:
             raise ValueError("drop_fraction must be in [0, 1) and noise_std >= 0")
         self.task = task

@@ -5,8 +5,8 @@ Observation (gym Dict), DP3's protocol (``../shared`` facts: YanjieZe/3D-Diffusi
   (0.6, 0.295, 0.8), 128 x 128 px by default, back-projected, cropped to the workspace box (the table top
   z = 0 removed by its lower bound) and farthest-point sampled to N (512 by default), through the same
   ``DepthToPointsStep`` as the policy's preprocessor;
-- ``agent_pos`` (9,) = end-effector and finger pad positions (``envs/metaworld_schema.py``); no goal and no
-  object pose;
+- ``agent_pos`` (9,) = end-effector (the tool centre point; DP3 takes the hand body 4.5 cm above it) and
+  finger pad positions (``envs/metaworld_schema.py``); no goal and no object pose;
 - ``environment_state`` (17,) = the privileged object poses and goal, for state-based references only.
 
 Action (4,): world-frame delta xyz (0.01 m per unit, clipped to [-1, 1]) and the gripper effort.

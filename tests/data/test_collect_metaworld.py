@@ -37,7 +37,8 @@ def test_reach_demos_and_meta(tmp_path):
     assert ds.meta.robot_type == "sawyer" and ds.meta.total_episodes == 2
     assert ds.features["observation.state"]["names"] == list(metaworld_schema.STATE_NAMES)
     assert ds.features["observation.environment_state"]["shape"] == (metaworld_schema.ENV_STATE_DIM,)
-    # Each episode ends 10 frames after its first solved frame, so it holds >= 5 solved steps.
+    # Each episode ends 10 frames after its first solved frame (the filter's >= 5 solved steps are the test
+    # below), well before the 200-step cap.
     lengths = [int(e["length"]) for e in ds.meta.episodes]
     assert all(20 < n < 200 for n in lengths)
     # The stored depth gives clouds through the dataset's own step; actions are the clipped expert's.

@@ -109,3 +109,18 @@ def test_install_reaches_references_taken_before_it(monkeypatch):
     assert field.default_factory is video_backend.default_video_backend
     monkeypatch.setattr(video_backend, "_choose", lambda: "pyav")
     assert Config().video_backend == "pyav"
+
+
+def test_other_lerobot_versions_keep_their_own_choice(monkeypatch):
+    """On a LeRobot version it was not written against, install() leaves LeRobot's function in place."""
+    from importlib import metadata
+
+    from lerobot.utils import import_utils
+
+    def original() -> str:
+        return "torchcodec"
+
+    monkeypatch.setattr(import_utils, "get_safe_default_video_backend", original)
+    monkeypatch.setattr(metadata, "version", lambda name: "9.9.9" if name == "lerobot" else "0")
+    assert video_backend.install() is False
+    assert import_utils.get_safe_default_video_backend is original

@@ -20,6 +20,7 @@ from lerobot_curveflow.envs.metaworld import (
     zero_action_success,
 )
 from lerobot_curveflow.envs.metaworld_schema import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
 
 
 @pytest.fixture(scope="module")
@@ -149,9 +150,8 @@ def test_a_blind_camera_does_not_end_the_episode():
         e.close()
     collecting = MetaWorldPointCloudEnv(task="reach", num_points=64, render_mode=None, bad_frames="error")
     try:
-        collecting.render_depth = lambda: np.zeros((64, 64), np.float32)
-        collecting.image_size = 64
-        with pytest.raises(Exception, match="corner2_depth"):
+        collecting.render_depth = lambda: np.zeros((collecting.image_size,) * 2, np.float32)
+        with pytest.raises(EmptyPointCloudError, match="corner2_depth"):
             collecting.reset(seed=0)
     finally:
         collecting.close()
