@@ -10,6 +10,17 @@ Action: the absolute tool pose target and gripper, ``ee.x.pos .. ee.r6_5.pos, gr
 the policy's ``action_layout = ["position:3", "rotation6d:6", "scalar:1"]``).
 
 Every action goes through the safety layer (safety.py); ``send_action`` returns what was actually sent.
+
+Stopping: one supervisor thread per connection re-sends the servo command every period and checks two
+deadlines every few milliseconds, without taking the adapter's lock (so a call stuck inside the adapter,
+e.g. a camera read or an RPC, cannot hold them up):
+
+* the watchdog: no ``send_action`` completed for ``watchdog_periods`` periods, measured from the end of
+  the last one, so it covers the whole control step (camera read, preprocessing, policy, send);
+* the backend's own deadline (Kortex: the last twist is ``twist_duration_ms`` old).
+
+Either stops the arm (``ArmBackend.halt``) and is logged in ``safety_events``. The real arm also stops by
+itself when this process dies or freezes (kortex_backend.py: twist duration, connection timeout).
 """
 
 from __future__ import annotations
@@ -34,6 +45,8 @@ logger = logging.getLogger(__name__)
 
 # Name of the supervisor thread (one per connected robot, suffixed with the robot's id in hex).
 SUPERVISOR_THREAD_NAME = "kinova_gen3_supervisor"
+# How often the supervisor checks the deadlines (watchdog, twist lifetime), in seconds.
+DEADLINE_CHECK_S = 0.01
 
 
 class SafetyEventLog(deque):
@@ -206,31 +219,57 @@ class KinovaGen3(Robot):
 
     def _supervise(self, stop: threading.Event) -> None:
         period = self.config.period_s
-        while not stop.wait(period):
+        next_tick = time.monotonic() + period
+        while not stop.wait(min(period, DEADLINE_CHECK_S)):
             try:
-                self.poll()
+                self._enforce_deadlines()
+                # The servo tick needs the lock; while another call holds it, try again at the next check.
+                if time.monotonic() >= next_tick and self._tick(blocking=False):
+                    next_tick = max(next_tick + period, time.monotonic())
             except Exception as e:  # the next get_observation/send_action raises it
                 logger.error("kinova_gen3 supervisor: %s", e)
 
     def poll(self) -> None:
-        """Advance the real-time twin, check the watchdog (the supervisor thread calls this every period)."""
-        with self._lock:
-            if not self._connected or self.backend is None:
-                return
-            if self._error is None:
+        """Check the deadlines, then advance the real-time twin / re-send the servo command.
+
+        The supervisor thread does this (deadlines every few ms, the tick every period);
+        ``advance_twin`` calls it once per simulated period.
+        """
+        self._enforce_deadlines()
+        self._tick(blocking=True)
+
+    def _tick(self, *, blocking: bool) -> bool:
+        """One backend tick under the lock; False when ``blocking=False`` and the lock was taken."""
+        if not self._lock.acquire(blocking=blocking):
+            return False
+        try:
+            if self._connected and self.backend is not None and self._error is None:
                 try:
                     self.backend.tick()
                 except KinovaGen3Error as e:
                     self._fail(e)
-                    return
-            if self.watchdog.check(self._clock()):
-                self.backend.stop()
-                msg = (
-                    f"watchdog: no command for {self.config.watchdog_periods} periods "
-                    f"({self.watchdog.timeout_s:.3f} s): arm stopped"
-                )
-                self._record_event(msg)
-                logger.warning(msg)
+        finally:
+            self._lock.release()
+        return True
+
+    def _enforce_deadlines(self) -> None:
+        """Stop the arm when no command completed within the watchdog time or the backend's own deadline
+        passed. Takes no lock: a caller stuck inside the adapter (camera, RPC) cannot hold it up."""
+        backend = self.backend
+        if backend is None or not self._connected:
+            return
+        if self.watchdog.check(self._clock()):
+            backend.halt()
+            msg = (
+                f"watchdog: no command for {self.config.watchdog_periods} periods "
+                f"({self.watchdog.timeout_s:.3f} s): arm stopped"
+            )
+            self._record_event(msg)
+            logger.warning(msg)
+        if (what := backend.enforce_deadline()) is not None:
+            msg = f"kinova_gen3: {what}"
+            self._record_event(msg)
+            logger.warning(msg)
 
     @property
     def safety_event_count(self) -> int:
@@ -247,9 +286,9 @@ class KinovaGen3(Robot):
         if isinstance(err, ArmConnectionError):
             self._connected = False
             wrapped: KinovaGen3Error = ArmConnectionError(
-                f"kinova_gen3: connection to the arm lost ({err}). The arm was told to stop (on a real "
-                "Gen3 the session timeout stops it too). Check the network/E-stop, then disconnect() and "
-                "connect() again."
+                f"kinova_gen3: connection to the arm lost ({err}). The arm was told to stop (a real Gen3 "
+                "also stops by itself: connection_timeout_ms). Check the network/E-stop, then connect() "
+                "again (disconnect() first is optional)."
             )
         else:
             wrapped = ArmFaultError(
@@ -282,6 +321,7 @@ class KinovaGen3(Robot):
         with self._lock:
             backend = self._ensure_ok()
             try:
+                self._enforce_deadlines()  # a late step must not let this tick move the arm first
                 backend.tick()
                 state = backend.read_state()
                 rgb, depth = self._read_camera(backend)
@@ -375,6 +415,7 @@ class KinovaGen3(Robot):
                 self._record_event("rejected action: arm holds")
                 raise
             try:
+                self._enforce_deadlines()
                 backend.tick()
                 state = backend.read_state()
                 safe = make_safe(
@@ -394,7 +435,7 @@ class KinovaGen3(Robot):
                 )
             except KinovaGen3Error as e:
                 raise self._fail(e) from e
-            self.watchdog.arm(self._clock())
+            self.watchdog.arm(self._clock())  # the watchdog counts from the end of the last command
             self.commands_sent += 1
             self.commands_clamped += bool(safe.clamps)
             new_kinds = set(safe.clamps) - set(self.last_clamps)

@@ -14,6 +14,7 @@ frame; ``tests/robots/kinova_gen3/test_kinova_safety.py`` pins them to each othe
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -212,7 +213,10 @@ def make_safe(
 
 
 class Watchdog:
-    """Trips when no command arrived for ``periods`` control periods of ``period_s`` seconds."""
+    """Trips when no command arrived for ``periods`` control periods of ``period_s`` seconds.
+
+    Thread-safe: the command path arms it while the supervisor thread checks it.
+    """
 
     def __init__(self, *, periods: int, period_s: float):
         if periods < 1:
@@ -220,17 +224,20 @@ class Watchdog:
         self.timeout_s = periods * period_s
         self.last_command_s: float | None = None
         self.tripped = False
+        self._lock = threading.Lock()
 
     def arm(self, now_s: float) -> None:
         """Record a command at time ``now_s`` (re-arms a tripped watchdog)."""
-        self.last_command_s = now_s
-        self.tripped = False
+        with self._lock:
+            self.last_command_s = now_s
+            self.tripped = False
 
     def check(self, now_s: float) -> bool:
         """True exactly once when the timeout is first exceeded (then ``tripped`` stays True)."""
-        if self.tripped or self.last_command_s is None:
+        with self._lock:
+            if self.tripped or self.last_command_s is None:
+                return False
+            if now_s - self.last_command_s > self.timeout_s:
+                self.tripped = True
+                return True
             return False
-        if now_s - self.last_command_s > self.timeout_s:
-            self.tripped = True
-            return True
-        return False

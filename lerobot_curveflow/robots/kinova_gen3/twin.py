@@ -4,7 +4,9 @@ Motion model (mirrors an arm server that executes end-effector targets): every c
 servo setpoint moves towards the latest safe target at most ``max_speed * dt`` (and the angular
 limit), inverse kinematics (mink, differential IK with joint limits) turns that setpoint into joint
 targets, and joint position actuators track them over the physics substeps (bodies gravity-compensated).
-``stop()`` freezes the setpoint at the measured pose. Faults and connection loss can be injected.
+``stop()`` freezes the setpoint at the measured pose; ``halt()`` (the supervisor's stop, from its own
+thread) holds the setpoint at once and freezes it at the measured pose at the start of the next period.
+Faults and connection loss can be injected.
 """
 
 from __future__ import annotations
@@ -107,6 +109,7 @@ class KinovaTwin(SimulatedArmBackend):
         self.connection_lost = False
         self.camera_blind = False
         self.stopped = True
+        self._halt_pending = False
         self.layout: SortLayout | None = None
         self._target_pos = np.zeros(3)
         self._target_rot = np.eye(3)
@@ -219,6 +222,7 @@ class KinovaTwin(SimulatedArmBackend):
         self._max_speed = max_speed
         self._max_ang = max_angular_speed
         self.data.ctrl[self._fact] = float(np.clip(gripper, 0.0, 1.0)) * FINGER_TRAVEL
+        self._halt_pending = False  # a command after a halt replaces it
         self.stopped = False
 
     def move_joints(self, joints: np.ndarray) -> None:
@@ -235,6 +239,13 @@ class KinovaTwin(SimulatedArmBackend):
         self._q_set = self.data.qpos[self._qadr].copy()
         self.data.ctrl[self._act] = self._q_set
         self.stopped = True
+        self._halt_pending = False
+
+    def halt(self) -> None:
+        """Stop from another thread without touching the simulation: the servo setpoint holds now and the
+        next period (in the thread that steps the simulation) freezes it at the measured pose."""
+        self.stopped = True
+        self._halt_pending = True
 
     def clear_fault(self) -> None:
         if self.connection_lost:
@@ -263,6 +274,8 @@ class KinovaTwin(SimulatedArmBackend):
     def step_period(self) -> None:
         """One control period: move the servo setpoint, solve IK, track it over the substeps."""
         self._periods_done += 1
+        if self._halt_pending:
+            self.stop()
         q_prev = self._q_set.copy()
         if not self.stopped:
             self._servo_pos, _ = limit_position_step(

@@ -322,3 +322,48 @@ def test_safety_events_can_be_iterated_while_appended(make_twin_robot):
         done.set()
         writer.join()
     assert robot.safety_event_count >= len(robot.safety_events) == 50
+
+
+def wait_for(condition, timeout_s: float = 2.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+@pytest.mark.parametrize("slow", ["camera_read", "policy", "send"])
+def test_watchdog_covers_the_whole_control_step(robot, slow):
+    """One part of a control step takes 0.3 s (watchdog 3 periods = 0.15 s) on a fake clock: the
+    supervisor stops the arm while that part is still running, whichever part it is (the camera read and
+    the send run inside the adapter's lock, the policy outside it)."""
+    now = [0.0]
+    robot._clock = lambda: now[0]
+    obs = robot.get_observation()
+    robot.send_action(pose_action(obs, x=0.03))
+    assert not robot.backend.stopped
+    seen = {}
+
+    def stall():
+        now[0] += 0.3
+        seen["stopped"] = wait_for(lambda: robot.backend.stopped)
+
+    def slowly(fn):
+        def wrapped(*args, **kwargs):
+            stall()
+            return fn(*args, **kwargs)
+
+        return wrapped
+
+    if slow == "camera_read":
+        robot.backend.read_camera = slowly(robot.backend.read_camera)
+    if slow == "send":
+        robot.backend.command_pose = slowly(robot.backend.command_pose)
+    obs = robot.get_observation()
+    if slow == "policy":
+        stall()
+    robot.send_action(pose_action(obs, x=0.03))
+    assert seen["stopped"], f"the arm was not stopped while the {slow} took longer than the watchdog"
+    assert [e for e in robot.safety_events if "watchdog" in e]
+    assert not robot.backend.stopped  # the command that finally came moves it again

@@ -19,8 +19,13 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3CameraConfig, KinovaGen3Config
-from lerobot_curveflow.robots.kinova_gen3.backend import ArmConnectionError
+from lerobot_curveflow.robots.kinova_gen3 import (
+    ACTION_KEYS,
+    KinovaGen3,
+    KinovaGen3CameraConfig,
+    KinovaGen3Config,
+)
+from lerobot_curveflow.robots.kinova_gen3.backend import ArmConnectionError, KinovaGen3Error
 from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KORTEX_HOME_DEG, look_at_camera_to_base
 from lerobot_curveflow.robots.kinova_gen3.kortex_backend import (
     KortexBackend,
@@ -470,3 +475,97 @@ def test_hung_servo_rpc_times_out_and_stops_an_arm_that_ignores_duration(tmp_pat
     assert not thread.is_alive() and errors and "timeout" in str(errors[0])
     assert arm.stops == [last + d]
     assert_stopped_within_200_ms(arm, clock, last)
+
+
+class GatedCamera:
+    """A RealSense stand-in whose reads hang while ``gate`` is clear."""
+
+    def __init__(self):
+        self.gate = threading.Event()
+        self.gate.set()
+        self.blocked = threading.Event()
+
+    def async_read(self):
+        if not self.gate.is_set():
+            self.blocked.set()
+            self.gate.wait(10.0)
+        return np.zeros((48, 64, 3), dtype=np.uint8)
+
+    def async_read_depth(self):
+        return np.full((48, 64), 500, dtype=np.uint16)
+
+    def disconnect(self):
+        pass
+
+
+@pytest.mark.parametrize("hang", ["camera_read", "servo_rpc"])
+def test_hung_sender_robot_stops_an_arm_that_ignores_duration(tmp_path, hang):
+    """The whole adapter on a FakeGen3 that ignores the twist duration, with the real supervisor thread:
+    a camera read that hangs inside get_observation (holding the adapter's lock), or a servo RPC that
+    hangs, and the arm is stopped 150 ms (twist_duration_ms) after the last twist."""
+    clock = FakeClock()
+    arm = FakeGen3(clock, honours_duration=False)
+    config = kortex_config(calibration_dir=tmp_path)
+    with mock.patch(
+        "lerobot_curveflow.robots.kinova_gen3.kortex_backend.import_kortex", return_value=arm.kortex_api()
+    ):
+        robot = KinovaGen3(config)
+        robot.backend = KortexBackend(config)
+    robot.backend.clock = robot._clock = clock
+    camera = GatedCamera()
+    with mock.patch.object(KortexBackend, "_connect_camera"):
+        robot.connect()
+    robot.backend.camera = camera
+    try:
+        obs = robot.get_observation()
+        target = {k: obs[k] for k in ACTION_KEYS}
+        target["ee.x.pos"] += 0.1
+        robot.send_action(target)
+        assert arm.moving()
+        del arm.stops[:]  # connect() stopped the arm once
+        if hang == "camera_read":
+            camera.gate.clear()
+            blocked = camera.blocked
+        else:
+            arm.gate.clear()  # the supervisor's next tick hangs in its first RPC
+            blocked = arm.blocked
+        caller_errors = []
+
+        def observe():
+            try:
+                robot.get_observation()
+            except KinovaGen3Error as e:  # the servo RPC's timeout, when this call was the one that hung
+                caller_errors.append(e)
+
+        caller = threading.Thread(target=observe, daemon=True)
+        caller.start()
+        assert blocked.wait(2.0)
+        last = arm.twists[-1][0]
+        d = config.twist_duration_ms / 1000.0
+        clock.now = last + d - 0.001
+        time.sleep(0.1)
+        assert arm.moving() and not arm.stops  # not before the twist's lifetime
+        clock.now = last + d
+        assert wait_for(lambda: arm.stops), "nothing stopped the arm"
+        assert arm.stops[0] == last + d
+        assert_stopped_within_200_ms(arm, clock, last)
+    finally:
+        camera.gate.set()
+        arm.gate.set()
+    caller.join(2.0)
+    assert not caller.is_alive()
+    if hang == "camera_read":
+        assert any("no twist for" in e for e in robot.safety_events)
+    else:  # the hung RPC timed out: a lost connection
+        assert any("connection to the arm lost" in e for e in robot.safety_events)
+        assert all(isinstance(e, ArmConnectionError) for e in caller_errors)
+    robot.disconnect()
+
+
+def wait_for(condition, timeout_s: float = 2.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
