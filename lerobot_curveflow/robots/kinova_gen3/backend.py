@@ -65,7 +65,7 @@ class ArmBackend(abc.ABC):
 
     def halt(self) -> None:
         """Stop the arm from any thread, also while another thread is inside a call of this backend (the
-        supervisor uses it when a deadline passed and the adapter's lock is held). Never raises."""
+        supervisor calls it, without the adapter's lock, when a deadline passed). Never raises."""
         self.stop()
 
     def enforce_deadline(self) -> str | None:
@@ -82,7 +82,8 @@ class ArmBackend(abc.ABC):
         """Stop and release the session (idempotent)."""
 
     def tick(self) -> None:  # noqa: B027 (optional hook)
-        """Called by the adapter's supervisor every period (the real-time twin advances its clock here)."""
+        """Called under the adapter's lock by its supervisor every period and before every observation and
+        command (Kortex re-sends the servo twist here, the real-time twin advances its clock)."""
 
 
 class SimulatedArmBackend(ArmBackend):

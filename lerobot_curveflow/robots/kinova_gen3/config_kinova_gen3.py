@@ -186,7 +186,8 @@ class KinovaGen3Config(RobotConfig):
     max_ee_angular_speed_deg_s: float = 90.0
     gripper_min: float = 0.0
     gripper_max: float = 1.0
-    # No command for this many periods -> the arm stops.
+    # No command for this many periods -> the arm stops. Counted from the end of the last send_action, so
+    # the whole control step counts (camera read, preprocessing, policy, send).
     watchdog_periods: int = 5
     # How many safety events the robot keeps in ``safety_events`` (the oldest go first);
     # ``safety_event_count`` counts all of them.
