@@ -23,7 +23,7 @@ from bench_sampler import median_ms  # run as a script: benchmarks/ is on sys.pa
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
-from lerobot_curveflow.envs import fetch_schema
+from lerobot_curveflow.envs import fetch_schema, metaworld_schema
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 
@@ -41,6 +41,14 @@ SIZES = {
     "defaults (N=512), main job's U-Net widths": dict(
         num_points=512, down_dims=(64, 128, 256), time_embed_dim=64
     ),
+    # examples/metaworld_benchmark.py's CurveFlow: the main job's widths, N = 512, Meta-World's 9-D state.
+    "Meta-World benchmark (N=512)": dict(MAIN_JOB, num_points=512, schema="metaworld"),
+}
+SCHEMAS = {"fetch": fetch_schema, "metaworld": metaworld_schema}
+# A plausible state of each schema (positions in metres), what lerobot-eval hands the preprocessor.
+STATES = {
+    "fetch": [1.34, 0.75, 0.53, 1.2, 0.8, 0.42, 0.02, 0.02],
+    "metaworld": [0.0, 0.6, 0.15, 0.005, 0.55, 0.15, -0.005, 0.65, 0.15],
 }
 
 
@@ -57,16 +65,18 @@ NFES = (1, 2, 4, 10)
 
 
 def build(size: dict, objective: str, nfe: int):
+    size = dict(size)
+    schema = SCHEMAS[size.pop("schema", "fetch")]
     n = size.get("num_points", 512)
     config = CurveFlowConfig(
         device="cpu",
         input_features={
             "observation.points": PolicyFeature(type=FeatureType.STATE, shape=(n, 3)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(schema.STATE_DIM,)),
         },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
-        state_layout=list(fetch_schema.STATE_LAYOUT),
-        action_layout=list(fetch_schema.ACTION_LAYOUT),
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(schema.ACTION_DIM,))},
+        state_layout=list(schema.STATE_LAYOUT),
+        action_layout=list(schema.ACTION_LAYOUT),
         head_objective=objective,
         num_inference_steps=nfe,
         **size,
@@ -101,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
                 obs = {  # what lerobot-eval hands the preprocessor: a batch of 1
                     "observation.points": torch.rand(1, n, 3, generator=g) * 0.5
                     + torch.tensor([1.1, 0.5, 0.4]),
-                    "observation.state": torch.tensor([[1.34, 0.75, 0.53, 1.2, 0.8, 0.42, 0.02, 0.02]]),
+                    "observation.state": torch.tensor([STATES[size.get("schema", "fetch")]]),
                 }
 
                 def chunk(policy=policy, pre=pre, post=post, obs=obs):
