@@ -162,6 +162,17 @@ def _make_suite(
     raise ValueError(f"suite must be one of {SUITES}, got '{suite}'")
 
 
+def _quiet_writers() -> None:
+    """The collector's own progress bar is the only one: LeRobot's video writer puts libav's default logger back
+    after every episode (one "[mp4 @ ...] Starting second pass" line per episode at libav's INFO level) and
+    ``datasets`` draws a bar for every saved episode. Warnings and errors still show."""
+    import av
+    import datasets
+
+    av.logging.set_libav_level(av.logging.WARNING)
+    datasets.disable_progress_bars()
+
+
 def keep_demo(*, success_last: bool, success_steps: int, min_success_steps: int) -> bool:
     """Whether a demonstration is kept: Fetch (``min_success_steps`` 0) needs the state after its last
     recorded action solved; Meta-World needs ``min_success_steps`` solved steps (DP3's filter)."""
@@ -335,6 +346,9 @@ def collect(
         raise ValueError(f"end_after_success must be >= 0 or None, got {end_after_success}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if progress:
+        _quiet_writers()
 
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 

@@ -64,8 +64,22 @@ def _offscreen_gl_by_default() -> None:
             os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
+def _drop_adroit_notice() -> None:
+    """gymnasium-robotics 1.4.2 prints a notice about its Adroit hand tasks' rewards on import (through
+    ``farama_notifications``); this package uses only its Fetch tasks, so that one notice is dropped."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        from farama_notifications import notifications
+
+        notifications.get("gymnasium_robotics", {}).pop(version("gymnasium-robotics"), None)
+    except (ImportError, PackageNotFoundError):
+        return
+
+
 def _inner_env(task: str):
     _offscreen_gl_by_default()
+    _drop_adroit_notice()
     import gymnasium_robotics  # registers the Fetch ids
 
     gym.register_envs(gymnasium_robotics)

@@ -73,3 +73,24 @@ def test_cli_refuses_fetch_variants_and_unknown_tasks(tmp_path):
         main(["--suite", "metaworld", "--task", "fly", "--root", str(tmp_path / "b")])
     with pytest.raises(SystemExit):
         main(["--task", "pick-place", "--root", str(tmp_path / "c")])  # a Meta-World name for Fetch
+
+
+def test_the_collector_prints_its_own_bar_only(tmp_path, capfd):
+    """No per-episode libav line ("[mp4 @ ...] Starting second pass") and no per-episode `datasets` bar."""
+    collect(suite="metaworld", task="reach", episodes=2, root=tmp_path / "q", num_points=32, progress=True)
+    err = capfd.readouterr().err
+    assert "collect reach" in err
+    assert "Starting second pass" not in err and "Map:" not in err
+
+
+def test_the_adroit_notice_is_dropped(monkeypatch):
+    from importlib.metadata import version
+
+    from farama_notifications import notifications
+
+    from lerobot_curveflow.envs.fetch import _drop_adroit_notice
+
+    have = version("gymnasium-robotics")
+    monkeypatch.setitem(notifications, "gymnasium_robotics", {have: "Adroit notice", "0.0.1": "other"})
+    _drop_adroit_notice()
+    assert notifications["gymnasium_robotics"] == {"0.0.1": "other"}
