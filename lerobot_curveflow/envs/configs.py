@@ -19,6 +19,13 @@ from .fetch import MAX_EPISODE_STEPS, SECTORS, TASKS
 from .fetch_schema import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ENV_TYPE = "curveflow_fetch"
+# The point-cloud envs' observation keys -> the policy's batch keys (LeRobot's `features_map`).
+FEATURES_MAP = {
+    "action": "action",
+    "agent_pos": "observation.state",
+    "points": "observation.points",
+    "environment_state": "observation.environment_state",
+}
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
@@ -42,14 +49,7 @@ class CurveFlowFetchEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     render_size: int = 256
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            "action": "action",
-            "agent_pos": "observation.state",
-            "points": "observation.points",
-            "environment_state": "observation.environment_state",
-        }
-    )
+    features_map: dict[str, str] = field(default_factory=lambda: dict(FEATURES_MAP))
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -92,7 +92,7 @@ class CurveFlowFetchEnvConfig(EnvConfig):
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        return {ENV_TYPE: {0: _vector_env(self.make_env, n_envs, use_async_envs)}}
+        return _vector_envs(ENV_TYPE, self.make_env, n_envs, use_async_envs)
 
 
 METAWORLD_ENV_TYPE = "curveflow_metaworld"
@@ -118,14 +118,7 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
     render_rgb: bool = False
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            "action": "action",
-            "agent_pos": "observation.state",
-            "points": "observation.points",
-            "environment_state": "observation.environment_state",
-        }
-    )
+    features_map: dict[str, str] = field(default_factory=lambda: dict(FEATURES_MAP))
 
     def __post_init__(self):
         from .metaworld import canonical_task
@@ -163,15 +156,20 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        return {METAWORLD_ENV_TYPE: {0: _vector_env(self.make_env, n_envs, use_async_envs)}}
+        return _vector_envs(METAWORLD_ENV_TYPE, self.make_env, n_envs, use_async_envs)
 
 
-def _vector_env(make_one, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
-    """n_envs copies of an env in LeRobot's vector env (same-step autoreset), async only when asked."""
+def _vector_envs(
+    env_type: str, make_one, n_envs: int, use_async_envs: bool
+) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    """``{env_type: {0: vector env}}`` of n_envs copies (same-step autoreset), async only when asked: what
+    LeRobot's ``create_envs`` returns."""
     from gymnasium.vector import AutoresetMode
 
     if use_async_envs and n_envs > 1:
-        return gym.vector.AsyncVectorEnv(
+        vec = gym.vector.AsyncVectorEnv(
             [make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver"
         )
-    return gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+    else:
+        vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+    return {env_type: {0: vec}}
