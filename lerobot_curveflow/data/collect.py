@@ -273,26 +273,26 @@ def dataset_features(
     """LeRobot feature dict for a layout (state, action, the layout's observation key, and with
     ``env_state`` the privileged object pose as ``observation.environment_state``). ``schema``: the
     module with the names and sizes (``envs/fetch_schema.py``, the default, or ``envs/metaworld_schema.py``)."""
-    from lerobot_curveflow.envs import fetch_schema
+    from lerobot_curveflow.envs import fetch_schema as default_schema
 
-    fetch_schema = schema or fetch_schema
+    schema = schema or default_schema
     features = {
         "observation.state": {
             "dtype": "float32",
-            "shape": (fetch_schema.STATE_DIM,),
-            "names": list(fetch_schema.STATE_NAMES),
+            "shape": (schema.STATE_DIM,),
+            "names": list(schema.STATE_NAMES),
         },
         "action": {
             "dtype": "float32",
-            "shape": (fetch_schema.ACTION_DIM,),
-            "names": list(fetch_schema.ACTION_NAMES),
+            "shape": (schema.ACTION_DIM,),
+            "names": list(schema.ACTION_NAMES),
         },
     }
     if env_state:
         features["observation.environment_state"] = {
             "dtype": "float32",
-            "shape": (fetch_schema.ENV_STATE_DIM,),
-            "names": list(fetch_schema.ENV_STATE_NAMES),
+            "shape": (schema.ENV_STATE_DIM,),
+            "names": list(schema.ENV_STATE_NAMES),
         }
     if layout in DEPTH_LAYOUTS:
         features[camera_key] = depth_feature(layout=layout, height=image_size, width=image_size)
@@ -366,7 +366,7 @@ def collect(
         camera_orbit_deg=camera_orbit_deg,
         max_steps=max_steps,
     )
-    env, fetch_schema, CROP_MIN, CROP_MAX = src.env, src.schema, src.crop_min, src.crop_max
+    env, schema, crop_min, crop_max = src.env, src.schema, src.crop_min, src.crop_max
     task_name = getattr(env, "task", task)
     repo_id = repo_id or f"local/curveflow_{suite}_{task_name}"
     # The dataset is read back in millimetres (LeRobot's default depth_output_unit).
@@ -379,7 +379,7 @@ def collect(
         image_size=image_size,
         num_points=num_points,
         env_state="environment_state" in env.observation_space.spaces,
-        schema=fetch_schema,
+        schema=schema,
     )
     ds = LeRobotDataset.create(
         repo_id=repo_id,
@@ -416,7 +416,7 @@ def collect(
                 if layout in DEPTH_LAYOUTS:
                     depth = env.last_depth.astype(np.float32)
                     if mask_depth:
-                        depth = mask_depth_outside(depth, camera=spec_m, crop_min=CROP_MIN, crop_max=CROP_MAX)
+                        depth = mask_depth_outside(depth, camera=spec_m, crop_min=crop_min, crop_max=crop_max)
                     frame[camera_key] = depth[..., None]
                 elif layout == "points":
                     frame["observation.points"] = obs["points"]
@@ -449,7 +449,7 @@ def collect(
         ds.finalize()
     cam = depth_layout_camera(spec_mm.to_dict(), layout=layout)
     step = DepthToPointsStep(
-        cameras=[cam], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), num_points=num_points
+        cameras=[cam], crop_min=list(crop_min), crop_max=list(crop_max), num_points=num_points
     )
     meta_path = write_pointcloud_meta(root=root, step=step)
     payload = json.loads(meta_path.read_text())
@@ -463,8 +463,8 @@ def collect(
             "failed_seeds": failed,
             **src.extra_meta,
             "end_after_success": end_after_success,
-            "state_layout": list(fetch_schema.STATE_LAYOUT),
-            "action_layout": list(fetch_schema.ACTION_LAYOUT),
+            "state_layout": list(schema.STATE_LAYOUT),
+            "action_layout": list(schema.ACTION_LAYOUT),
         }
     )
     meta_path.write_text(json.dumps(payload, indent=2))
