@@ -1,6 +1,6 @@
 """Meta-World v3 tasks observed as DP3 observes them: a depth camera's point cloud and the robot's positions.
 
-Observation (gym Dict), DP3's protocol (``../shared`` facts: YanjieZe/3D-Diffusion-Policy):
+Observation (gym Dict), DP3's protocol (3D Diffusion Policy, arXiv 2403.03954: its Meta-World env and paper):
 - ``points`` (N, 3) float32, world frame: planar depth of the ``corner2`` camera moved to DP3's position
   (0.6, 0.295, 0.8), 128 x 128 px by default, back-projected, cropped to the workspace box (the table top
   z = 0 removed by its lower bound) and farthest-point sampled to N (512 by default), through the same
@@ -16,7 +16,7 @@ leaves "success at any step" unchanged and saves rendering the frames after it.
 
 Layouts: a new random layout (object and goal positions from Meta-World's own ranges) at every reset;
 ``reset(seed=s)`` gives layout s on every machine (Meta-World's seeded layout sampler, reseeded; the arm
-settles home from where the last episode left it, so the first cloud agrees to ~1e-6 m, not bit for bit); the
+settles home from where the last episode left it, so the first cloud agrees to ~1e-5 m, not bit for bit); the
 demonstrations use seeds 0.. and evaluations 1000.. (lerobot-eval's default), so they never share a layout.
 
 ``render()`` returns the last depth frame as a colour image (free: the observation already rendered it)
