@@ -70,6 +70,13 @@ class CurveFlowConfig(PreTrainedConfig):
             A layout given that differs from the dataset's is an error naming both; a dataset without
             layouts (other sources, older collectors) needs them given. Resolved by
             ``data.layouts.resolve_layouts`` and saved with the checkpoint.
+        joint_space: the preset for arms whose state and actions are joint positions (SO-100/101, Koch, OMX):
+            layouts ``[scalar:S]`` / ``[scalar:A]`` where neither the flag nor the dataset gives one, no rotation
+            (``use_canonical=False``) and the frame's origin at the points' own origin (``canonical_origin=
+            "base"``: the robot base, or the camera without an extrinsic). Nothing in a joint action turns with
+            the scene, so a frame that turned the points would hide from the policy where the object is, which
+            its joint targets depend on; a frame that moved with the gripper would need the gripper's position,
+            which a joint state does not give.
         position_scale: metres per unit once canonical (points and position slices are divided by it
             after centring; a scalar, so it commutes with rotations).
         use_canonical: map everything into the canonical frame (False: identity rotation at the same
@@ -187,6 +194,7 @@ class CurveFlowConfig(PreTrainedConfig):
     num_points: int = 512
     state_layout: list[str] | None = None  # None: the training dataset's (data/layouts.py)
     action_layout: list[str] | None = None
+    joint_space: bool = False  # preset: joint state and joint actions (see Args)
     use_canonical: bool = True
     canonical_group: str = "so2"  # "so2" (yaw about gravity: a fixed-base arm on a table) | "se3"
     canonical_origin: str = "state"  # "state" (first position slice of the latest state) | "centroid"
@@ -260,6 +268,9 @@ class CurveFlowConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.joint_space:
+            self.use_canonical = False
+            self.canonical_origin = "base"
         choices = {
             "canonical_group": CANONICAL_GROUPS,
             "canonical_origin": CANONICAL_ORIGINS,
@@ -403,6 +414,14 @@ class CurveFlowConfig(PreTrainedConfig):
         from lerobot_curveflow.data.layouts import resolve_layouts
 
         resolve_layouts(self)
+        if self.canonical_origin == "state" and not any(
+            str(e).replace(" ", "").startswith("position:") for e in self.state_layout
+        ):
+            raise ValueError(
+                f"canonical_origin='state' (the default) needs a 'position:3' slice in state_layout "
+                f"{list(self.state_layout)}: a joint-space arm (joint state and joint actions) trains with "
+                "--policy.joint_space=true; otherwise set --policy.canonical_origin=centroid or base."
+            )
         # Layouts must add up to the feature sizes (raises naming both numbers).
         resolve_hold_action(
             self.hold_action,

@@ -52,7 +52,11 @@ def _frame_words(config: dict[str, Any]) -> str:
     group = {"so2": "a rotation about gravity", "se3": "a full rotation"}.get(
         config.get("canonical_group"), "a rotation"
     )
-    origin = {"state": "the gripper (first position slice of the state)", "centroid": "the cloud's centroid"}
+    origin = {
+        "state": "the gripper (first position slice of the state)",
+        "centroid": "the cloud's centroid",
+        "base": "the points' frame origin (the robot base)",
+    }
     return f"{group} at {origin.get(config.get('canonical_origin'), 'the frame origin')}"
 
 

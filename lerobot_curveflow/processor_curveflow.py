@@ -286,7 +286,7 @@ def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
     """The ``curveflow_depth_to_points`` step, when the policy's inputs are depth images.
 
     Its camera parameters come from the training dataset (``meta/curveflow_pointcloud.json``, written by the
-    collectors), found through the dataset metadata that ``make_policy`` attaches to the config. Once saved,
+    collectors, or ``meta/info.json``'s depth features, written by ``curveflow-camera``), found through the dataset metadata that ``make_policy`` attaches to the config. Once saved,
     the step's config lives in ``policy_preprocessor.json`` and loading a checkpoint needs no dataset.
     """
     if not config.depth_features:
@@ -303,14 +303,14 @@ def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
         else None
     )
     if step is None:
+        root = getattr(meta, "root", meta)
         raise ValueError(
-            f"The inputs {sorted(config.depth_features)} are depth images, but no camera parameters were found: "
-            f"the dataset needs '{DATASET_POINTCLOUD_META}' (written by lerobot_curveflow's collectors)"
-            + (
-                f"; looked in {getattr(meta, 'root', meta)}."
-                if meta is not None
-                else "; no dataset was given."
-            )
+            f"The inputs {sorted(config.depth_features)} are depth images, but no camera parameters were found"
+            + (f" in the dataset at {root}" if meta is not None else " (no dataset was given)")
+            + ": give the camera's intrinsics, its camera-to-base pose and the workspace once with "
+            f"`curveflow-camera --root {root if meta is not None else '<dataset root>'} --fx .. --fy .. --cx .. "
+            "--cy .. [--xyz x y z --quaternion-xyzw qx qy qz qw] [--crop-min ..  --crop-max ..]` (README, "
+            f"'Your own robot'); this package's collectors write them ('{DATASET_POINTCLOUD_META}')."
         )
     missing = sorted(set(config.depth_features) - set(step.camera_keys))
     if missing:

@@ -10,7 +10,8 @@ schema (``envs/fetch_schema.py``, ``robots/kinova_gen3/schema.py``) into the dat
 - the config gives one and the dataset has one: they must be equal (else an error naming both);
 - the config gives one and the dataset has none (points or other datasets, or one written by an older
   collector without layouts): the config's;
-- neither: an error naming the flag to pass.
+- neither: with ``joint_space`` (a joint-space arm), ``[scalar:S]`` / ``[scalar:A]`` from the feature sizes;
+  otherwise an error naming the flags to pass.
 
 A checkpoint stores the resolved layouts in its ``config.json`` (and the normalizer's in
 ``policy_preprocessor.json``), so loading one needs no dataset.
@@ -84,6 +85,11 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
         given, stored = getattr(config, name, None), found[name]
         if given is not None and isinstance(given, str):
             raise ValueError(f"{name} must be a list of 'kind:size' strings, got the single string {given!r}")
+        if given is None and stored is None and getattr(config, "joint_space", False):
+            features = {**(config.input_features or {}), **(config.output_features or {})}
+            if _FEATURE[name] in features:
+                given = [f"scalar:{int(features[_FEATURE[name]].shape[-1])}"]
+                setattr(config, name, given)
         if given is None and stored is None:
             if meta is None:
                 where = "no dataset was given to take it from"
@@ -94,7 +100,8 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
             raise ValueError(
                 f"CurveFlow needs `{name}` (how each slice of '{_FEATURE[name]}' moves under a rigid motion) and "
                 f"{where}: pass --policy.{name}=[kind:size,...] with kinds position:3, vector:3, rotation6d:6, "
-                f"scalar:K (e.g. Fetch: {_flag(fetch_schema.STATE_LAYOUT)} and {_flag(fetch_schema.ACTION_LAYOUT)})."
+                f"scalar:K (e.g. Fetch: {_flag(fetch_schema.STATE_LAYOUT)} and {_flag(fetch_schema.ACTION_LAYOUT)}), or, "
+                "for an arm with joint state and joint actions, --policy.joint_space=true."
             )
         if given is None:
             setattr(config, name, list(stored))

@@ -35,7 +35,10 @@ from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
 
 ENCODER_TYPES = ("equivariant", "dp3")
-CANONICAL_ORIGINS = ("state", "centroid")
+# The frame's origin: the state's first position slice, the latest cloud's centroid (eq. 12), or "base": the
+# points' own frame's origin (the robot base, or the camera without an extrinsic), fixed: what a joint-space
+# arm needs, whose actions do not move with the scene.
+CANONICAL_ORIGINS = ("state", "centroid", "base")
 # Where the frame's rotation comes from: an equivariant network on the cloud (canonical.py), or "state": the
 # yaw of the direction from the state's first to its second position slice (Fetch: gripper -> goal), with
 # no network (exact and equivariant; SO(2) only).
@@ -210,6 +213,8 @@ class CurveFlowEncoder(nn.Module):
         if self.canonical_origin == "state":
             sl = self._origin_slice
             origin = state[:, -1, sl.start : sl.stop]
+        elif self.canonical_origin == "base":
+            origin = points.new_zeros(b, 3)
         else:
             origin = points[:, -1].mean(dim=1)
         if self._direction is not None:

@@ -13,7 +13,7 @@ OpenCV-convention extrinsic used here (flip of the y and z axes).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -22,6 +22,17 @@ from lerobot_curveflow.validation import check_finite
 
 _OPENCV_FROM_MUJOCO = np.diag([1.0, -1.0, -1.0])
 NONFINITE_MODES = ("error", "invalid")
+UNIT_MODES = ("error", "holes")
+# The median depth of a frame's non-zero pixels is a scene's only between these (metres): below, metres
+# were read as millimetres; above, millimetres as metres. The median ignores a far plane or sky that covers
+# under half the image, and a frame of LeRobot's 10 mm hole clamp (0.01 m) is not below the lower bound.
+UNIT_MIN_MEDIAN_M = 0.005
+UNIT_MAX_MEDIAN_M = 100.0
+_UNIT_CHECK_PIXELS = 4096  # pixels per image the median is taken over (an even subsample)
+
+
+class DepthUnitError(ValueError):
+    """Depth whose values cannot be in the camera's unit (millimetres read as metres, or the reverse)."""
 
 
 @dataclass
@@ -31,6 +42,8 @@ class CameraSpec:
     `extrinsic` is the 4x4 camera(OpenCV)-to-base transform as nested lists (row-major).
     `depth_scale` is metres per stored depth unit (1.0 for metres, 0.001 for millimetres).
     Pixels with depth <= `min_depth` or >= `max_depth` (metres) are invalid (sensor holes, far plane).
+    `stride`: only every stride-th pixel of every stride-th row is back-projected (pixel (stride j, stride i)
+    with the full image's intrinsics): a 640x480 camera at stride 4 gives 160x120 points, at 1/16 of the cost.
     """
 
     key: str
@@ -44,6 +57,7 @@ class CameraSpec:
     depth_scale: float = 1.0
     min_depth: float = 1e-3
     max_depth: float = 10.0
+    stride: int = 1
 
     def __post_init__(self):
         ext = np.asarray(self.extrinsic, dtype=np.float64)
@@ -65,6 +79,9 @@ class CameraSpec:
             raise ValueError(f"Camera '{self.key}': fx, fy and depth_scale must be positive")
         if self.height <= 0 or self.width <= 0:
             raise ValueError(f"Camera '{self.key}': height/width must be positive")
+        if isinstance(self.stride, bool) or int(self.stride) != self.stride or self.stride < 1:
+            raise ValueError(f"Camera '{self.key}': stride must be an integer >= 1, got {self.stride!r}")
+        self.stride = int(self.stride)
         if not 0.0 <= self.min_depth < self.max_depth:
             raise ValueError(
                 f"Camera '{self.key}': need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
@@ -96,11 +113,48 @@ def mujoco_camera_to_base(*, cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.n
     return T
 
 
-def _check_depth(depth: torch.Tensor, camera: CameraSpec, *, nonfinite: str = "error") -> torch.Tensor:
-    """Depth (B, H, W) in metres as float32/float64, after the shape and finiteness checks.
+def _unit_message(camera: CameraSpec, median_stored: float) -> str:
+    median = median_stored * camera.depth_scale
+    unit = {1e-3: "millimetres", 1.0: "metres"}.get(camera.depth_scale, f"{camera.depth_scale} m per unit")
+    found, fix = ("metres", "m") if median < UNIT_MIN_MEDIAN_M else ("millimetres", "mm")
+    return (
+        f"'{camera.key}': the median depth pixel is {median_stored:.4g} in the given unit, which the camera's "
+        f"depth_scale {camera.depth_scale} ({unit}) makes {median:.4g} m: the depth looks like {found}. In "
+        "training, read the dataset in the camera's unit (LeRobot's --dataset.depth_output_unit, default mm) or "
+        f"store its unit with `curveflow-camera --root <dataset> --key {camera.key} --depth-unit {fix}`; live, "
+        "give the policy depth in the unit it was trained on (a RealSense gives uint16 millimetres)."
+    )
+
+
+def _positive_median(depth: torch.Tensor) -> torch.Tensor:
+    """(B,) median of the non-zero finite pixels of depth (B, H, W) (an even subsample; NaN when none)."""
+    flat = depth.reshape(depth.shape[0], -1)
+    step = max(1, flat.shape[1] // _UNIT_CHECK_PIXELS)
+    flat = flat[:, ::step].to(torch.float64)
+    flat = torch.where(
+        torch.isfinite(flat) & (flat > 0), flat, torch.full((), float("nan"), dtype=flat.dtype)
+    )
+    return torch.nanmedian(flat, dim=1).values
+
+
+def depth_unit_mismatch(depth: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
+    """(B,) bool: which depth images (B, H, W) in stored units cannot be in the camera's unit: the median of
+    their non-zero pixels is nearer than 5 mm or farther than 100 m once scaled. An image of holes only is
+    never a mismatch."""
+    median = _positive_median(depth) * camera.depth_scale
+    return ~torch.isnan(median) & ((median < UNIT_MIN_MEDIAN_M) | (median > UNIT_MAX_MEDIAN_M))
+
+
+def _check_depth(
+    depth: torch.Tensor, camera: CameraSpec, *, nonfinite: str = "error", units: str = "error"
+) -> torch.Tensor:
+    """Depth (B, H, W) in metres as float32/float64, after the shape, finiteness and unit checks.
 
     nonfinite: "error" raises on a NaN/inf pixel (naming the camera key); "invalid" sets such pixels to 0,
     which every camera treats as a hole (min_depth >= 0), as sensors that mark holes with NaN intend.
+    units: an image that cannot be in the camera's unit (``depth_unit_mismatch``) raises
+    :class:`DepthUnitError` naming the key, the unit found and the flag ("error"), or becomes all holes
+    ("holes": a live frame after others have passed).
     """
     if depth.ndim != 3 or tuple(depth.shape[-2:]) != (camera.height, camera.width):
         raise ValueError(
@@ -109,12 +163,21 @@ def _check_depth(depth: torch.Tensor, camera: CameraSpec, *, nonfinite: str = "e
         )
     if nonfinite not in NONFINITE_MODES:
         raise ValueError(f"nonfinite must be one of {NONFINITE_MODES}, got '{nonfinite}'")
+    if units not in UNIT_MODES:
+        raise ValueError(f"units must be one of {UNIT_MODES}, got '{units}'")
     dtype = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
     depth = depth.to(dtype)
     if depth.is_floating_point() and not torch.isfinite(depth).all():
         if nonfinite == "error":
             check_finite(depth, camera.key, context="depth pixels (live frames treat them as holes)")
         depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+    if camera.stride > 1:
+        depth = depth[:, :: camera.stride, :: camera.stride]
+    wrong = depth_unit_mismatch(depth, camera)
+    if bool(wrong.any()):
+        if units == "error":
+            raise DepthUnitError(_unit_message(camera, float(_positive_median(depth[wrong][:1])[0])))
+        depth = torch.where(wrong[:, None, None], torch.zeros((), dtype=depth.dtype), depth)
     return depth * camera.depth_scale
 
 
@@ -133,18 +196,20 @@ def _pixels_to_base(*, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, camera
 
 
 def backproject(
-    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error"
+    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error", units: str = "error"
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Back-project depth (B, H, W) in stored units to base-frame points (B, H*W, 3) and a validity mask (B, H*W).
+    """Back-project depth (B, H, W) in stored units to base-frame points (B, P, 3) and a validity mask (B, P),
+    P = H * W (or the strided grid's size).
 
     NaN/inf depth raises (naming the camera key) or, with nonfinite="invalid", counts as a hole; invalid
-    pixels (holes, far plane) are masked out.
+    pixels (holes, far plane) are masked out. ``units``: see ``_check_depth``.
     """
-    d = _check_depth(depth, camera, nonfinite=nonfinite)
+    d = _check_depth(depth, camera, nonfinite=nonfinite, units=units)
     B, H, W = d.shape
+    s = camera.stride
     v, u = torch.meshgrid(
-        torch.arange(H, device=d.device, dtype=d.dtype),
-        torch.arange(W, device=d.device, dtype=d.dtype),
+        torch.arange(H, device=d.device, dtype=d.dtype) * s,
+        torch.arange(W, device=d.device, dtype=d.dtype) * s,
         indexing="ij",
     )
     points = _pixels_to_base(u=u, v=v, z=d, camera=camera).reshape(B, H * W, 3)
@@ -154,20 +219,20 @@ def backproject(
 
 
 def backproject_valid(
-    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error"
+    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error", units: str = "error"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Base-frame points (M, 3) of only the valid pixels of depth (B, H, W), and each one's image index (M,).
 
     The same points as `backproject(...)[0][valid]`, bit for bit, in the same order (image, then row-major
     pixel), without computing the invalid pixels: cheaper when most of an image is masked or far.
     """
-    d = _check_depth(depth, camera, nonfinite=nonfinite)
+    d = _check_depth(depth, camera, nonfinite=nonfinite, units=units)
     B, H, W = d.shape
     flat = d.reshape(B, H * W)
     image, pixel = torch.nonzero((flat > camera.min_depth) & (flat < camera.max_depth), as_tuple=True)
     z = flat[image, pixel]
-    u = (pixel % W).to(d.dtype)
-    v = torch.div(pixel, W, rounding_mode="floor").to(d.dtype)
+    u = ((pixel % W) * camera.stride).to(d.dtype)
+    v = (torch.div(pixel, W, rounding_mode="floor") * camera.stride).to(d.dtype)
     return _pixels_to_base(u=u, v=v, z=z, camera=camera), image
 
 
@@ -210,7 +275,7 @@ def mask_outside_workspace(
     therefore gives the same points from the masked depth as from the full image. Storing masked depth
     makes the lossless depth video cheaper to decode (the background costs nothing).
     """
-    points, valid = backproject(depth=depth, camera=camera)
+    points, valid = backproject(depth=depth, camera=replace(camera, stride=1))
     grow = float(margin)
     keep = valid & crop_mask(
         points=points,

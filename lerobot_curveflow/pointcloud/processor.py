@@ -39,6 +39,7 @@ POINTS_EMPTY_KEY = "observation.points_empty"
 ON_EMPTY = ("mark", "error")
 DATASET_POINTCLOUD_META = "meta/curveflow_pointcloud.json"
 STEP_NAME = "curveflow_depth_to_points"
+DEFAULT_NUM_POINTS = 512  # the policy's default N, for datasets that store none
 
 
 @ProcessorStepRegistry.register(name=STEP_NAME)
@@ -51,6 +52,9 @@ class DepthToPointsStep(ObservationProcessorStep):
     plane_z: support-plane height; points with z <= plane_z are removed (None: keep).
     If no camera key is in the observation but `points_key` is, the observation passes through unchanged.
     drop_depth: remove the depth keys from the observation after conversion.
+    Depth that cannot be in a camera's unit (``depth.depth_unit_mismatch``: millimetres read as metres or the
+    reverse) raises :class:`~lerobot_curveflow.pointcloud.depth.DepthUnitError`, naming the key, the unit
+    found and the flag; on live frames, once a frame has passed, such a frame counts as holes instead.
     on_empty: what a live frame's cloud with no point after the depth range and crop does (a covered
         camera, everything outside the box). "mark": it becomes its row's last valid cloud (zeros if none
         yet), ``observation.points_empty`` (*lead,) bool marks it, and NaN/inf depth pixels count as holes;
@@ -78,6 +82,7 @@ class DepthToPointsStep(ObservationProcessorStep):
             raise ValueError(f"{STEP_NAME}: num_points must be positive, got {self.num_points}")
         if self.on_empty not in ON_EMPTY:
             raise ValueError(f"{STEP_NAME}: on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
+        self._units_confirmed = False  # a frame has passed the depth-unit check (see `_fuse_and_sample`)
         self.reset()
         for name in ("crop_min", "crop_max"):
             box = getattr(self, name)
@@ -141,7 +146,9 @@ class DepthToPointsStep(ObservationProcessorStep):
                 raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
             backproject_fn = backproject_valid if device.type == "cpu" else backproject
-            pts, index = backproject_fn(depth=d, camera=spec, nonfinite=nonfinite)
+            # Live frames after one that passed the unit check: a frame that fails it is a bad frame (holes).
+            units = "holes" if allow_empty and self._units_confirmed else "error"
+            pts, index = backproject_fn(depth=d, camera=spec, nonfinite=nonfinite, units=units)
             keep = crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
             if device.type == "cpu":
                 pts, index = pts[keep], index[keep]
@@ -149,6 +156,7 @@ class DepthToPointsStep(ObservationProcessorStep):
                 index = index & keep
             all_pts.append(pts)
             all_index.append(index)
+        self._units_confirmed = True
         key = ",".join(self.camera_keys)
         num_clouds = math.prod(lead)
         if device.type == "cpu":
@@ -292,13 +300,22 @@ def depth_to_points_step_from_dataset_meta(
 ) -> DepthToPointsStep | None:
     """Rebuild the dataset's `DepthToPointsStep` from a `LeRobotDatasetMetadata` (or a dataset root path).
 
-    Returns None when the dataset has no `meta/curveflow_pointcloud.json` (e.g. it stores points directly).
-    `num_points` overrides the stored N (the policy's choice wins).
+    From `meta/curveflow_pointcloud.json` (this package's collectors) or, without it, from the camera
+    parameters in `meta/info.json` (`curveflow-camera`, or LeRobot's per-frame intrinsics feature; see
+    `calibration.py`). Returns None when the dataset has neither (e.g. it stores points directly).
+    `num_points` overrides the stored N (the policy's choice wins; info.json stores none: default 512).
     """
     root = Path(meta) if isinstance(meta, (str, Path)) else Path(getattr(meta, "root", ""))
     path = root / DATASET_POINTCLOUD_META
     if not path.is_file():
-        return None
+        if not (root / "meta" / "info.json").is_file():
+            return None
+        from .calibration import points_step_config_from_info
+
+        config = points_step_config_from_info(
+            root, num_points=DEFAULT_NUM_POINTS if num_points is None else int(num_points)
+        )
+        return None if config is None else DepthToPointsStep(**config)
     payload = json.loads(path.read_text())
     if payload.get("step") != STEP_NAME or "config" not in payload:
         raise ValueError(f"{path}: not a {STEP_NAME} config")

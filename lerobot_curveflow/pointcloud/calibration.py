@@ -1,0 +1,456 @@
+"""Camera parameters of a LeRobot dataset recorded with LeRobot's own tools, kept where its tools keep them.
+
+``lerobot-record`` stores depth (``observation.images.<cam>_depth``) but no intrinsics and no camera pose.
+The policy's ``curveflow_depth_to_points`` step needs both, so they are written into the depth feature's
+``info`` in ``meta/info.json`` under ``"curveflow.camera"`` (by ``curveflow-camera``, or by the collectors of
+this package). LeRobot copies a feature's ``info`` through ``delete_episodes`` and ``merge_datasets``
+(measured on 0.6.1, ``tests/pointcloud/test_calibration.py``), and a Hub upload or download carries
+``meta/`` whole.
+
+A calibration (a dict, or a JSON file of one) holds:
+
+- intrinsics: ``fx``, ``fy``, ``cx``, ``cy`` (pixels, OpenCV convention) or ``K`` (3x3);
+- optionally the camera-to-base extrinsic: ``extrinsic`` (4x4, row-major) or ``xyz`` (metres) with
+  ``quaternion_xyzw`` (scalar last, as ROS and SciPy). Without one the points stay in the camera's optical
+  frame (x right, y down, z forward): the policy's ``so2`` frame then turns about the optical axis instead of
+  gravity, and a table plane (``plane_z``) is a height along the optical axis;
+- optionally the workspace: ``crop_min`` / ``crop_max`` (the box corners, metres, in the points' frame) and
+  ``plane_z`` (points at or below it are removed);
+- ``depth_unit``: the unit of the depth the policy is given, ``"mm"`` (LeRobot's reader default,
+  ``--dataset.depth_output_unit=mm``, and a RealSense's uint16 live frames) or ``"m"``;
+- ``stride``: back-project every stride-th pixel of every stride-th row (1: all; see ``CameraSpec``).
+
+A dataset without such an entry but with LeRobot's per-frame intrinsics feature ``observation.intrinsics.<cam>``
+(float32 (3, 3), the convention of LeRobot's DP3 work) gets its intrinsics from the first frame, and its
+points in the camera frame.
+
+Holes: LeRobot's default depth video (12-bit log quantisation over 0.01-10 m) decodes a 0 mm hole as the
+quantiser's minimum (10 mm) and a far pixel as its maximum; both clamps are holes here, so a dataset's
+cloud is the cloud the live camera gives (``clamp_depth_range``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+INFO_KEY = "curveflow.camera"
+INTRINSICS_PREFIX = "observation.intrinsics."
+DEPTH_UNITS = {"mm": 1e-3, "m": 1.0}
+_INTRINSIC_NAMES = ("fx", "fy", "cx", "cy")
+_WORKSPACE_NAMES = ("crop_min", "crop_max", "plane_z")
+_KNOWN = {
+    *_INTRINSIC_NAMES,
+    "K",
+    "extrinsic",
+    "xyz",
+    "quaternion_xyzw",
+    *_WORKSPACE_NAMES,
+    "depth_unit",
+    "stride",
+}
+_QMAX = 4095  # 12-bit depth codes (LeRobot's gray12le depth video)
+
+
+def quaternion_xyzw_to_matrix(q) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit quaternion (x, y, z, w); a quaternion off unit norm by > 1e-3 raises."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
+        raise ValueError(
+            f"quaternion_xyzw must be a unit quaternion (x, y, z, w), got {list(q)} (norm {n:.4g})"
+        )
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str, Any]:
+    """A calibration dict (module docstring) in its stored form: fx, fy, cx, cy, extrinsic (4x4 or None),
+    crop_min, crop_max, plane_z, depth_unit, stride. Raises ValueError naming the camera key and the entry."""
+    unknown = sorted(set(calib) - _KNOWN)
+    if unknown:
+        raise ValueError(f"camera '{key}': unknown calibration entries {unknown} (known: {sorted(_KNOWN)})")
+    out: dict[str, Any] = {}
+    if calib.get("K") is not None:
+        K = np.asarray(calib["K"], dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"camera '{key}': K must be 3x3, got shape {K.shape}")
+        given = [n for n in _INTRINSIC_NAMES if calib.get(n) is not None]
+        if given:
+            raise ValueError(
+                f"camera '{key}': give K or {list(_INTRINSIC_NAMES)}, not both (also got {given})"
+            )
+        out.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    else:
+        missing = [n for n in _INTRINSIC_NAMES if calib.get(n) is None]
+        if missing:
+            raise ValueError(f"camera '{key}': intrinsics {missing} missing (give fx, fy, cx, cy or K)")
+        out.update({n: calib[n] for n in _INTRINSIC_NAMES})
+    for n in _INTRINSIC_NAMES:
+        v = float(out[n])
+        if not math.isfinite(v) or (n in ("fx", "fy") and v <= 0):
+            raise ValueError(
+                f"camera '{key}': {n} must be finite{' and positive' if n in ('fx', 'fy') else ''}, got {v}"
+            )
+        out[n] = v
+    ext = calib.get("extrinsic")
+    if ext is not None and (calib.get("xyz") is not None or calib.get("quaternion_xyzw") is not None):
+        raise ValueError(f"camera '{key}': give extrinsic or xyz + quaternion_xyzw, not both")
+    if ext is None and (calib.get("xyz") is not None or calib.get("quaternion_xyzw") is not None):
+        if calib.get("xyz") is None or calib.get("quaternion_xyzw") is None:
+            raise ValueError(f"camera '{key}': xyz and quaternion_xyzw go together")
+        xyz = np.asarray(calib["xyz"], dtype=np.float64)
+        if xyz.shape != (3,) or not np.isfinite(xyz).all():
+            raise ValueError(f"camera '{key}': xyz must be 3 finite numbers (metres), got {calib['xyz']}")
+        T = np.eye(4)
+        T[:3, :3] = quaternion_xyzw_to_matrix(calib["quaternion_xyzw"])
+        T[:3, 3] = xyz
+        ext = T
+    if ext is not None:
+        ext = np.asarray(ext, dtype=np.float64)
+        if ext.shape == (16,):
+            ext = ext.reshape(4, 4)
+        if ext.shape != (4, 4) or not np.isfinite(ext).all():
+            raise ValueError(f"camera '{key}': extrinsic must be a finite 4x4 matrix, got shape {ext.shape}")
+        if np.abs(ext[:3, 3]).max() > 20.0:
+            raise ValueError(
+                f"camera '{key}': extrinsic translation {ext[:3, 3].tolist()} is over 20 m: it must be in metres"
+            )
+        ext = ext.tolist()
+    out["extrinsic"] = ext
+    for n in ("crop_min", "crop_max"):
+        box = calib.get(n)
+        if box is not None:
+            box = [float(v) for v in box]
+            if len(box) != 3 or not all(math.isfinite(v) for v in box):
+                raise ValueError(f"camera '{key}': {n} must be 3 finite numbers (metres), got {calib[n]}")
+        out[n] = box
+    if out["crop_min"] is not None and out["crop_max"] is not None:
+        if any(lo >= hi for lo, hi in zip(out["crop_min"], out["crop_max"])):
+            raise ValueError(
+                f"camera '{key}': crop_min {out['crop_min']} must be below crop_max {out['crop_max']}"
+            )
+    out["plane_z"] = None if calib.get("plane_z") is None else float(calib["plane_z"])
+    unit = calib.get("depth_unit", "mm")
+    if unit not in DEPTH_UNITS:
+        raise ValueError(f"camera '{key}': depth_unit must be one of {sorted(DEPTH_UNITS)}, got {unit!r}")
+    out["depth_unit"] = unit
+    stride = calib.get("stride", 1)
+    if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
+        raise ValueError(f"camera '{key}': stride must be an integer >= 1, got {stride!r}")
+    out["stride"] = int(stride)
+    return out
+
+
+def load_calibration(path: str | Path) -> dict[str, Any]:
+    """A calibration file: JSON of one calibration, or of {camera key: calibration}."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a JSON calibration file ({e})") from None
+
+
+def _info_path(root: str | Path) -> Path:
+    path = Path(root) / "meta" / "info.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {root} a LeRobot dataset root?")
+    return path
+
+
+def depth_keys(info: dict[str, Any]) -> list[str]:
+    """The dataset's depth features (``info.is_depth_map``, as LeRobot flags one-channel cameras)."""
+    return [k for k, f in info["features"].items() if (f.get("info") or {}).get("is_depth_map")]
+
+
+def write_dataset_camera(*, root: str | Path, key: str, calibration: dict[str, Any]) -> dict[str, Any]:
+    """Store a calibration in ``meta/info.json`` (``features[key].info["curveflow.camera"]``); returns it as stored.
+
+    ``key`` must be a depth feature of the dataset. The file is replaced atomically.
+    """
+    path = _info_path(root)
+    info = json.loads(path.read_text())
+    keys = depth_keys(info)
+    if key not in info["features"]:
+        raise KeyError(f"{root}: no feature '{key}' (depth features: {keys})")
+    if key not in keys:
+        raise ValueError(
+            f"{root}: '{key}' is not a depth feature (info.is_depth_map); depth features: {keys}"
+        )
+    stored = normalize_calibration(calibration, key=key)
+    feature = info["features"][key]
+    feature["info"] = {**(feature.get("info") or {}), INFO_KEY: stored}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".info.", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(info, f, indent=4)
+    os.replace(tmp, path)
+    return stored
+
+
+def clamp_depth_range(feature_info: dict[str, Any]) -> tuple[float, float]:
+    """(min_depth, max_depth) in metres that make a depth video's clamps holes.
+
+    LeRobot's decoder clamps to [video.depth_min, video.depth_max]; the bounds sit half a quantisation step
+    inside them, so the clamped values are invalid and the next codes are not. A depth image (no video)
+    is not clamped: (1 mm, 10 m), the camera spec's defaults.
+    """
+    if "video.depth_min" not in feature_info and "video.pix_fmt" not in feature_info:
+        return 1e-3, 10.0
+    from lerobot.configs.video import DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT
+
+    lo = float(feature_info.get("video.depth_min", DEFAULT_DEPTH_MIN))
+    hi = float(feature_info.get("video.depth_max", DEFAULT_DEPTH_MAX))
+    shift = float(feature_info.get("video.shift", DEFAULT_DEPTH_SHIFT))
+    if feature_info.get("video.use_log", True):
+        a, b = math.log(lo + shift), math.log(hi + shift)
+
+        def value(q: float) -> float:
+            return math.exp(a + (b - a) * q / _QMAX) - shift
+    else:
+
+        def value(q: float) -> float:
+            return lo + (hi - lo) * q / _QMAX
+
+    return lo + 0.5 * (value(1) - value(0)), hi - 0.5 * (value(_QMAX) - value(_QMAX - 1))
+
+
+def _first_frame_intrinsics(root: Path, key: str) -> np.ndarray:
+    """The (3, 3) intrinsics of a per-frame ``observation.intrinsics.<cam>`` feature (all frames equal)."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{root}: no data files to read '{key}' from")
+    column = pq.read_table(files[0], columns=[key]).column(key)
+    values = np.asarray(column.to_pylist(), dtype=np.float64)
+    values = values.reshape(len(values), 3, 3) if values.size else values
+    if not len(values):
+        raise ValueError(f"{root}: '{key}' is empty")
+    if not np.allclose(values, values[0], rtol=0, atol=1e-6):
+        raise ValueError(f"{root}: '{key}' changes between frames; per-frame intrinsics are not supported")
+    return values[0]
+
+
+def dataset_calibrations(root: str | Path) -> dict[str, dict[str, Any]]:
+    """{depth key: stored calibration} of a dataset, from ``meta/info.json`` (module docstring).
+
+    Depth keys without a ``"curveflow.camera"`` entry take the intrinsics of a per-frame feature
+    ``observation.intrinsics.<cam>`` when there is one (``<cam>`` the key's last part, with or without its
+    ``_depth`` suffix); keys with neither are left out.
+    """
+    root = Path(root)
+    info = json.loads(_info_path(root).read_text())
+    found: dict[str, dict[str, Any]] = {}
+    for key in depth_keys(info):
+        feature_info = info["features"][key].get("info") or {}
+        if INFO_KEY in feature_info:
+            found[key] = normalize_calibration(feature_info[INFO_KEY], key=key)
+            continue
+        cam = key.rsplit(".", 1)[-1]
+        for name in (INTRINSICS_PREFIX + cam, INTRINSICS_PREFIX + cam.removesuffix("_depth")):
+            if name in info["features"]:
+                K = _first_frame_intrinsics(root, name)
+                found[key] = normalize_calibration({"K": K.tolist()}, key=key)
+                break
+    return found
+
+
+def camera_spec_from_calibration(
+    *, key: str, calibration: dict[str, Any], feature: dict[str, Any]
+) -> dict[str, Any]:
+    """A ``CameraSpec`` dict of depth feature ``feature`` (from info.json) and its stored calibration."""
+    height, width = (int(v) for v in feature["shape"][:2])
+    feature_info = feature.get("info") or {}
+    min_depth, max_depth = clamp_depth_range(feature_info)
+    return {
+        "key": key,
+        "height": height,
+        "width": width,
+        "fx": calibration["fx"],
+        "fy": calibration["fy"],
+        "cx": calibration["cx"],
+        "cy": calibration["cy"],
+        "extrinsic": calibration["extrinsic"] if calibration["extrinsic"] is not None else np.eye(4).tolist(),
+        "depth_scale": DEPTH_UNITS[calibration["depth_unit"]],
+        "min_depth": min_depth,
+        "max_depth": max_depth,
+        "stride": calibration["stride"],
+    }
+
+
+def points_step_config_from_info(root: str | Path, *, num_points: int) -> dict[str, Any] | None:
+    """The ``curveflow_depth_to_points`` config of a dataset recorded with LeRobot's tools, or None when
+    none of its depth features has camera parameters. Every depth feature must have them (else an error
+    naming the ones without and the command to give them); the cameras' workspaces must agree."""
+    root = Path(root)
+    info = json.loads(_info_path(root).read_text())
+    calibs = dataset_calibrations(root)
+    if not calibs:
+        return None
+    missing = [k for k in depth_keys(info) if k not in calibs]
+    if missing:
+        raise ValueError(
+            f"{root}: depth features {missing} have no camera parameters (the others do: {sorted(calibs)}); "
+            f"give them with `curveflow-camera --root {root} --key {missing[0]} ...`"
+        )
+    workspaces = {tuple(json.dumps(c[n]) for n in _WORKSPACE_NAMES) for c in calibs.values()}
+    if len(workspaces) > 1:
+        raise ValueError(
+            f"{root}: the cameras' crop_min / crop_max / plane_z differ; give all cameras the same"
+        )
+    first = next(iter(calibs.values()))
+    no_extrinsic = [k for k, c in calibs.items() if c["extrinsic"] is None]
+    if no_extrinsic:
+        logger.warning(
+            "curveflow: %s have no extrinsic, so their points stay in the camera's optical frame (z forward, "
+            "y down): the so2 frame turns about the optical axis, not gravity. Give the camera-to-base pose "
+            "(curveflow-camera --extrinsic or --xyz/--quaternion-xyzw), or train with --policy.use_canonical=false.",
+            no_extrinsic,
+        )
+    return {
+        "cameras": [
+            camera_spec_from_calibration(key=k, calibration=c, feature=info["features"][k])
+            for k, c in calibs.items()
+        ],
+        "crop_min": first["crop_min"],
+        "crop_max": first["crop_max"],
+        "plane_z": first["plane_z"],
+        "num_points": int(num_points),
+    }
+
+
+def _summary(root: Path, *, num_points: int = 512) -> str:
+    """What the policy will use, and the cloud of the dataset's first frame (a sanity check)."""
+    from .processor import depth_to_points_step_from_dataset_meta
+
+    step = depth_to_points_step_from_dataset_meta(root, num_points=num_points)
+    if step is None:
+        return f"{root}: no camera parameters"
+    lines = [f"{root}: the policy's depth -> points step"]
+    for c in step.cameras:
+        frame = "camera (no extrinsic)" if np.allclose(c["extrinsic"], np.eye(4)) else "base"
+        lines.append(
+            f"  {c['key']}: {c['width']}x{c['height']}, fx {c['fx']:.2f} fy {c['fy']:.2f} cx {c['cx']:.2f} "
+            f"cy {c['cy']:.2f}, stride {c['stride']}, depth unit {c['depth_scale']} m, valid "
+            f"({c['min_depth'] * 1e3:.2f}, {c['max_depth'] * 1e3:.0f}) mm, points in the {frame} frame"
+        )
+    lines.append(f"  crop {step.crop_min} .. {step.crop_max}, plane_z {step.plane_z}")
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from lerobot_curveflow.data import video_backend
+
+        video_backend.install()
+        item = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=[0])[0]
+        depths = {k: item[k] for k in step.camera_keys}
+        pts, empty = step.points_and_empty(depths)
+        pts = pts.reshape(-1, 3)
+        lo, hi = pts.min(0).values.tolist(), pts.max(0).values.tolist()
+        lines.append(
+            "  first frame: "
+            + (
+                "no point in the crop box"
+                if bool(empty.all())
+                else f"points span {np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
+            )
+        )
+    except Exception as e:  # the summary is a courtesy: the parameters are stored whatever it finds
+        lines.append(f"  first frame: not read ({type(e).__name__}: {e})")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``curveflow-camera``: give a LeRobot dataset's depth camera its parameters (module docstring)."""
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="curveflow-camera",
+        description="Store a depth camera's intrinsics, camera-to-base pose and workspace in a LeRobot dataset "
+        "(meta/info.json, kept by LeRobot's dataset tools), for --policy.type=curveflow.",
+    )
+    p.add_argument("--root", required=True, type=Path, help="the dataset root (the folder holding meta/)")
+    p.add_argument("--key", help="the depth feature (default: the dataset's only one)")
+    p.add_argument("--calibration", type=Path, help="JSON file: one calibration, or {depth key: calibration}")
+    p.add_argument("--fx", type=float)
+    p.add_argument("--fy", type=float)
+    p.add_argument("--cx", type=float)
+    p.add_argument("--cy", type=float)
+    p.add_argument("--K", type=float, nargs=9, metavar="K", help="the 3x3 intrinsics, row-major")
+    p.add_argument(
+        "--extrinsic", type=float, nargs=16, metavar="T", help="camera-to-base 4x4, row-major, metres"
+    )
+    p.add_argument(
+        "--xyz", type=float, nargs=3, metavar="M", help="camera position in the base frame (metres)"
+    )
+    p.add_argument("--quaternion-xyzw", type=float, nargs=4, metavar="Q", help="camera-to-base rotation")
+    p.add_argument("--crop-min", type=float, nargs=3, metavar="M", help="workspace box corner (metres)")
+    p.add_argument("--crop-max", type=float, nargs=3, metavar="M")
+    p.add_argument("--plane-z", type=float, help="remove points at or below this height (the table)")
+    p.add_argument(
+        "--depth-unit", choices=sorted(DEPTH_UNITS), help="unit of the depth given to the policy (mm)"
+    )
+    p.add_argument("--stride", type=int, help="back-project every stride-th pixel and row (default 1)")
+    p.add_argument("--show", action="store_true", help="print what is stored and exit")
+    args = p.parse_args(argv)
+    root = args.root
+    if args.show:
+        print(_summary(root))
+        return
+    info = json.loads(_info_path(root).read_text())
+    keys = depth_keys(info)
+    if not keys:
+        raise SystemExit(
+            f"{root}: the dataset has no depth feature (info.is_depth_map); features: {sorted(info['features'])}"
+        )
+    loaded = load_calibration(args.calibration) if args.calibration else {}
+    per_key = loaded if loaded and all(k in info["features"] for k in loaded) else None
+    if args.key is None:
+        if per_key is not None:
+            targets = list(per_key)
+        elif len(keys) == 1:
+            targets = keys
+        else:
+            raise SystemExit(f"{root}: several depth features {keys}: pass --key")
+    else:
+        targets = [args.key]
+    flags = {
+        "fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy,
+        "K": None if args.K is None else np.reshape(args.K, (3, 3)).tolist(),
+        "extrinsic": None if args.extrinsic is None else np.reshape(args.extrinsic, (4, 4)).tolist(),
+        "xyz": args.xyz, "quaternion_xyzw": args.quaternion_xyzw,
+        "crop_min": args.crop_min, "crop_max": args.crop_max, "plane_z": args.plane_z,
+        "depth_unit": args.depth_unit, "stride": args.stride,
+    }  # fmt: skip
+    given = {k: v for k, v in flags.items() if v is not None}
+    for key in targets:
+        # What is stored stays unless replaced: the file's entries, then the flags, each replacing its rivals.
+        calib = dict((info["features"].get(key, {}).get("info") or {}).get(INFO_KEY) or {})
+        for layer in (dict(per_key[key]) if per_key is not None else loaded, given):
+            if "K" in layer:
+                calib = {k: v for k, v in calib.items() if k not in _INTRINSIC_NAMES}
+            if any(k in layer for k in _INTRINSIC_NAMES):
+                calib.pop("K", None)
+            if "extrinsic" in layer:
+                calib = {k: v for k, v in calib.items() if k not in ("xyz", "quaternion_xyzw")}
+            if "xyz" in layer or "quaternion_xyzw" in layer:
+                calib.pop("extrinsic", None)
+            calib.update(layer)
+        try:
+            write_dataset_camera(root=root, key=key, calibration=calib)
+        except (ValueError, KeyError) as e:
+            raise SystemExit(f"curveflow-camera: {e}") from None
+    print(_summary(root))

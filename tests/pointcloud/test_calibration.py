@@ -1,0 +1,193 @@
+"""Camera parameters of datasets recorded with LeRobot's own tools (pointcloud/calibration.py), LeRobot's depth
+encoding read right (its clamps are holes), the depth-unit guard, and strided back-projection."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_curveflow.pointcloud.calibration import (
+    INFO_KEY,
+    clamp_depth_range,
+    dataset_calibrations,
+    main,
+    normalize_calibration,
+    quaternion_xyzw_to_matrix,
+    write_dataset_camera,
+)
+from lerobot_curveflow.pointcloud.depth import CameraSpec, DepthUnitError, backproject, backproject_valid
+from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, depth_to_points_step_from_dataset_meta
+
+KEY = "observation.images.front_depth"
+# Only the block (100 pixels at z = 0.1 m) survives: the table (z = 0) is under plane_z.
+WORKSPACE = {"crop_min": [-1.0, -1.0, -0.05], "crop_max": [1.0, 1.0, 0.5], "plane_z": 0.02}
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, make_recorded_dataset, recorded_camera):
+    root = tmp_path_factory.mktemp("rec") / "recorded"
+    make_recorded_dataset(root, episodes=2, frames=6)
+    write_dataset_camera(root=root, key=KEY, calibration={**recorded_camera, **WORKSPACE})
+    return root
+
+
+def test_quaternion_matches_known_rotations():
+    np.testing.assert_allclose(quaternion_xyzw_to_matrix([0, 0, 0, 1]), np.eye(3), atol=1e-12)
+    s = np.sqrt(0.5)
+    np.testing.assert_allclose(
+        quaternion_xyzw_to_matrix([0, 0, s, s]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12
+    )
+    np.testing.assert_allclose(quaternion_xyzw_to_matrix([1, 0, 0, 0]), np.diag([1, -1, -1]), atol=1e-12)
+    q = np.random.default_rng(0).normal(size=4)
+    R = quaternion_xyzw_to_matrix(q / np.linalg.norm(q))
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="unit quaternion"):
+        quaternion_xyzw_to_matrix([0, 0, 0, 2])
+
+
+def test_calibration_forms_agree_and_bad_ones_name_the_entry():
+    K = [[60.0, 0, 31.5], [0, 61.0, 23.5], [0, 0, 1]]
+    a = normalize_calibration({"K": K, "xyz": [0.1, 0.2, 1.0], "quaternion_xyzw": [1, 0, 0, 0]})
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.diag([1, -1, -1]), [0.1, 0.2, 1.0]
+    b = normalize_calibration({"fx": 60, "fy": 61, "cx": 31.5, "cy": 23.5, "extrinsic": T.tolist()})
+    assert a == b and a["depth_unit"] == "mm" and a["stride"] == 1
+    assert normalize_calibration({"K": K})["extrinsic"] is None
+    for bad, words in [
+        ({"fx": 60, "fy": 60, "cx": 1}, "cy"),
+        ({"K": K, "fx": 60}, "not both"),
+        ({"K": K, "xyz": [0, 0, 1]}, "go together"),
+        ({"K": K, "extrinsic": T.tolist(), "xyz": [0, 0, 1]}, "not both"),
+        ({"K": K, "xyz": [0, 0, 1000], "quaternion_xyzw": [0, 0, 0, 1]}, "metres"),
+        ({"K": K, "crop_min": [0, 0, 1], "crop_max": [1, 1, 0]}, "below"),
+        ({"K": K, "depth_unit": "cm"}, "depth_unit"),
+        ({"K": K, "fov": 60}, "unknown"),
+    ]:
+        with pytest.raises(ValueError, match=words):
+            normalize_calibration(bad, key=KEY)
+
+
+def test_log_video_clamps_are_holes():
+    """LeRobot's default depth video decodes 0 mm as 10 mm and clamps at 10 m: both are outside the range,
+    the next codes above and below inside."""
+    from lerobot.datasets.depth_utils import dequantize_depth, quantize_depth
+
+    info = {"video.pix_fmt": "gray12le", "video.depth_min": 0.01, "video.depth_max": 10.0, "video.shift": 3.5, "video.use_log": True}  # fmt: skip
+    lo, hi = clamp_depth_range(info)
+    codes = np.array([[0, 1, 4094, 4095]], dtype=np.uint16)
+    metres = np.asarray(dequantize_depth(codes, output_unit="m"), dtype=np.float64).ravel()
+    assert metres[0] <= lo < metres[1] and metres[2] < hi <= metres[3]
+    hole = np.asarray(dequantize_depth(quantize_depth(np.zeros((1, 1), np.uint16)), output_unit="mm"))
+    assert float(hole.ravel()[0]) * 1e-3 < lo  # the decoded hole (10 mm) is not a point
+    assert clamp_depth_range({"is_depth_map": True}) == (1e-3, 10.0)  # a depth image is not clamped
+
+
+def test_dataset_cloud_equals_the_live_cloud(recorded, recorded_depth):
+    """The dataset's decoded depth (holes at 10 mm) and the live uint16 frame (holes at 0) give one cloud."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    step = depth_to_points_step_from_dataset_meta(recorded, num_points=64)
+    item = LeRobotDataset("local/recorded", root=recorded)[0]
+    assert float(item[KEY].min()) == 10.0  # LeRobot's decoder: the holes come back as 10 mm
+    live = torch.from_numpy(recorded_depth(0)).permute(2, 0, 1)[None]  # (1, 1, H, W) uint16, as deployed
+    spec = step._specs[0]
+    from_dataset, _ = backproject_valid(depth=item[KEY], camera=spec)
+    from_live, _ = backproject_valid(depth=live[0], camera=spec)
+    assert from_dataset.shape == from_live.shape == (48 * 64 - 4 * 64, 3)  # every pixel but the hole band
+    torch.testing.assert_close(from_dataset, from_live, atol=2e-3, rtol=0)  # the log codes' rounding
+    pts = step.points_from_depth({KEY: item[KEY][None]})
+    assert pts.shape == (1, 64, 3)
+    torch.testing.assert_close(pts[..., 2], torch.full((1, 64), 0.1), atol=2e-3, rtol=0)  # only the block
+
+
+def test_camera_survives_lerobots_dataset_tools(recorded, tmp_path):
+    from lerobot.datasets.dataset_tools import delete_episodes, merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    src = LeRobotDataset("local/recorded", root=recorded)
+    kept = delete_episodes(src, [0], output_dir=tmp_path / "deleted", repo_id="local/deleted")
+    merged = merge_datasets([src, kept], output_repo_id="local/merged", output_dir=tmp_path / "merged")
+    stored = dataset_calibrations(recorded)[KEY]
+    for root in (tmp_path / "deleted", tmp_path / "merged"):
+        assert dataset_calibrations(root)[KEY] == stored
+        assert depth_to_points_step_from_dataset_meta(root).get_config() == (
+            depth_to_points_step_from_dataset_meta(recorded).get_config()
+        )
+    assert merged.meta.total_episodes == 3 and kept.meta.total_episodes == 1
+
+
+def test_per_frame_intrinsics_feature(tmp_path, make_recorded_dataset):
+    root = tmp_path / "with_k"
+    make_recorded_dataset(root, episodes=1, frames=3, intrinsics_feature=True)
+    calib = dataset_calibrations(root)[KEY]
+    assert (calib["fx"], calib["fy"], calib["cx"], calib["cy"]) == (60.0, 60.0, 31.5, 23.5)
+    assert calib["extrinsic"] is None  # the points stay in the camera frame
+    step = depth_to_points_step_from_dataset_meta(root, num_points=32)
+    assert step.cameras[0]["extrinsic"] == np.eye(4).tolist()
+
+
+def test_cli_writes_replaces_and_shows(tmp_path, make_recorded_dataset, capsys):
+    root = tmp_path / "cli"
+    make_recorded_dataset(root, episodes=1, frames=3)
+    main(["--root", str(root), "--fx", "60", "--fy", "60", "--cx", "31.5", "--cy", "23.5",
+          "--xyz", "0", "0", "1", "--quaternion-xyzw", "1", "0", "0", "0", "--plane-z", "0.02"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert "points in the base frame" in out and "first frame: points span" in out
+    info = json.loads((root / "meta" / "info.json").read_text())
+    stored = info["features"][KEY]["info"][INFO_KEY]
+    assert stored["plane_z"] == 0.02 and stored["extrinsic"][2][3] == 1.0
+    main(["--root", str(root), "--crop-min", "-1", "-1", "-1", "--crop-max", "1", "1", "1"])  # only the box
+    stored2 = json.loads((root / "meta" / "info.json").read_text())["features"][KEY]["info"][INFO_KEY]
+    assert stored2["crop_max"] == [1.0, 1.0, 1.0] and stored2["fx"] == 60.0 and stored2["plane_z"] == 0.02
+    main(["--root", str(root), "--show"])
+    assert "fx 60.00" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="fy"):
+        main(["--root", str(tmp_path / "cli"), "--K", *["1"] * 9, "--fy", "3"])
+
+
+def _spec(depth_scale):
+    return CameraSpec(
+        key=KEY, height=48, width=64, fx=60.0, fy=60.0, cx=31.5, cy=23.5, depth_scale=depth_scale
+    )
+
+
+def test_unit_guard_names_key_unit_and_flag(recorded_depth):
+    mm = torch.from_numpy(recorded_depth(0)[..., 0].astype(np.float32))[None]
+    backproject_valid(depth=mm, camera=_spec(1e-3))  # millimetres as millimetres: fine
+    with pytest.raises(DepthUnitError, match=r"front_depth.*looks like metres.*depth_output_unit"):
+        backproject_valid(depth=mm * 1e-3, camera=_spec(1e-3))  # metres given to a millimetre camera
+    with pytest.raises(DepthUnitError, match="looks like millimetres"):
+        backproject(depth=mm, camera=_spec(1.0))  # millimetres given to a metre camera
+    holes = torch.zeros_like(mm)
+    backproject_valid(depth=holes, camera=_spec(1.0))  # holes only: not a unit question
+
+
+def test_live_frames_with_wrong_units_after_good_ones_are_holes(recorded_depth):
+    """A rollout's first frame decides; a later frame that fails the check is a bad frame, not the end."""
+    step = DepthToPointsStep(cameras=[_spec(1e-3).to_dict()], num_points=16)
+    good = torch.from_numpy(recorded_depth(0)).permute(2, 0, 1)[None].float()
+    with pytest.raises(DepthUnitError):
+        step.points_and_empty({KEY: good * 1e-3})  # the first frame: a configuration error
+    _, empty = step.points_and_empty({KEY: good})
+    assert not bool(empty.any())
+    _, empty = step.points_and_empty({KEY: good * 1e-3})
+    assert bool(empty.all())  # held, not raised
+    with pytest.raises(DepthUnitError):
+        step.points_from_depth({KEY: good * 1e-3})  # training data always raises
+
+
+def test_stride_back_projects_the_strided_pixels_exactly(recorded_depth):
+    d = torch.from_numpy(recorded_depth(5)[..., 0].astype(np.float32))[None]
+    full, valid = backproject(depth=d, camera=_spec(1e-3))
+    full = full.reshape(1, 48, 64, 3)[:, ::4, ::4].reshape(1, -1, 3)
+    valid = valid.reshape(1, 48, 64)[:, ::4, ::4].reshape(1, -1)
+    spec = CameraSpec(**{**_spec(1e-3).to_dict(), "stride": 4})
+    strided, svalid = backproject(depth=d, camera=spec)
+    assert strided.shape == (1, 12 * 16, 3)
+    assert torch.equal(strided, full) and torch.equal(svalid, valid)
+    pts, _ = backproject_valid(depth=d, camera=spec)
+    assert torch.equal(pts, full[valid])
+    with pytest.raises(ValueError, match="stride"):
+        CameraSpec(**{**_spec(1e-3).to_dict(), "stride": 0})
