@@ -71,9 +71,10 @@ class CurveFlowConfig(PreTrainedConfig):
             layouts (other sources, older collectors) needs them given. Resolved by
             ``data.layouts.resolve_layouts`` and saved with the checkpoint.
         joint_space: the preset for arms whose state and actions are joint positions (SO-100/101, Koch, OMX):
-            layouts ``[scalar:S]`` / ``[scalar:A]`` where neither the flag nor the dataset gives one, no rotation
-            (``use_canonical=False``) and the frame's origin at the points' own origin (``canonical_origin=
-            "base"``: the robot base, or the camera without an extrinsic). Nothing in a joint action turns with
+            scalar layouts where neither the flag nor the dataset gives one (``data.layouts``), no rotation
+            (``use_canonical=False``), the frame's origin at the points' own origin (``canonical_origin=
+            "base"``: the robot base, or the camera without an extrinsic) and, for ``hold_action="auto"``,
+            ``"pose"`` (a frame without a view repeats the last joint targets). Nothing in a joint action turns with
             the scene, so a frame that turned the points would hide from the policy where the object is, which
             its joint targets depend on; a frame that moved with the gripper would need the gripper's position,
             which a joint state does not give.
@@ -271,6 +272,10 @@ class CurveFlowConfig(PreTrainedConfig):
         if self.joint_space:
             self.use_canonical = False
             self.canonical_origin = "base"
+            if self.hold_action == "auto":
+                self.hold_action = (
+                    "pose"  # absolute joint targets: a frame without a view repeats the last one
+                )
         choices = {
             "canonical_group": CANONICAL_GROUPS,
             "canonical_origin": CANONICAL_ORIGINS,

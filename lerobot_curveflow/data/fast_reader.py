@@ -8,8 +8,9 @@ back-projects and farthest-point-samples every frame again, at every training st
 
 - every non-video column is read once into tensors (through LeRobot's own transform, so dtypes and values
   are the same) and windows are gathered by indexing them with LeRobot's own query indices and padding;
-- for datasets written by this package's collectors (``meta/curveflow_pointcloud.json`` and depth videos),
-  the cloud of each frame is computed once, by the dataset's own ``curveflow_depth_to_points`` step on the
+- for datasets whose depth videos have camera parameters (this package's collectors'
+  ``meta/curveflow_pointcloud.json``, or ``meta/info.json`` through ``curveflow-camera``: any LeRobot depth
+  dataset, ``pointcloud/calibration.py``), the cloud of each frame is computed once, by the dataset's own ``curveflow_depth_to_points`` step on the
   frames that LeRobot's own decoder returns, and the item carries ``observation.points`` (window, N, 3)
   instead of the depth window. The policy's preprocessor step passes such points through unchanged when its
   ``num_points`` is the dataset's N (FPS is deterministic: these are exactly the points the step would
@@ -47,7 +48,11 @@ from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported
 logger = logging.getLogger(__name__)
 
 ENV_VAR = "CURVEFLOW_FAST_READER"
-DECODE_CHUNK = 256  # frames per call to LeRobot's decoder while the cache is built
+# While the cache is built: pixels per call to LeRobot's decoder (256 frames at 128x128, 27 at 640x480), and
+# per call to the depth -> points step (64 and 3 frames): large batches of big images thrash the CPU caches
+# (measured: 30 ms per 640x480 frame in batches of 4, 48 ms in batches of 32).
+DECODE_PIXELS = 1 << 22
+STEP_PIXELS = 1 << 20
 
 _lock = threading.Lock()
 _original = None  # LeRobot's DatasetReader.get_item, once install() has replaced it
@@ -97,12 +102,16 @@ class _ReaderCache:
         episodes = torch.unique(episode).tolist()
         pid = os.getpid()
         bar = tqdm(episodes, desc=f"curveflow: clouds of {reader.root.name} (pid {pid})", leave=False)
+        pixels = sum(c["height"] * c["width"] for c in step.cameras)
+        decode_frames, step_frames = max(1, DECODE_PIXELS // pixels), max(1, STEP_PIXELS // pixels)
         for ep_idx in bar:
             rows = torch.nonzero(episode == ep_idx).flatten()
-            for chunk in rows.split(DECODE_CHUNK):
+            for chunk in rows.split(decode_frames):
                 ts = stamps[chunk].tolist()
                 depth = reader._query_videos({k: ts for k in self.depth_keys}, int(ep_idx))
-                out[chunk] = step.points_from_depth(depth)
+                for start in range(0, len(chunk), step_frames):
+                    part = {k: v[start : start + step_frames] for k, v in depth.items()}
+                    out[chunk[start : start + step_frames]] = step.points_from_depth(part)
         bar.close()
         logger.info(
             "curveflow: fast reader cached %d clouds of %d points for %s (pid %d)",

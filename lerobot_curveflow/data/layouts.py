@@ -10,8 +10,8 @@ schema (``envs/fetch_schema.py``, ``robots/kinova_gen3/schema.py``) into the dat
 - the config gives one and the dataset has one: they must be equal (else an error naming both);
 - the config gives one and the dataset has none (points or other datasets, or one written by an older
   collector without layouts): the config's;
-- neither: with ``joint_space`` (a joint-space arm), ``[scalar:S]`` / ``[scalar:A]`` from the feature sizes;
-  otherwise an error naming the flags to pass.
+- neither: with ``joint_space`` (a joint-space arm), scalar layouts from the feature sizes
+  (``_joint_space_layout``); otherwise an error naming the flags to pass.
 
 A checkpoint stores the resolved layouts in its ``config.json`` (and the normalizer's in
 ``policy_preprocessor.json``), so loading one needs no dataset.
@@ -69,6 +69,20 @@ def _same(a: list[str], b: list[str]) -> bool:
     return norm(a) == norm(b)
 
 
+def _joint_space_layout(config: Any, name: str) -> list[str] | None:
+    """``--policy.joint_space``'s layout: ``[scalar:A]`` for the action; for the state ``[scalar:A, scalar:S-A]``
+    (its first A values are the joints the action sets, as in LeRobot's arms), ``[scalar:S]`` when S <= A.
+    None when the feature sizes are not known yet."""
+    features = {**(config.input_features or {}), **(config.output_features or {})}
+    if _FEATURE["state_layout"] not in features or _FEATURE["action_layout"] not in features:
+        return None
+    s = int(features[_FEATURE["state_layout"]].shape[-1])
+    a = int(features[_FEATURE["action_layout"]].shape[-1])
+    if name == "action_layout":
+        return [f"scalar:{a}"]
+    return [f"scalar:{a}", f"scalar:{s - a}"] if s > a else [f"scalar:{s}"]
+
+
 def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], list[str]]:
     """Set ``config.state_layout`` / ``config.action_layout`` from the dataset where the config gives none,
     check them against it where both exist, and return them (see the module docstring).
@@ -86,10 +100,8 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
         if given is not None and isinstance(given, str):
             raise ValueError(f"{name} must be a list of 'kind:size' strings, got the single string {given!r}")
         if given is None and stored is None and getattr(config, "joint_space", False):
-            features = {**(config.input_features or {}), **(config.output_features or {})}
-            if _FEATURE[name] in features:
-                given = [f"scalar:{int(features[_FEATURE[name]].shape[-1])}"]
-                setattr(config, name, given)
+            given = _joint_space_layout(config, name)
+            setattr(config, name, given)
         if given is None and stored is None:
             if meta is None:
                 where = "no dataset was given to take it from"

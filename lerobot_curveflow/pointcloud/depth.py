@@ -12,6 +12,7 @@ OpenCV-convention extrinsic used here (flip of the y and z axes).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field, replace
 
@@ -181,18 +182,28 @@ def _check_depth(
     return depth * camera.depth_scale
 
 
-def _pixels_to_base(*, u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
-    """Pinhole back-projection of pixel (u, v) at planar depth z (metres), then camera -> base: (..., 3).
-
-    Written element-wise (no matmul), so any subset of pixels gives bit-identical points.
-    """
-    x = (u - camera.cx) / camera.fx * z
-    y = (v - camera.cy) / camera.fy * z
-    T = torch.as_tensor(camera.extrinsic, dtype=z.dtype, device=z.device)
-    return torch.stack(
-        [T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)],
-        dim=-1,
+@functools.lru_cache(maxsize=16)
+def _rays_cached(key: tuple, height: int, width: int, dtype: torch.dtype, device: str) -> torch.Tensor:
+    fx, fy, cx, cy, stride, rot = key
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64) * stride,
+        torch.arange(width, dtype=torch.float64) * stride,
+        indexing="ij",
     )
+    cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], dim=-1).reshape(-1, 3)
+    return (cam @ torch.tensor(rot, dtype=torch.float64).T).to(dtype=dtype, device=device).T.contiguous()
+
+
+def pixel_rays(camera: CameraSpec, *, height: int, width: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """(3, P) base-frame ray R [(u - cx) / fx, (v - cy) / fy, 1] of each pixel of the (strided) grid, row-major:
+    pixel p at planar depth z is at ``z * rays[:, p] + t``. Computed in float64 once per camera and grid."""
+    rot = tuple(tuple(float(x) for x in row[:3]) for row in camera.extrinsic[:3])
+    key = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy), int(camera.stride), rot)
+    return _rays_cached(key, int(height), int(width), dtype, str(device))
+
+
+def _translation(camera: CameraSpec) -> list[float]:
+    return [float(camera.extrinsic[i][3]) for i in range(3)]
 
 
 def backproject(
@@ -206,34 +217,55 @@ def backproject(
     """
     d = _check_depth(depth, camera, nonfinite=nonfinite, units=units)
     B, H, W = d.shape
-    s = camera.stride
-    v, u = torch.meshgrid(
-        torch.arange(H, device=d.device, dtype=d.dtype) * s,
-        torch.arange(W, device=d.device, dtype=d.dtype) * s,
-        indexing="ij",
-    )
-    points = _pixels_to_base(u=u, v=v, z=d, camera=camera).reshape(B, H * W, 3)
+    rays = pixel_rays(camera, height=H, width=W, dtype=d.dtype, device=d.device)
     flat = d.reshape(B, H * W)
+    t = _translation(camera)
+    points = torch.stack([flat * rays[i] + t[i] for i in range(3)], dim=-1)
     valid = (flat > camera.min_depth) & (flat < camera.max_depth)
     return points, valid
 
 
 def backproject_valid(
-    *, depth: torch.Tensor, camera: CameraSpec, nonfinite: str = "error", units: str = "error"
+    *,
+    depth: torch.Tensor,
+    camera: CameraSpec,
+    nonfinite: str = "error",
+    units: str = "error",
+    box_min: list[float] | None = None,
+    box_max: list[float] | None = None,
+    plane_z: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Base-frame points (M, 3) of only the valid pixels of depth (B, H, W), and each one's image index (M,).
 
     The same points as `backproject(...)[0][valid]`, bit for bit, in the same order (image, then row-major
-    pixel), without computing the invalid pixels: cheaper when most of an image is masked or far.
+    pixel), without computing the invalid pixels: cheaper when most of an image is masked or far. With a
+    crop (``box_min`` / ``box_max`` / ``plane_z``, as `crop_mask`), only the points inside are returned, the
+    box applied coordinate by coordinate as each is computed (the points outside are never assembled).
     """
     d = _check_depth(depth, camera, nonfinite=nonfinite, units=units)
     B, H, W = d.shape
     flat = d.reshape(B, H * W)
     image, pixel = torch.nonzero((flat > camera.min_depth) & (flat < camera.max_depth), as_tuple=True)
     z = flat[image, pixel]
-    u = ((pixel % W) * camera.stride).to(d.dtype)
-    v = (torch.div(pixel, W, rounding_mode="floor") * camera.stride).to(d.dtype)
-    return _pixels_to_base(u=u, v=v, z=z, camera=camera), image
+    rays = pixel_rays(camera, height=H, width=W, dtype=d.dtype, device=d.device)
+    t = _translation(camera)
+    coords, keep = [], None
+    for i in range(3):
+        c = z * rays[i][pixel] + t[i]
+        inside = None
+        if box_min is not None:
+            inside = c >= box_min[i]
+        if box_max is not None:
+            inside = c <= box_max[i] if inside is None else inside & (c <= box_max[i])
+        if i == 2 and plane_z is not None:
+            inside = c > plane_z if inside is None else inside & (c > plane_z)
+        if inside is not None:
+            keep = inside if keep is None else keep & inside
+        coords.append(c)
+    if keep is not None:
+        idx = torch.nonzero(keep, as_tuple=True)[0]
+        coords, image = [c[idx] for c in coords], image[idx]
+    return torch.stack(coords, dim=-1), image
 
 
 def crop_mask(

@@ -145,14 +145,23 @@ class DepthToPointsStep(ObservationProcessorStep):
             elif d.device != device:
                 raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
-            backproject_fn = backproject_valid if device.type == "cpu" else backproject
             # Live frames after one that passed the unit check: a frame that fails it is a bad frame (holes).
             units = "holes" if allow_empty and self._units_confirmed else "error"
-            pts, index = backproject_fn(depth=d, camera=spec, nonfinite=nonfinite, units=units)
-            keep = crop_mask(points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z)
-            if device.type == "cpu":
-                pts, index = pts[keep], index[keep]
+            if device.type == "cpu":  # only the valid pixels, cropped as they are computed
+                pts, index = backproject_valid(
+                    depth=d,
+                    camera=spec,
+                    nonfinite=nonfinite,
+                    units=units,
+                    box_min=self.crop_min,
+                    box_max=self.crop_max,
+                    plane_z=self.plane_z,
+                )
             else:
+                pts, index = backproject(depth=d, camera=spec, nonfinite=nonfinite, units=units)
+                keep = crop_mask(
+                    points=pts, box_min=self.crop_min, box_max=self.crop_max, plane_z=self.plane_z
+                )
                 index = index & keep
             all_pts.append(pts)
             all_index.append(index)

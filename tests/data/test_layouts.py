@@ -130,3 +130,14 @@ def test_resolve_layouts_on_a_root_path_and_a_single_string(tiny):
     bare.state_layout = "position:3,position:3,scalar:2"
     with pytest.raises(ValueError, match="single string"):
         resolve_layouts(bare, tiny)
+
+
+def test_joint_space_layouts_put_the_actions_joints_first():
+    cfg = CurveFlowConfig(joint_space=True)
+    cfg.input_features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(9,))}
+    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(6,))}
+    assert resolve_layouts(cfg) == (["scalar:6", "scalar:3"], ["scalar:6"])
+    cfg = CurveFlowConfig(joint_space=True, state_layout=["scalar:9"])  # a given layout wins
+    cfg.input_features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(9,))}
+    cfg.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(6,))}
+    assert resolve_layouts(cfg) == (["scalar:9"], ["scalar:6"])

@@ -120,6 +120,20 @@ def test_canonical_off_is_a_translation_to_the_same_origin(origin):
     torch.testing.assert_close(enc(*_move(pts, state, FETCH, eye, t)).cond, out.cond)
 
 
+def test_base_origin_keeps_the_points_where_they_are():
+    """The joint-space preset's frame: no rotation, origin 0: a shifted scene is a different condition (joint
+    targets depend on where the object is), the points only scaled."""
+    gen = torch.Generator().manual_seed(3)
+    layout = ["scalar:6"]
+    enc = _enc(layout, 6, use_canonical=False, canonical_origin="base")
+    pts, state = _inputs(2, 40, layout, gen)
+    out = enc(pts, state)
+    torch.testing.assert_close(out.origin, torch.zeros(2, 3, dtype=torch.float64))
+    torch.testing.assert_close(out.frame.points_to_canonical(pts), pts / 0.5)
+    shifted = pts + torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64)
+    assert not torch.allclose(enc(shifted, state).cond, out.cond)
+
+
 POLICY_FRAME = dict(canonical_origin="state", canonical_network="pointnet", canonical_window=True)
 
 

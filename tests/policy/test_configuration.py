@@ -179,7 +179,7 @@ def test_every_field_is_documented_under_args():
         ("hold_action", ("auto", "zero", "pose")),
         ("encoder_type", ("equivariant", "dp3")),
         ("canonical_group", ("se3", "so2")),
-        ("canonical_origin", ("state", "centroid")),
+        ("canonical_origin", ("state", "centroid", "base")),
         ("canonical_network", ("pointnet", "dgcnn", "state")),
     ],
 )

@@ -94,6 +94,7 @@ def test_lerobot_train_on_the_recorded_dataset(trained):
     assert len(losses) == 3 and all(np.isfinite(losses))
     config = json.loads((ckpt / "config.json").read_text())
     assert config["state_layout"] == ["scalar:6"] and config["canonical_origin"] == "base"
+    assert config["hold_action"] == "pose" and config["use_canonical"] is False
     pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
     (step,) = [s for s in pre["steps"] if s.get("registry_name") == "curveflow_depth_to_points"]
     assert step["config"]["plane_z"] == 0.02 and step["config"]["cameras"][0]["depth_scale"] == 1e-3
