@@ -1,0 +1,59 @@
+"""examples/rewrite_with_lerobot.py: a collector's dataset re-written by LeRobot's own writer, its camera given
+by curveflow-camera, gives the same clouds (to the log video's quantisation) and the same state and actions."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "rewrite_with_lerobot.py"
+KEY = "observation.images.external_camera_0_depth"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("rewrite_with_lerobot", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rewritten_dataset_gives_the_same_clouds(tmp_path, make_tiny_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.pointcloud.processor import (
+        DATASET_POINTCLOUD_META,
+        depth_to_points_step_from_dataset_meta,
+    )
+
+    src = tmp_path / "own"
+    make_tiny_dataset(src, task="push", episodes=2, max_steps=8, num_points=64, image_size=64)
+    dst = _script().rewrite(src=src, dst=tmp_path / "lerobot" / "push")
+    assert not (dst / DATASET_POINTCLOUD_META).exists()  # nothing of this package but the camera in info.json
+    info = json.loads((dst / "meta" / "info.json").read_text())
+    assert info["features"][KEY]["info"]["video.use_log"] is True  # LeRobot's default depth encoder
+    a, b = LeRobotDataset("local/own", root=src), LeRobotDataset("local/push", root=dst)
+    assert len(a) == len(b) and a.meta.total_episodes == b.meta.total_episodes == 2
+    step_a = depth_to_points_step_from_dataset_meta(src)
+    step_b = depth_to_points_step_from_dataset_meta(dst, num_points=step_a.num_points)
+    assert step_b.crop_min == step_a.crop_min and step_b.plane_z == step_a.plane_z
+    for i in (0, len(a) // 2, len(a) - 1):
+        x, y = a[i], b[i]
+        assert torch.equal(x["observation.state"], y["observation.state"]) and torch.equal(
+            x["action"], y["action"]
+        )
+        # Every cropped point of the rewritten frame is within the log codes' rounding (< 2 mm at 1 m) of
+        # one of the original frame's points, and the clouds have about the same size.
+        pa, pb = _cropped(step_a, x[KEY]), _cropped(step_b, y[KEY])
+        assert len(pa) > 100 and abs(len(pb) - len(pa)) <= 0.02 * len(pa)
+        assert torch.cdist(pb, pa).min(dim=1).values.max() < 3e-3
+
+
+def _cropped(step, depth):
+    """Every point (M, 3) the step keeps from depth (1, H, W), before sampling."""
+    from lerobot_curveflow.pointcloud.depth import backproject_valid
+
+    pts, _ = backproject_valid(
+        depth=depth, camera=step._specs[0], box_min=step.crop_min, box_max=step.crop_max, plane_z=step.plane_z
+    )
+    return pts
