@@ -49,6 +49,17 @@ def dataset_layouts(meta: Any) -> dict[str, list[str] | None]:
     root = _dataset_root(meta)
     path = None if root is None else root / DATASET_POINTCLOUD_META
     payload = json.loads(path.read_text()) if path is not None and path.is_file() else {}
+    info_path = None if root is None else root / "meta" / "info.json"
+    if not payload and info_path is not None and info_path.is_file():
+        # The collectors' copy in meta/info.json (kept by LeRobot's dataset tools, which drop the file).
+        from lerobot_curveflow.pointcloud.calibration import LAYOUT_INFO_KEY
+
+        features = json.loads(info_path.read_text()).get("features", {})
+        for name, key in _FEATURE.items():
+            value = (features.get(key, {}).get("info") or {}).get(LAYOUT_INFO_KEY)
+            if value is not None:
+                payload[name] = value
+        path = info_path
     found: dict[str, list[str] | None] = {}
     for name in LAYOUT_FIELDS:
         value = payload.get(name)

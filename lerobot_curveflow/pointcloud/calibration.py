@@ -18,7 +18,12 @@ A calibration (a dict, or a JSON file of one) holds:
   ``plane_z`` (points at or below it are removed);
 - ``depth_unit``: the unit of the depth the policy is given, ``"mm"`` (LeRobot's reader default,
   ``--dataset.depth_output_unit=mm``, and a RealSense's uint16 live frames) or ``"m"``;
-- ``stride``: back-project every stride-th pixel of every stride-th row (1: all; see ``CameraSpec``).
+- ``stride``: back-project every stride-th pixel of every stride-th row (1: all; see ``CameraSpec``);
+- optionally ``min_depth`` / ``max_depth`` (metres): the camera's valid range, within the video's clamps.
+
+This package's collectors write the same entries (and the state and action layouts, under
+``"curveflow.layout"`` in those features' ``info``) besides their ``meta/curveflow_pointcloud.json``, so
+that their datasets keep their camera and layouts through LeRobot's tools, which drop that file.
 
 A dataset without such an entry but with LeRobot's per-frame intrinsics feature ``observation.intrinsics.<cam>``
 (float32 (3, 3), the convention of LeRobot's DP3 work) gets its intrinsics from the first frame, and its
@@ -57,7 +62,10 @@ _KNOWN = {
     *_WORKSPACE_NAMES,
     "depth_unit",
     "stride",
+    "min_depth",
+    "max_depth",
 }
+LAYOUT_INFO_KEY = "curveflow.layout"  # in the info of observation.state / action (this package's collectors)
 _QMAX = 4095  # 12-bit depth codes (LeRobot's gray12le depth video)
 
 
@@ -154,6 +162,11 @@ def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str,
     if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
         raise ValueError(f"camera '{key}': stride must be an integer >= 1, got {stride!r}")
     out["stride"] = int(stride)
+    for n in ("min_depth", "max_depth"):
+        v = calib.get(n)
+        if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
+            raise ValueError(f"camera '{key}': {n} must be a finite number of metres >= 0, got {v}")
+        out[n] = None if v is None else float(v)
     return out
 
 
@@ -194,11 +207,50 @@ def write_dataset_camera(*, root: str | Path, key: str, calibration: dict[str, A
     stored = normalize_calibration(calibration, key=key)
     feature = info["features"][key]
     feature["info"] = {**(feature.get("info") or {}), INFO_KEY: stored}
+    _write_info(path, info)
+    return stored
+
+
+def write_collector_info(
+    *, root: str | Path, step: Any, state_layout: list[str], action_layout: list[str]
+) -> None:
+    """What a collector of this package stores in ``meta/info.json`` besides its own file: each depth camera
+    of ``step`` (a ``DepthToPointsStep``) as a calibration, and the layouts (module docstring)."""
+    path = _info_path(root)
+    info = json.loads(path.read_text())
+    for cam in step.cameras if step is not None else []:
+        if cam["key"] not in info["features"]:
+            continue
+        unit = {1e-3: "mm", 1.0: "m"}.get(float(cam["depth_scale"]))
+        if unit is None:
+            raise ValueError(f"camera '{cam['key']}': depth_scale {cam['depth_scale']} is neither mm nor m")
+        calib = {
+            **{n: cam[n] for n in _INTRINSIC_NAMES},
+            "extrinsic": cam["extrinsic"],
+            "crop_min": step.crop_min,
+            "crop_max": step.crop_max,
+            "plane_z": step.plane_z,
+            "depth_unit": unit,
+            "stride": cam.get("stride", 1),
+            "min_depth": cam["min_depth"],
+            "max_depth": cam["max_depth"],
+        }
+        feature = info["features"][cam["key"]]
+        feature["info"] = {
+            **(feature.get("info") or {}),
+            INFO_KEY: normalize_calibration(calib, key=cam["key"]),
+        }
+    for key, layout in (("observation.state", state_layout), ("action", action_layout)):
+        feature = info["features"][key]
+        feature["info"] = {**(feature.get("info") or {}), LAYOUT_INFO_KEY: [str(e) for e in layout]}
+    _write_info(path, info)
+
+
+def _write_info(path: Path, info: dict[str, Any]) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".info.", suffix=".json")
     with os.fdopen(fd, "w") as f:
         json.dump(info, f, indent=4)
     os.replace(tmp, path)
-    return stored
 
 
 def clamp_depth_range(feature_info: dict[str, Any]) -> tuple[float, float]:
@@ -276,6 +328,10 @@ def camera_spec_from_calibration(
     height, width = (int(v) for v in feature["shape"][:2])
     feature_info = feature.get("info") or {}
     min_depth, max_depth = clamp_depth_range(feature_info)
+    if calibration.get("min_depth") is not None:
+        min_depth = max(min_depth, calibration["min_depth"])
+    if calibration.get("max_depth") is not None:
+        max_depth = min(max_depth, calibration["max_depth"])
     return {
         "key": key,
         "height": height,
@@ -404,6 +460,8 @@ def main(argv: list[str] | None = None) -> None:
         "--depth-unit", choices=sorted(DEPTH_UNITS), help="unit of the depth given to the policy (mm)"
     )
     p.add_argument("--stride", type=int, help="back-project every stride-th pixel and row (default 1)")
+    p.add_argument("--min-depth", type=float, help="nearest valid depth, metres (default: the video's clamp)")
+    p.add_argument("--max-depth", type=float, help="farthest valid depth, metres")
     p.add_argument("--show", action="store_true", help="print what is stored and exit")
     args = p.parse_args(argv)
     root = args.root
@@ -433,7 +491,8 @@ def main(argv: list[str] | None = None) -> None:
         "extrinsic": None if args.extrinsic is None else np.reshape(args.extrinsic, (4, 4)).tolist(),
         "xyz": args.xyz, "quaternion_xyzw": args.quaternion_xyzw,
         "crop_min": args.crop_min, "crop_max": args.crop_max, "plane_z": args.plane_z,
-        "depth_unit": args.depth_unit, "stride": args.stride,
+        "depth_unit": args.depth_unit, "stride": args.stride, "min_depth": args.min_depth,
+        "max_depth": args.max_depth,
     }  # fmt: skip
     given = {k: v for k, v in flags.items() if v is not None}
     for key in targets:

@@ -307,3 +307,28 @@ def test_collection_refuses_a_frame_with_no_point_naming_the_camera(tmp_path, mo
     )  # the camera is covered from the third frame on
     with pytest.raises(EmptyPointCloudError, match="external_camera_0_depth': no valid point"):
         collect(task="push", episodes=1, root=tmp_path / "d", num_points=32, layout="points", progress=False)
+
+
+def test_camera_and_layouts_survive_lerobots_delete_episodes(tmp_path, make_tiny_dataset):
+    """LeRobot's delete_episodes drops meta/curveflow_pointcloud.json; the copy in meta/info.json stays, and
+    gives the same step (but its N) and the same layouts."""
+    from lerobot.datasets.dataset_tools import delete_episodes
+
+    from lerobot_curveflow.data.layouts import dataset_layouts
+    from lerobot_curveflow.pointcloud.processor import (
+        DATASET_POINTCLOUD_META,
+        depth_to_points_step_from_dataset_meta,
+    )
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    made = make_tiny_dataset(tmp_path / "src", episodes=2, max_steps=6, num_points=64, image_size=64)
+    src = LeRobotDataset(made.repo_id, root=made.root)  # as a user opens it
+    out = delete_episodes(src, [0], output_dir=tmp_path / "kept", repo_id="local/kept")
+    assert not (out.root / DATASET_POINTCLOUD_META).exists()
+    before = depth_to_points_step_from_dataset_meta(src.root).get_config()
+    after = depth_to_points_step_from_dataset_meta(out.root, num_points=64).get_config()
+    assert after == before
+    assert (
+        dataset_layouts(out.root) == dataset_layouts(src.root) and dataset_layouts(out.root)["state_layout"]
+    )

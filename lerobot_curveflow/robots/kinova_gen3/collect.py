@@ -219,6 +219,12 @@ def collect(
         }
     )
     meta_path.write_text(json.dumps(payload, indent=2))
+    # The same camera and layouts in meta/info.json, which LeRobot's dataset tools keep (they drop the file).
+    from lerobot_curveflow.pointcloud.calibration import write_collector_info
+
+    write_collector_info(
+        root=root, step=step, state_layout=list(STATE_LAYOUT), action_layout=list(ACTION_LAYOUT)
+    )
     return ds
 
 
