@@ -7,10 +7,15 @@ The copy is made with LeRobot's functions only (``hw_to_dataset_features``, ``Le
 ``add_frame``, its default depth encoder: 12-bit log HEVC over 0.01-10 m), the depth as uint16 millimetres
 as a RealSense gives it, with no file of this package: the state, action and depth of every frame, nothing
 else. Its camera (intrinsics, pose, workspace) is then given by ``curveflow-camera --calibration`` from a
-calibration file written next to the copy, which is what a user with their own robot does. Training the two
-datasets with the same command (``examples/main_job.py --keep``) measures whether a LeRobot-recorded
-dataset learns as well as the package's own format (results/README.md, "A dataset recorded with
-LeRobot's tools").
+calibration file written next to the copy, which is what a user with their own robot does. The copy has no
+layouts (a user's dataset has none): training it with the main job's command gives them as flags,
+
+    uv run python examples/main_job.py --keep --output outputs/lerobot_push \
+        --policy.state_layout=[position:3,position:3,scalar:2] --policy.action_layout=[vector:3,scalar:1]
+
+next to ``examples/main_job.py --keep --output outputs/own_push`` on the source, which measures whether a
+LeRobot-recorded dataset learns as well as the package's own format (results/README.md, "A dataset
+recorded with LeRobot's tools").
 """
 
 from __future__ import annotations

@@ -270,6 +270,11 @@ class CurveFlowConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.joint_space:
+            if self.canonical_origin == "centroid":
+                raise ValueError(
+                    "`joint_space` puts the frame's origin at the robot base; it does not combine with "
+                    "canonical_origin='centroid' (leave one of the two out)."
+                )
             self.use_canonical = False
             self.canonical_origin = "base"
             if self.hold_action == "auto":

@@ -48,6 +48,8 @@ def _config_rows(config: dict[str, Any]) -> list[str]:
 
 def _frame_words(config: dict[str, Any]) -> str:
     if not config.get("use_canonical", True):
+        if config.get("canonical_origin") == "base":
+            return "no rotation and no translation (the points in the robot's base frame)"
         return "no rotation, a translation to the frame's origin"
     group = {"so2": "a rotation about gravity", "se3": "a full rotation"}.get(
         config.get("canonical_group"), "a rotation"

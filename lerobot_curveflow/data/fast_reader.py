@@ -48,7 +48,7 @@ from lerobot_curveflow.data.opt_in import env_flag, lerobot_supported
 logger = logging.getLogger(__name__)
 
 ENV_VAR = "CURVEFLOW_FAST_READER"
-# While the cache is built: pixels per call to LeRobot's decoder (256 frames at 128x128, 27 at 640x480), and
+# While the cache is built: pixels per call to LeRobot's decoder (256 frames at 128x128, 13 at 640x480), and
 # per call to the depth -> points step (64 and 3 frames): large batches of big images thrash the CPU caches
 # (measured: 30 ms per 640x480 frame in batches of 4, 48 ms in batches of 32).
 DECODE_PIXELS = 1 << 22

@@ -19,7 +19,9 @@ A calibration (a dict, or a JSON file of one) holds:
 - ``depth_unit``: the unit of the depth the policy is given, ``"mm"`` (LeRobot's reader default,
   ``--dataset.depth_output_unit=mm``, and a RealSense's uint16 live frames) or ``"m"``;
 - ``stride``: back-project every stride-th pixel of every stride-th row (1: all; see ``CameraSpec``);
-- optionally ``min_depth`` / ``max_depth`` (metres): the camera's valid range, within the video's clamps.
+- optionally ``min_depth`` / ``max_depth`` (metres): the camera's valid range, within the video's clamps;
+- optionally ``num_points``: the points per cloud of the dataset's clouds (the fast reader caches them at
+  this size; default 512, the policy's default: a policy with more points would see padded clouds).
 
 This package's collectors write the same entries (and the state and action layouts, under
 ``"curveflow.layout"`` in those features' ``info``) besides their ``meta/curveflow_pointcloud.json``, so
@@ -64,8 +66,10 @@ _KNOWN = {
     "stride",
     "min_depth",
     "max_depth",
+    "num_points",
 }
 LAYOUT_INFO_KEY = "curveflow.layout"  # in the info of observation.state / action (this package's collectors)
+DEFAULT_NUM_POINTS = 512  # the policy's default N, for datasets that store none
 _QMAX = 4095  # 12-bit depth codes (LeRobot's gray12le depth video)
 
 
@@ -135,6 +139,20 @@ def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str,
             ext = ext.reshape(4, 4)
         if ext.shape != (4, 4) or not np.isfinite(ext).all():
             raise ValueError(f"camera '{key}': extrinsic must be a finite 4x4 matrix, got shape {ext.shape}")
+        if not np.allclose(ext[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            raise ValueError(
+                f"camera '{key}': the extrinsic's last row must be [0, 0, 0, 1], got {ext[3].tolist()}"
+            )
+        rot = ext[:3, :3]
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-2) or np.linalg.det(rot) <= 0:
+            raise ValueError(
+                f"camera '{key}': the extrinsic's rotation block {np.round(rot, 4).tolist()} is not a rotation "
+                "(orthonormal, determinant +1)"
+            )
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-9):  # a rotation rounded to a few decimals
+            u, _, vt = np.linalg.svd(rot)
+            ext = ext.copy()
+            ext[:3, :3] = u @ vt
         if np.abs(ext[:3, 3]).max() > 20.0:
             raise ValueError(
                 f"camera '{key}': extrinsic translation {ext[:3, 3].tolist()} is over 20 m: it must be in metres"
@@ -162,6 +180,10 @@ def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str,
     if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
         raise ValueError(f"camera '{key}': stride must be an integer >= 1, got {stride!r}")
     out["stride"] = int(stride)
+    n_pts = calib.get("num_points")
+    if n_pts is not None and (isinstance(n_pts, bool) or int(n_pts) != n_pts or int(n_pts) < 1):
+        raise ValueError(f"camera '{key}': num_points must be an integer >= 1, got {n_pts!r}")
+    out["num_points"] = None if n_pts is None else int(n_pts)
     for n in ("min_depth", "max_depth"):
         v = calib.get(n)
         if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
@@ -187,7 +209,11 @@ def _info_path(root: str | Path) -> Path:
 
 def depth_keys(info: dict[str, Any]) -> list[str]:
     """The dataset's depth features (``info.is_depth_map``, as LeRobot flags one-channel cameras)."""
-    return [k for k, f in info["features"].items() if (f.get("info") or {}).get("is_depth_map")]
+    return [
+        k
+        for k, f in info["features"].items()
+        if (f.get("info") or {}).get("is_depth_map") or (f.get("info") or {}).get("video.is_depth_map")
+    ]
 
 
 def write_dataset_camera(*, root: str | Path, key: str, calibration: dict[str, Any]) -> dict[str, Any]:
@@ -205,6 +231,9 @@ def write_dataset_camera(*, root: str | Path, key: str, calibration: dict[str, A
             f"{root}: '{key}' is not a depth feature (info.is_depth_map); depth features: {keys}"
         )
     stored = normalize_calibration(calibration, key=key)
+    from .depth import CameraSpec
+
+    CameraSpec(**camera_spec_from_calibration(key=key, calibration=stored, feature=info["features"][key]))
     feature = info["features"][key]
     feature["info"] = {**(feature.get("info") or {}), INFO_KEY: stored}
     _write_info(path, info)
@@ -234,6 +263,7 @@ def write_collector_info(
             "stride": cam.get("stride", 1),
             "min_depth": cam["min_depth"],
             "max_depth": cam["max_depth"],
+            "num_points": step.num_points,
         }
         feature = info["features"][cam["key"]]
         feature["info"] = {
@@ -281,20 +311,36 @@ def clamp_depth_range(feature_info: dict[str, Any]) -> tuple[float, float]:
 
 
 def _first_frame_intrinsics(root: Path, key: str) -> np.ndarray:
-    """The (3, 3) intrinsics of a per-frame ``observation.intrinsics.<cam>`` feature (all frames equal)."""
+    """The (3, 3) intrinsics of a per-frame ``observation.intrinsics.<cam>`` feature (equal in every frame)."""
     import pyarrow.parquet as pq
 
     files = sorted((root / "data").rglob("*.parquet"))
     if not files:
         raise FileNotFoundError(f"{root}: no data files to read '{key}' from")
-    column = pq.read_table(files[0], columns=[key]).column(key)
-    values = np.asarray(column.to_pylist(), dtype=np.float64)
-    values = values.reshape(len(values), 3, 3) if values.size else values
-    if not len(values):
+    first = None
+    for path in files:
+        values = np.asarray(pq.read_table(path, columns=[key]).column(key).to_pylist(), dtype=np.float64)
+        if not values.size:
+            continue
+        values = values.reshape(len(values), 3, 3)
+        first = values[0] if first is None else first
+        if not np.allclose(values, first, rtol=0, atol=1e-6):
+            raise ValueError(
+                f"{root}: '{key}' changes between frames; per-frame intrinsics are not supported"
+            )
+    if first is None:
         raise ValueError(f"{root}: '{key}' is empty")
-    if not np.allclose(values, values[0], rtol=0, atol=1e-6):
-        raise ValueError(f"{root}: '{key}' changes between frames; per-frame intrinsics are not supported")
-    return values[0]
+    return first
+
+
+def _per_frame_intrinsics(root: Path, info: dict[str, Any], key: str) -> np.ndarray | None:
+    """K (3, 3) of depth feature ``key`` from ``observation.intrinsics.<cam>`` (``<cam>`` the key's last part,
+    with or without its ``_depth`` suffix), or None without such a feature."""
+    cam = key.rsplit(".", 1)[-1]
+    for name in (INTRINSICS_PREFIX + cam, INTRINSICS_PREFIX + cam.removesuffix("_depth")):
+        if name in info["features"]:
+            return _first_frame_intrinsics(root, name)
+    return None
 
 
 def dataset_calibrations(root: str | Path) -> dict[str, dict[str, Any]]:
@@ -312,12 +358,9 @@ def dataset_calibrations(root: str | Path) -> dict[str, dict[str, Any]]:
         if INFO_KEY in feature_info:
             found[key] = normalize_calibration(feature_info[INFO_KEY], key=key)
             continue
-        cam = key.rsplit(".", 1)[-1]
-        for name in (INTRINSICS_PREFIX + cam, INTRINSICS_PREFIX + cam.removesuffix("_depth")):
-            if name in info["features"]:
-                K = _first_frame_intrinsics(root, name)
-                found[key] = normalize_calibration({"K": K.tolist()}, key=key)
-                break
+        K = _per_frame_intrinsics(root, info, key)
+        if K is not None:
+            found[key] = normalize_calibration({"K": K.tolist()}, key=key)
     return found
 
 
@@ -348,7 +391,7 @@ def camera_spec_from_calibration(
     }
 
 
-def points_step_config_from_info(root: str | Path, *, num_points: int) -> dict[str, Any] | None:
+def points_step_config_from_info(root: str | Path, *, num_points: int | None = None) -> dict[str, Any] | None:
     """The ``curveflow_depth_to_points`` config of a dataset recorded with LeRobot's tools, or None when
     none of its depth features has camera parameters. Every depth feature must have them (else an error
     naming the ones without and the command to give them); the cameras' workspaces must agree."""
@@ -363,7 +406,9 @@ def points_step_config_from_info(root: str | Path, *, num_points: int) -> dict[s
             f"{root}: depth features {missing} have no camera parameters (the others do: {sorted(calibs)}); "
             f"give them with `curveflow-camera --root {root} --key {missing[0]} ...`"
         )
-    workspaces = {tuple(json.dumps(c[n]) for n in _WORKSPACE_NAMES) for c in calibs.values()}
+    workspaces = {
+        tuple(json.dumps(c.get(n)) for n in (*_WORKSPACE_NAMES, "num_points")) for c in calibs.values()
+    }
     if len(workspaces) > 1:
         raise ValueError(
             f"{root}: the cameras' crop_min / crop_max / plane_z differ; give all cameras the same"
@@ -385,7 +430,7 @@ def points_step_config_from_info(root: str | Path, *, num_points: int) -> dict[s
         "crop_min": first["crop_min"],
         "crop_max": first["crop_max"],
         "plane_z": first["plane_z"],
-        "num_points": int(num_points),
+        "num_points": int(num_points or first.get("num_points") or DEFAULT_NUM_POINTS),
     }
 
 
@@ -401,7 +446,7 @@ def _summary(root: Path, *, num_points: int = 512) -> str:
         frame = "camera (no extrinsic)" if np.allclose(c["extrinsic"], np.eye(4)) else "base"
         lines.append(
             f"  {c['key']}: {c['width']}x{c['height']}, fx {c['fx']:.2f} fy {c['fy']:.2f} cx {c['cx']:.2f} "
-            f"cy {c['cy']:.2f}, stride {c['stride']}, depth unit {c['depth_scale']} m, valid "
+            f"cy {c['cy']:.2f}, stride {c.get('stride', 1)}, depth unit {c['depth_scale']} m, valid "
             f"({c['min_depth'] * 1e3:.2f}, {c['max_depth'] * 1e3:.0f}) mm, points in the {frame} frame"
         )
     lines.append(f"  crop {step.crop_min} .. {step.crop_max}, plane_z {step.plane_z}")
@@ -462,6 +507,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--stride", type=int, help="back-project every stride-th pixel and row (default 1)")
     p.add_argument("--min-depth", type=float, help="nearest valid depth, metres (default: the video's clamp)")
     p.add_argument("--max-depth", type=float, help="farthest valid depth, metres")
+    p.add_argument(
+        "--num-points", type=int, help="points per cloud the dataset's clouds are sampled to (512)"
+    )
     p.add_argument("--show", action="store_true", help="print what is stored and exit")
     args = p.parse_args(argv)
     root = args.root
@@ -474,8 +522,27 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(
             f"{root}: the dataset has no depth feature (info.is_depth_map); features: {sorted(info['features'])}"
         )
+    from .processor import DATASET_POINTCLOUD_META
+
+    if (root / DATASET_POINTCLOUD_META).is_file():
+        raise SystemExit(
+            f"curveflow-camera: {root} was written by this package's collectors, whose camera step in "
+            f"'{DATASET_POINTCLOUD_META}' is read first; edit or delete that file instead"
+        )
     loaded = load_calibration(args.calibration) if args.calibration else {}
-    per_key = loaded if loaded and all(k in info["features"] for k in loaded) else None
+    per_key = None
+    if loaded and all(
+        isinstance(v, dict) for v in loaded.values()
+    ):  # {depth key or camera name: calibration}
+        per_key = {}
+        for name, calib in loaded.items():
+            full = name if name in info["features"] else f"observation.images.{name}"
+            full = full if full in keys else f"{full}_depth"
+            if full not in keys:
+                raise SystemExit(
+                    f"curveflow-camera: '{name}' in {args.calibration} is no depth feature of {root} ({keys})"
+                )
+            per_key[full] = calib
     if args.key is None:
         if per_key is not None:
             targets = list(per_key)
@@ -485,6 +552,10 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"{root}: several depth features {keys}: pass --key")
     else:
         targets = [args.key]
+        if per_key is not None and args.key not in per_key:
+            raise SystemExit(
+                f"curveflow-camera: {args.calibration} has no entry for '{args.key}' ({sorted(per_key)})"
+            )
     flags = {
         "fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy,
         "K": None if args.K is None else np.reshape(args.K, (3, 3)).tolist(),
@@ -492,12 +563,18 @@ def main(argv: list[str] | None = None) -> None:
         "xyz": args.xyz, "quaternion_xyzw": args.quaternion_xyzw,
         "crop_min": args.crop_min, "crop_max": args.crop_max, "plane_z": args.plane_z,
         "depth_unit": args.depth_unit, "stride": args.stride, "min_depth": args.min_depth,
-        "max_depth": args.max_depth,
+        "max_depth": args.max_depth, "num_points": args.num_points,
     }  # fmt: skip
     given = {k: v for k, v in flags.items() if v is not None}
+    if ("xyz" in given) != ("quaternion_xyzw" in given):
+        raise SystemExit("curveflow-camera: --xyz and --quaternion-xyzw go together (or give --extrinsic)")
     for key in targets:
         # What is stored stays unless replaced: the file's entries, then the flags, each replacing its rivals.
+        # A dataset with per-frame intrinsics (observation.intrinsics.<cam>) starts from them.
         calib = dict((info["features"].get(key, {}).get("info") or {}).get(INFO_KEY) or {})
+        if not calib:
+            K = _per_frame_intrinsics(root, info, key)
+            calib = {} if K is None else {"K": K.tolist()}
         for layer in (dict(per_key[key]) if per_key is not None else loaded, given):
             if "K" in layer:
                 calib = {k: v for k, v in calib.items() if k not in _INTRINSIC_NAMES}

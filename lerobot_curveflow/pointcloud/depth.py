@@ -89,7 +89,12 @@ class CameraSpec:
             )
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The spec as a dict; ``stride`` only when it is not 1, so that files written for full-resolution
+        cameras stay readable by versions without it."""
+        d = asdict(self)
+        if d["stride"] == 1:
+            d.pop("stride")
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CameraSpec:
@@ -128,22 +133,32 @@ def _unit_message(camera: CameraSpec, median_stored: float) -> str:
 
 
 def _positive_median(depth: torch.Tensor) -> torch.Tensor:
-    """(B,) median of the non-zero finite pixels of depth (B, H, W) (an even subsample; NaN when none)."""
+    """(B,) median of the non-zero finite pixels of depth (B, H, W) below the image's maximum (an even
+    subsample; NaN when none). The maximum is left out: a simulator's far plane or a decoder's far clamp is
+    one value that can cover most of an image (MuJoCo's background: 112-139 m here)."""
     flat = depth.reshape(depth.shape[0], -1)
     step = max(1, flat.shape[1] // _UNIT_CHECK_PIXELS)
     flat = flat[:, ::step].to(torch.float64)
-    flat = torch.where(
-        torch.isfinite(flat) & (flat > 0), flat, torch.full((), float("nan"), dtype=flat.dtype)
-    )
+    ok = torch.isfinite(flat) & (flat > 0)
+    top = torch.where(ok, flat, torch.zeros((), dtype=flat.dtype)).amax(dim=1, keepdim=True)
+    below = ok & (flat < top)
+    ok = torch.where(below.any(dim=1, keepdim=True), below, ok)  # an image of one value keeps it
+    flat = torch.where(ok, flat, torch.full((), float("nan"), dtype=flat.dtype))
     return torch.nanmedian(flat, dim=1).values
 
 
-def depth_unit_mismatch(depth: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
-    """(B,) bool: which depth images (B, H, W) in stored units cannot be in the camera's unit: the median of
-    their non-zero pixels is nearer than 5 mm or farther than 100 m once scaled. An image of holes only is
-    never a mismatch."""
+def depth_unit_check(depth: torch.Tensor, camera: CameraSpec) -> tuple[torch.Tensor, torch.Tensor]:
+    """((B,) wrong, (B,) judged) for depth images (B, H, W) in stored units: ``wrong`` where an image cannot
+    be in the camera's unit (the median of its non-zero pixels below the maximum is nearer than 5 mm or
+    farther than 100 m once scaled), ``judged`` where there was a pixel to judge (not holes only)."""
     median = _positive_median(depth) * camera.depth_scale
-    return ~torch.isnan(median) & ((median < UNIT_MIN_MEDIAN_M) | (median > UNIT_MAX_MEDIAN_M))
+    judged = ~torch.isnan(median)
+    return judged & ((median < UNIT_MIN_MEDIAN_M) | (median > UNIT_MAX_MEDIAN_M)), judged
+
+
+def depth_unit_mismatch(depth: torch.Tensor, camera: CameraSpec) -> torch.Tensor:
+    """(B,) bool: which depth images (B, H, W) cannot be in the camera's unit (``depth_unit_check``)."""
+    return depth_unit_check(depth, camera)[0]
 
 
 def _check_depth(

@@ -13,6 +13,7 @@ step from a `LeRobotDatasetMetadata`, so camera parameters travel with the datas
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +27,10 @@ from lerobot.processor.pipeline import ObservationProcessorStep, ProcessorStepRe
 from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.validation import check_finite
 
-from .depth import CameraSpec, backproject, backproject_valid, crop_mask
+from .depth import CameraSpec, backproject, backproject_valid, crop_mask, depth_unit_check
 from .sampling import sample_fixed, sample_fixed_ragged
+
+logger = logging.getLogger(__name__)
 
 
 class EmptyViewError(RuntimeError):
@@ -39,7 +42,6 @@ POINTS_EMPTY_KEY = "observation.points_empty"
 ON_EMPTY = ("mark", "error")
 DATASET_POINTCLOUD_META = "meta/curveflow_pointcloud.json"
 STEP_NAME = "curveflow_depth_to_points"
-DEFAULT_NUM_POINTS = 512  # the policy's default N, for datasets that store none
 
 
 @ProcessorStepRegistry.register(name=STEP_NAME)
@@ -82,7 +84,8 @@ class DepthToPointsStep(ObservationProcessorStep):
             raise ValueError(f"{STEP_NAME}: num_points must be positive, got {self.num_points}")
         if self.on_empty not in ON_EMPTY:
             raise ValueError(f"{STEP_NAME}: on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
-        self._units_confirmed = False  # a frame has passed the depth-unit check (see `_fuse_and_sample`)
+        self._warned_padding = False
+        self._units_confirmed: set[str] = set()  # cameras with a live frame past the unit check
         self.reset()
         for name in ("crop_min", "crop_max"):
             box = getattr(self, name)
@@ -120,6 +123,7 @@ class DepthToPointsStep(ObservationProcessorStep):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         lead: tuple[int, ...] | None = None
         device: torch.device | None = None
+        passed: list[str] = []  # cameras whose live frame passed the unit check
         all_pts, all_index = (
             [],
             [],
@@ -145,8 +149,13 @@ class DepthToPointsStep(ObservationProcessorStep):
             elif d.device != device:
                 raise ValueError(f"'{spec.key}': depth is on {d.device}, other cameras' on {device}")
             d = d.reshape(-1, spec.height, spec.width)
-            # Live frames after one that passed the unit check: a frame that fails it is a bad frame (holes).
-            units = "holes" if allow_empty and self._units_confirmed else "error"
+            # Live frames of a camera after one of its frames passed the unit check (holes only do not count):
+            # a frame that fails it is a bad frame (holes). Before that, and in training, it raises.
+            units = "holes" if allow_empty and spec.key in self._units_confirmed else "error"
+            if allow_empty:
+                wrong, judged = depth_unit_check(torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), spec)
+                if bool((judged & ~wrong).any()):
+                    passed.append(spec.key)
             if device.type == "cpu":  # only the valid pixels, cropped as they are computed
                 pts, index = backproject_valid(
                     depth=d,
@@ -165,7 +174,7 @@ class DepthToPointsStep(ObservationProcessorStep):
                 index = index & keep
             all_pts.append(pts)
             all_index.append(index)
-        self._units_confirmed = True
+        self._units_confirmed.update(passed)
         key = ",".join(self.camera_keys)
         num_clouds = math.prod(lead)
         if device.type == "cpu":
@@ -260,6 +269,17 @@ class DepthToPointsStep(ObservationProcessorStep):
         if pts.shape[-2] == self.num_points:
             return observation
         lead, n = tuple(pts.shape[:-2]), pts.shape[-2]
+        if n < self.num_points and not self._warned_padding:
+            self._warned_padding = True
+            logger.warning(
+                "curveflow: '%s' clouds have %d points, fewer than num_points=%d: they are padded by repeating "
+                "points. With the fast reader, its cached clouds have the dataset's N: store the policy's "
+                "with `curveflow-camera --num-points %d` (or collect at that N).",
+                self.points_key,
+                n,
+                self.num_points,
+                self.num_points,
+            )
         flat = pts.reshape(-1, n, 3)
         check_finite(pts, self.points_key)
         valid = torch.ones(flat.shape[:2], dtype=torch.bool)
@@ -312,7 +332,7 @@ def depth_to_points_step_from_dataset_meta(
     From `meta/curveflow_pointcloud.json` (this package's collectors) or, without it, from the camera
     parameters in `meta/info.json` (`curveflow-camera`, or LeRobot's per-frame intrinsics feature; see
     `calibration.py`). Returns None when the dataset has neither (e.g. it stores points directly).
-    `num_points` overrides the stored N (the policy's choice wins; info.json stores none: default 512).
+    `num_points` overrides the stored N (the policy's choice wins; without one in info.json: 512).
     """
     root = Path(meta) if isinstance(meta, (str, Path)) else Path(getattr(meta, "root", ""))
     path = root / DATASET_POINTCLOUD_META
@@ -321,9 +341,7 @@ def depth_to_points_step_from_dataset_meta(
             return None
         from .calibration import points_step_config_from_info
 
-        config = points_step_config_from_info(
-            root, num_points=DEFAULT_NUM_POINTS if num_points is None else int(num_points)
-        )
+        config = points_step_config_from_info(root, num_points=num_points)
         return None if config is None else DepthToPointsStep(**config)
     payload = json.loads(path.read_text())
     if payload.get("step") != STEP_NAME or "config" not in payload:

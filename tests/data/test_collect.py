@@ -311,8 +311,9 @@ def test_collection_refuses_a_frame_with_no_point_naming_the_camera(tmp_path, mo
 
 def test_camera_and_layouts_survive_lerobots_delete_episodes(tmp_path, make_tiny_dataset):
     """LeRobot's delete_episodes drops meta/curveflow_pointcloud.json; the copy in meta/info.json stays, and
-    gives the same step (but its N) and the same layouts."""
+    gives the same step and the same layouts."""
     from lerobot.datasets.dataset_tools import delete_episodes
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_curveflow.data.layouts import dataset_layouts
     from lerobot_curveflow.pointcloud.processor import (
@@ -320,15 +321,13 @@ def test_camera_and_layouts_survive_lerobots_delete_episodes(tmp_path, make_tiny
         depth_to_points_step_from_dataset_meta,
     )
 
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     made = make_tiny_dataset(tmp_path / "src", episodes=2, max_steps=6, num_points=64, image_size=64)
     src = LeRobotDataset(made.repo_id, root=made.root)  # as a user opens it
     out = delete_episodes(src, [0], output_dir=tmp_path / "kept", repo_id="local/kept")
     assert not (out.root / DATASET_POINTCLOUD_META).exists()
     before = depth_to_points_step_from_dataset_meta(src.root).get_config()
-    after = depth_to_points_step_from_dataset_meta(out.root, num_points=64).get_config()
-    assert after == before
+    after = depth_to_points_step_from_dataset_meta(out.root).get_config()
+    assert after == before and after["num_points"] == 64  # the dataset's N too
     assert (
         dataset_layouts(out.root) == dataset_layouts(src.root) and dataset_layouts(out.root)["state_layout"]
     )

@@ -191,3 +191,79 @@ def test_stride_back_projects_the_strided_pixels_exactly(recorded_depth):
     assert torch.equal(pts, full[valid])
     with pytest.raises(ValueError, match="stride"):
         CameraSpec(**{**_spec(1e-3).to_dict(), "stride": 0})
+
+
+def test_the_unit_check_is_passed_only_by_a_live_frame_with_depth(recorded_depth):
+    """Neither a frame of holes only nor a training sample lets a later wrong-unit live frame through."""
+    good = torch.from_numpy(recorded_depth(0)).permute(2, 0, 1)[None].float()
+    step = DepthToPointsStep(cameras=[_spec(1e-3).to_dict()], num_points=16)
+    step.points_and_empty({KEY: torch.zeros_like(good)})  # a covered camera first
+    with pytest.raises(DepthUnitError):
+        step.points_and_empty({KEY: good * 1e-3})
+    step = DepthToPointsStep(cameras=[_spec(1e-3).to_dict()], num_points=16)
+    step.points_from_depth({KEY: good})  # collection / training
+    with pytest.raises(DepthUnitError):
+        step.points_and_empty({KEY: good * 1e-3})
+
+
+def test_a_far_plane_over_most_of_the_image_is_not_a_unit_error():
+    """MuJoCo renders the background at its far plane (112-139 m here): one value, left out of the median."""
+    depth = torch.full((1, 48, 64), 138.7)
+    depth[:, 40:] = 1.2  # the table in the bottom eighth
+    backproject_valid(depth=depth, camera=_spec(1.0))
+    with pytest.raises(DepthUnitError):
+        backproject_valid(depth=depth * 1e3, camera=_spec(1.0))  # the same scene in millimetres
+
+
+def test_an_extrinsic_rounded_to_a_few_decimals_is_made_a_rotation():
+    s = np.sqrt(0.5)
+    T = [[round(s, 3), -round(s, 3), 0, 0.4], [round(s, 3), round(s, 3), 0, 0], [0, 0, 1, 0.6], [0, 0, 0, 1]]
+    R = np.asarray(normalize_calibration({"K": np.eye(3).tolist(), "extrinsic": T})["extrinsic"])[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(R, np.asarray(T)[:3, :3], atol=1e-3)
+    for bad, words in [(np.diag([1, 1, 2, 1]), "not a rotation"), (np.diag([1, 1, -1, 1]), "not a rotation")]:
+        with pytest.raises(ValueError, match=words):
+            normalize_calibration({"K": np.eye(3).tolist(), "extrinsic": bad.tolist()})
+    T[3] = [0, 0, 1, 1]
+    with pytest.raises(ValueError, match="last row"):
+        normalize_calibration({"K": np.eye(3).tolist(), "extrinsic": T})
+
+
+def test_the_fused_crop_equals_the_dense_path_with_a_stride(recorded_depth):
+    from lerobot_curveflow.pointcloud.depth import crop_mask
+
+    d = torch.from_numpy(recorded_depth(7)[..., 0].astype(np.float32))[None].repeat(2, 1, 1)
+    ext = np.eye(4)
+    ext[:3, :3], ext[:3, 3] = np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 1.0]
+    spec = CameraSpec(**{**_spec(1e-3).to_dict(), "extrinsic": ext.tolist(), "stride": 3})
+    box = {"box_min": [-0.3, -0.2, 0.05], "box_max": [0.3, 0.2, 0.2], "plane_z": 0.02}
+    dense, valid = backproject(depth=d, camera=spec)
+    keep = valid & crop_mask(points=dense, **box)
+    fused, image = backproject_valid(depth=d, camera=spec, **box)
+    assert len(fused) > 0 and torch.equal(fused, dense[keep])
+    assert torch.equal(image, torch.nonzero(keep, as_tuple=True)[0])
+
+
+def test_the_clamp_in_lerobots_default_millimetres_is_a_hole():
+    from lerobot.datasets.depth_utils import dequantize_depth
+
+    lo, hi = clamp_depth_range({"video.pix_fmt": "gray12le", "video.use_log": True})
+    mm = np.asarray(dequantize_depth(np.array([[0, 1, 4094, 4095]], dtype=np.uint16), output_unit="mm"))
+    mm = mm.astype(np.float64).ravel() * 1e-3
+    assert mm[0] <= lo < mm[1] and mm[2] < hi <= mm[3]
+
+
+def test_cli_starts_from_per_frame_intrinsics_and_leaves_collector_datasets_alone(
+    tmp_path, make_recorded_dataset, make_tiny_dataset
+):
+    root = tmp_path / "with_k"
+    make_recorded_dataset(root, episodes=1, frames=3, intrinsics_feature=True)
+    main(["--root", str(root), "--xyz", "0", "0", "1", "--quaternion-xyzw", "1", "0", "0", "0"])
+    calib = dataset_calibrations(root)[KEY]
+    assert calib["fx"] == 60.0 and calib["extrinsic"][2][3] == 1.0
+    with pytest.raises(SystemExit, match="go together"):
+        main(["--root", str(root), "--xyz", "0", "0", "1"])
+    own = tmp_path / "own"
+    make_tiny_dataset(own, episodes=1, max_steps=3, num_points=32, image_size=32)
+    with pytest.raises(SystemExit, match="collectors"):
+        main(["--root", str(own), "--plane-z", "0.1"])

@@ -72,7 +72,12 @@ def test_without_the_preset_the_errors_name_the_flags(recorded, tmp_path, make_r
 
 def test_joint_space_preset():
     cfg = CurveFlowConfig(joint_space=True)
-    assert cfg.use_canonical is False and cfg.canonical_origin == "base"
+    assert cfg.use_canonical is False and cfg.canonical_origin == "base" and cfg.hold_action == "pose"
+    assert (
+        CurveFlowConfig(joint_space=True, hold_action="zero").hold_action == "zero"
+    )  # an explicit choice stays
+    with pytest.raises(ValueError, match="does not combine"):
+        CurveFlowConfig(joint_space=True, canonical_origin="centroid")
 
 
 @pytest.fixture(scope="module")
