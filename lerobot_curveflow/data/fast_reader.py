@@ -19,8 +19,8 @@ back-projects and farthest-point-samples every frame again, at every training st
 
 Datasets with no image or video key at all (state-only, e.g. what a state-based reference policy trains on)
 get the same in-memory path without clouds, so that a reference reads its demos as fast as CurveFlow reads
-its own. Other datasets (RGB images or videos without this package's depth meta, depth in parquet, this
-package's ``points``/``depth`` layouts) get LeRobot's ``get_item`` unchanged, and nothing of them is
+its own. Other datasets (RGB images or videos only, depth videos without camera parameters, depth in
+parquet, this package's ``points``/``depth`` layouts) get LeRobot's ``get_item`` unchanged, and nothing of them is
 cached. Image and video columns are never read into memory. The files stay plain LeRobot v3 datasets.
 
 It is off by default (it replaces a LeRobot method at run time). Turn it on for the LeRobot CLIs with
