@@ -10,7 +10,7 @@ else. Its camera (intrinsics, pose, workspace) is then given by ``curveflow-came
 calibration file written next to the copy, which is what a user with their own robot does. The copy has no
 layouts (a user's dataset has none): training it with the main job's command gives them as flags,
 
-    uv run python examples/main_job.py --keep --output outputs/lerobot_push \
+    uv run python examples/main_job.py --keep --output outputs/lerobot_push -- \\
         --policy.state_layout=[position:3,position:3,scalar:2] --policy.action_layout=[vector:3,scalar:1]
 
 next to ``examples/main_job.py --keep --output outputs/own_push`` on the source, which measures whether a
