@@ -393,11 +393,13 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
 
 # ---------- the table ----------
 def _label(policy: str, variant: str) -> str:
-    return (
-        "CurveFlow" + (f" ({variant} frame)" if variant != "-" else "")
-        if policy == "curveflow"
-        else {"diffusion": "LeRobot diffusion (state + object poses)"}.get(policy, policy)
-    )
+    """A column's name: the policy, CurveFlow's frame, and a run's ``--tag`` (e.g. a sweep's learning rate)."""
+    base, _, tag = variant.partition("+")
+    if policy == "curveflow":
+        name = "CurveFlow" + (f" ({base} frame)" if base != "-" else "")
+    else:
+        name = {"diffusion": "LeRobot diffusion (state + object poses)"}.get(policy, policy)
+    return f"{name}, {tag}" if tag else name
 
 
 def _grouped(table: dict) -> dict[tuple[str, str], dict[str, list[dict]]]:
