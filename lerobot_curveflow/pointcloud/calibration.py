@@ -411,7 +411,7 @@ def points_step_config_from_info(root: str | Path, *, num_points: int | None = N
     }
     if len(workspaces) > 1:
         raise ValueError(
-            f"{root}: the cameras' crop_min / crop_max / plane_z differ; give all cameras the same"
+            f"{root}: the cameras' crop_min / crop_max / plane_z / num_points differ; give all cameras the same"
         )
     first = next(iter(calibs.values()))
     no_extrinsic = [k for k, c in calibs.items() if c["extrinsic"] is None]
