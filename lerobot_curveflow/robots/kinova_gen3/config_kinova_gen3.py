@@ -20,6 +20,7 @@ from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
 BACKENDS = ("twin", "kortex")
+TWIN_TRACKING = ("twist", "exact")
 # The real arm stops by itself within this many milliseconds of the last command it received, whatever
 # happens to the sending process (twist lifetime, Kortex connection inactivity timeout: see the config).
 MAX_UNATTENDED_MOTION_MS = 200
@@ -203,6 +204,11 @@ class KinovaGen3Config(RobotConfig):
     twin_realtime: bool = True
     twin_seed: int = 0
     twin_timestep: float = 0.002
+    # How the twin's tool follows a pose target: "twist" (each period it moves by the twist the Kortex
+    # backend would send, servo_gain * the error from the measured pose, saturated at the speed limits:
+    # the real arm's lag, ~v / servo_gain behind a moving target) or "exact" (straight to the target at
+    # the speed limits, no lag).
+    twin_tracking: str = "twist"
 
     camera: KinovaGen3CameraConfig = field(default_factory=KinovaGen3CameraConfig)
     # A failed camera read once the camera has delivered a frame: "blank" (rollout: a frame without a view,
@@ -212,6 +218,8 @@ class KinovaGen3Config(RobotConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.twin_tracking not in TWIN_TRACKING:
+            raise ValueError(f"twin_tracking={self.twin_tracking!r}: expected one of {TWIN_TRACKING}")
         if self.backend not in BACKENDS:
             raise ValueError(f"kinova_gen3 backend must be one of {BACKENDS}, got '{self.backend}'")
         if self.fps <= 0:

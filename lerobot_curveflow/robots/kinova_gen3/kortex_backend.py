@@ -41,7 +41,7 @@ import numpy as np
 
 from .backend import ArmBackend, ArmConnectionError, ArmFaultError, ArmState
 from .config_kinova_gen3 import KinovaGen3Config
-from .safety import _log_so3
+from .safety import cartesian_servo_twist
 
 KORTEX_INSTALL_HINT = (
     "The kinova_gen3 'kortex' backend needs Kinova's kortex_api, which is not on PyPI. Download the "
@@ -89,27 +89,6 @@ def euler_xyz_deg_to_matrix(theta_x: float, theta_y: float, theta_z: float) -> n
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     return rz @ ry @ rx
-
-
-def cartesian_servo_twist(
-    *,
-    position: np.ndarray,
-    rotation: np.ndarray,
-    target_position: np.ndarray,
-    target_rotation: np.ndarray,
-    gain: float,
-    max_speed: float,
-    max_angular_speed: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Base-frame twist (linear m/s (3,), angular rad/s (3,)) = gain * pose error, saturated."""
-    v = gain * (np.asarray(target_position) - np.asarray(position))
-    w = gain * _log_so3(np.asarray(target_rotation) @ np.asarray(rotation).T)
-    nv, nw = float(np.linalg.norm(v)), float(np.linalg.norm(w))
-    if nv > max_speed:
-        v *= max_speed / nv
-    if nw > max_angular_speed:
-        w *= max_angular_speed / nw
-    return v, w
 
 
 class KortexBackend(ArmBackend):

@@ -83,6 +83,27 @@ def _log_so3(rot: np.ndarray) -> np.ndarray:
     return w / (2.0 * math.sin(angle)) * angle
 
 
+def cartesian_servo_twist(
+    *,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    target_position: np.ndarray,
+    target_rotation: np.ndarray,
+    gain: float,
+    max_speed: float,
+    max_angular_speed: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame twist (linear m/s (3,), angular rad/s (3,)) = gain * pose error, saturated."""
+    v = gain * (np.asarray(target_position) - np.asarray(position))
+    w = gain * _log_so3(np.asarray(target_rotation) @ np.asarray(rotation).T)
+    nv, nw = float(np.linalg.norm(v)), float(np.linalg.norm(w))
+    if nv > max_speed:
+        v *= max_speed / nv
+    if nw > max_angular_speed:
+        w *= max_angular_speed / nw
+    return v, w
+
+
 def tilt_angle(rot: np.ndarray) -> float:
     """Angle (radians) between the tool approach axis R[:, 2] and straight down (-z of the base)."""
     return float(math.acos(min(1.0, max(-1.0, float(np.dot(rot[:, 2], DOWN))))))

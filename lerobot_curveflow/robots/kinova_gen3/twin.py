@@ -1,8 +1,10 @@
 """MuJoCo twin of the Kinova Gen3 behind the same backend interface as the real arm.
 
-Motion model (mirrors an arm server that executes end-effector targets): every control period the
-servo setpoint moves towards the latest safe target at most ``max_speed * dt`` (and the angular
-limit), inverse kinematics (mink, differential IK with joint limits) turns that setpoint into joint
+Motion model: every control period the servo setpoint moves by the twist the Kortex backend sends for
+the latest safe target (``servo_gain`` times the pose error from the measured pose, saturated at the speed
+limits; ``twin_tracking="twist"``, the default, so that twin demonstrations have the real arm's lag) or
+straight towards the target by at most ``max_speed * dt`` (and the angular limit; ``"exact"``); inverse
+kinematics (mink, differential IK with joint limits) turns that setpoint into joint
 targets, and joint position actuators track them over the physics substeps (bodies gravity-compensated).
 ``stop()`` freezes the setpoint at the measured pose; ``halt()`` (the supervisor's stop, from its own
 thread) holds the setpoint at once and freezes it at the measured pose at the start of the next period.
@@ -22,7 +24,7 @@ import numpy as np
 
 from .backend import ArmConnectionError, ArmFaultError, ArmState, SimulatedArmBackend
 from .config_kinova_gen3 import KinovaGen3Config
-from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step
+from .safety import axis_angle_matrix, cartesian_servo_twist, limit_position_step, limit_rotation_step
 from .task import SortLayout, part_in_bin, sample_layout
 from .twin_model import (
     FINGER_JOINTS,
@@ -278,12 +280,30 @@ class KinovaTwin(SimulatedArmBackend):
             self.stop()
         q_prev = self._q_set.copy()
         if not self.stopped:
-            self._servo_pos, _ = limit_position_step(
-                self._target_pos, self._servo_pos, max_step=self._max_speed * self.period_s
-            )
-            self._servo_rot, _ = limit_rotation_step(
-                self._target_rot, self._servo_rot, max_angle=self._max_ang * self.period_s
-            )
+            if self.config.twin_tracking == "twist":
+                # The Kortex backend's twist (from the measured pose), integrated over one period into the
+                # setpoint, as the arm's own controller integrates a twist command.
+                pos, rot = self.measured_pose()
+                v, w = cartesian_servo_twist(
+                    position=pos,
+                    rotation=rot,
+                    target_position=self._target_pos,
+                    target_rotation=self._target_rot,
+                    gain=self.config.servo_gain,
+                    max_speed=self._max_speed,
+                    max_angular_speed=self._max_ang,
+                )
+                self._servo_pos = self._servo_pos + v * self.period_s
+                angle = float(np.linalg.norm(w)) * self.period_s
+                if angle > 0.0:
+                    self._servo_rot = axis_angle_matrix(w, angle) @ self._servo_rot
+            else:
+                self._servo_pos, _ = limit_position_step(
+                    self._target_pos, self._servo_pos, max_step=self._max_speed * self.period_s
+                )
+                self._servo_rot, _ = limit_rotation_step(
+                    self._target_rot, self._servo_rot, max_angle=self._max_ang * self.period_s
+                )
             # Re-orthonormalise against drift of repeated products.
             u, _, vt = np.linalg.svd(self._servo_rot)
             self._servo_rot = u @ vt

@@ -80,6 +80,8 @@ def test_bad_settings_raise():
             KinovaGen3Config(connection_timeout_ms=bad)
     with pytest.raises(ValueError, match="safety_event_log_size"):
         KinovaGen3Config(safety_event_log_size=0)
+    with pytest.raises(ValueError, match="twin_tracking"):
+        KinovaGen3Config(twin_tracking="ideal")
     cfg = KinovaGen3Config()
     cfg.camera.camera_to_base = [1.0] * 16
     with pytest.raises(ValueError, match="not a proper rotation"):

@@ -4,6 +4,8 @@ import numpy as np
 import torch
 
 from lerobot_curveflow.pointcloud.depth import CameraSpec, backproject
+from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3Config
+from lerobot_curveflow.robots.kinova_gen3.twin import KinovaTwin
 from lerobot_curveflow.robots.kinova_gen3.twin_model import PART_HALF
 
 
@@ -76,3 +78,37 @@ def test_stepping_is_declared_on_the_simulated_backend_interface(robot):
     t0 = robot.backend.sim_time
     robot.advance_twin(3)
     assert robot.backend.sim_time == pytest.approx(t0 + 3 * robot.backend.period_s)
+
+
+def _ramp_lag(
+    tracking: str, *, speed: float = 0.15, periods: int = 60
+) -> tuple[float, float, KinovaGen3Config]:
+    """Steady distance (m) from a target moving at ``speed`` to the measured tool (after each period), and the
+    distance left 40 periods after the target stops."""
+    cfg = KinovaGen3Config(backend="twin", twin_realtime=False, twin_tracking=tracking)
+    twin = KinovaTwin(cfg)
+    twin.connect()
+    p0, r0 = twin.measured_pose()
+    lags = []
+    for k in range(periods):
+        target = p0 + np.array([0.0, speed * cfg.period_s * (k + 1), 0.0])
+        twin.command_pose(position=target, rotation=r0, gripper=1.0, max_speed=0.25, max_angular_speed=1.5)
+        twin.step_period()
+        lags.append(np.linalg.norm(target - twin.measured_pose()[0]))
+    twin.advance(40)
+    left = float(np.linalg.norm(target - twin.measured_pose()[0]))
+    twin.close()
+    return float(np.mean(lags[periods // 2 :])), left, cfg
+
+
+def test_twin_lags_like_the_kortex_twist_servo():
+    """Default tracking: each period the tool moves by the Kortex backend's twist (gain * error from the
+    measured pose) times the period, so behind a ramp it settles where gain * error = speed, sampled once per
+    period: error (speed / gain) when the twist is computed, one period's travel less just after it."""
+    speed = 0.15
+    lag, left, cfg = _ramp_lag("twist", speed=speed)
+    expected = speed / cfg.servo_gain - speed * cfg.period_s  # 3.75 cm - 0.75 cm at gain 4/s, 20 Hz
+    assert abs(lag - expected) < 0.003, (lag, expected)
+    assert left < 1e-3  # no steady offset once the target stops
+    exact_lag, exact_left, _ = _ramp_lag("exact", speed=speed)
+    assert exact_lag < 0.01 and exact_left < 1e-3  # the lag-free model, for comparison
