@@ -40,8 +40,9 @@ class ArmBackend(abc.ABC):
     def read_state(self) -> ArmState: ...
 
     @abc.abstractmethod
-    def read_camera(self) -> tuple[np.ndarray, np.ndarray]:
-        """RGB uint8 (H, W, 3) and depth uint16 (H, W, 1) in ``depth_scale`` units (0 = invalid)."""
+    def read_camera(self, *, rgb: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+        """RGB uint8 (H, W, 3) (None when ``rgb`` is False: not read or rendered) and depth uint16 (H, W, 1)
+        in ``depth_scale`` units (0 = invalid)."""
 
     @abc.abstractmethod
     def command_pose(

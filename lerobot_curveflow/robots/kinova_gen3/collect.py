@@ -142,6 +142,7 @@ def collect(
     if config.backend != "twin" or config.twin_realtime:
         raise ValueError("the collector needs backend='twin' with twin_realtime=False")
     config.camera_failure = "error"  # a demo frame must be a real view
+    config.camera.use_rgb = config.camera.use_rgb or rgb  # the twin renders colour only when it is stored
     cam = config.camera
     depth_key = f"observation.images.{cam.name}_depth"
     spec = cam.depth_to_points_spec()

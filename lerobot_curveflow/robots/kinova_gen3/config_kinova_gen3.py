@@ -60,6 +60,8 @@ class KinovaGen3CameraConfig:
     ``twin_fovy_deg`` / ``twin_position`` / ``twin_target`` (the twin renders exactly that camera); the
     kortex backend requires them (from the RealSense factory intrinsics and your hand-eye calibration).
     ``realsense`` configures LeRobot's ``intelrealsense`` camera for the real robot (``use_depth`` on).
+    ``use_rgb``: also read (and, in the twin, render) the colour image, as the observation ``name``; off by
+    default because the policy reads only depth and a twin RGB render costs about twice the depth one.
     """
 
     name: str = "front"
@@ -79,6 +81,7 @@ class KinovaGen3CameraConfig:
     twin_position: list[float] = field(default_factory=lambda: [1.25, 0.0, 0.85])
     twin_target: list[float] = field(default_factory=lambda: [0.5, 0.0, 0.0])
     realsense: CameraConfig | None = None
+    use_rgb: bool = False
 
     def fill_twin_defaults(self) -> None:
         """Set unset intrinsics/extrinsic to the values the twin renders with."""

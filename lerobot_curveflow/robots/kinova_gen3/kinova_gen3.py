@@ -119,7 +119,8 @@ class KinovaGen3(Robot):
     def observation_features(self) -> dict[str, type | tuple]:
         cam = self.config.camera
         feats: dict[str, type | tuple] = dict.fromkeys(STATE_KEYS, float)
-        feats[cam.name] = (cam.height, cam.width, 3)
+        if cam.use_rgb:
+            feats[cam.name] = (cam.height, cam.width, 3)
         feats[f"{cam.name}_depth"] = (cam.height, cam.width, 1)
         return feats
 
@@ -336,12 +337,13 @@ class KinovaGen3(Robot):
         for k, v in zip(JOINT_KEYS, state.joints):
             obs[k] = float(v)
         cam = self.config.camera
-        obs[cam.name] = rgb
+        if cam.use_rgb:
+            obs[cam.name] = rgb
         obs[f"{cam.name}_depth"] = depth
         return obs
 
-    def _read_camera(self, backend: ArmBackend) -> tuple[np.ndarray, np.ndarray]:
-        """RGB and depth; with ``camera_failure="blank"`` a failed read (timeout, dropped frame) after the
+    def _read_camera(self, backend: ArmBackend) -> tuple[np.ndarray | None, np.ndarray]:
+        """RGB (None unless ``camera.use_rgb``) and depth; with ``camera_failure="blank"`` a failed read (timeout, dropped frame) after the
         camera has delivered a frame gives a blank frame instead.
 
         A blank frame has no valid depth, so the policy's preprocessor marks it and the policy holds (and
@@ -349,7 +351,7 @@ class KinovaGen3(Robot):
         frame since connect() (misconfigured, no renderer) and ``camera_failure="error"`` stay fatal.
         """
         try:
-            rgb, depth = backend.read_camera()
+            rgb, depth = backend.read_camera(rgb=self.config.camera.use_rgb)
         except KinovaGen3Error:
             raise
         except Exception as e:  # the camera, not the arm
@@ -361,7 +363,7 @@ class KinovaGen3(Robot):
                 logger.warning("kinova_gen3: camera read failed (%s: %s): blank frame", type(e).__name__, e)
             self._camera_ok = False
             return (
-                np.zeros((cam.height, cam.width, 3), dtype=np.uint8),
+                np.zeros((cam.height, cam.width, 3), dtype=np.uint8) if cam.use_rgb else None,
                 np.zeros((cam.height, cam.width, 1), dtype=np.uint16),
             )
         if not self._camera_ok:

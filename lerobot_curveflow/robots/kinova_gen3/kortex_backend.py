@@ -147,6 +147,11 @@ class KortexBackend(ArmBackend):
         rs = cam.realsense
         if not getattr(rs, "use_depth", False):
             raise ArmConnectionError("kinova_gen3: the RealSense camera needs use_depth=true")
+        if cam.use_rgb and not getattr(rs, "use_rgb", True):
+            raise ArmConnectionError(
+                "kinova_gen3: --robot.camera.use_rgb=true needs the RealSense colour stream "
+                "(--robot.camera.realsense.use_rgb=true)"
+            )
         if (rs.width, rs.height) != (cam.width, cam.height):
             raise ArmConnectionError(
                 f"kinova_gen3: realsense stream {rs.width}x{rs.height} != camera.width/height "
@@ -194,12 +199,12 @@ class KortexBackend(ArmBackend):
             gripper=float(1.0 - closed),
         )
 
-    def read_camera(self) -> tuple[np.ndarray, np.ndarray]:
-        rgb = self.camera.async_read()
+    def read_camera(self, *, rgb: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+        image = self.camera.async_read() if rgb else None
         depth = self.camera.async_read_depth()
         if depth.ndim == 2:
             depth = depth[..., None]
-        return rgb, depth.astype(np.uint16)
+        return image, depth.astype(np.uint16)
 
     # --- motion ---
     def command_pose(

@@ -190,14 +190,16 @@ class KinovaTwin(SimulatedArmBackend):
         opening = float(np.sum(self.data.qpos[self._fadr]) / (2 * FINGER_TRAVEL))
         return ArmState(joints=self.data.qpos[self._qadr].copy(), position=pos, rotation=rot, gripper=opening)
 
-    def read_camera(self) -> tuple[np.ndarray, np.ndarray]:
+    def read_camera(self, *, rgb: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
         self._check()
         cam = self.config.camera
         if self.renderer is None:
             self.renderer = mujoco.Renderer(self.model, cam.height, cam.width)
         r = self.renderer
-        r.update_scene(self.data, camera=cam.name)
-        rgb = r.render().copy()
+        image = None
+        if rgb:
+            r.update_scene(self.data, camera=cam.name)
+            image = r.render().copy()
         r.enable_depth_rendering()
         r.update_scene(self.data, camera=cam.name)
         depth_m = r.render().copy()
@@ -206,8 +208,9 @@ class KinovaTwin(SimulatedArmBackend):
         depth = np.round(depth_m / cam.depth_scale)
         depth = np.clip(depth, 0, np.iinfo(np.uint16).max).astype(np.uint16)[..., None]
         if self.camera_blind:  # covered lens: black image, no valid depth pixel
-            rgb, depth = np.zeros_like(rgb), np.zeros_like(depth)
-        return rgb, depth
+            image = None if image is None else np.zeros_like(image)
+            depth = np.zeros_like(depth)
+        return image, depth
 
     def command_pose(
         self,

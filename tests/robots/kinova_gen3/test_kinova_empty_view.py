@@ -139,7 +139,7 @@ def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch):
     torch.manual_seed(0)
     robot = make_twin_robot()
 
-    def timeout():
+    def timeout(**_):
         raise TimeoutError("RealSense frame did not arrive")
 
     working = robot.backend.read_camera

@@ -10,6 +10,7 @@ import pytest
 
 from lerobot_curveflow.robots.kinova_gen3 import ACTION_KEYS, STATE_KEYS
 from lerobot_curveflow.robots.kinova_gen3.backend import ArmConnectionError, ArmFaultError, KinovaGen3Error
+from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3Config
 from lerobot_curveflow.robots.kinova_gen3.kinova_gen3 import SUPERVISOR_THREAD_NAME
 from lerobot_curveflow.robots.kinova_gen3.safety import (
     UnsafeActionError,
@@ -46,24 +47,32 @@ def rot_of(obs):
     return rotation_from_6d(np.array([obs[f"ee.r6_{i}.pos"] for i in range(6)]))
 
 
-def test_observation_and_action_features(robot):
+def test_observation_and_action_features(robot, make_twin_robot):
     obs = robot.get_observation()
     feats = robot.observation_features
     assert list(obs) == list(feats)
     cam = robot.config.camera
-    assert feats[cam.name] == (cam.height, cam.width, 3)
+    assert cam.name not in feats and not cam.use_rgb  # depth only unless RGB is asked for
     assert feats[f"{cam.name}_depth"] == (cam.height, cam.width, 1)
     scalars = [k for k, v in feats.items() if v is float]
     assert scalars == list(STATE_KEYS) and len(scalars) == 17
     assert all(k.endswith(".pos") for k in scalars)  # lerobot-rollout keeps only *.pos / *.vel scalars
     assert all(isinstance(obs[k], float) for k in scalars)
-    assert obs[cam.name].dtype == np.uint8 and obs[cam.name].shape == feats[cam.name]
     assert (
         obs[f"{cam.name}_depth"].dtype == np.uint16
         and obs[f"{cam.name}_depth"].shape == feats[f"{cam.name}_depth"]
     )
     assert list(robot.action_features) == list(ACTION_KEYS) and len(ACTION_KEYS) == 10
     np.testing.assert_allclose(rot_of(obs).T @ rot_of(obs), np.eye(3), atol=1e-9)
+    config = KinovaGen3Config(twin_realtime=False, calibration_dir=robot.config.calibration_dir)
+    config.camera.use_rgb = True
+    colour = make_twin_robot(camera=config.camera)
+    obs = colour.get_observation()
+    assert list(obs) == list(colour.observation_features)
+    assert colour.observation_features[cam.name] == (cam.height, cam.width, 3)
+    assert obs[cam.name].dtype == np.uint8 and obs[cam.name].shape == (cam.height, cam.width, 3)
+    assert obs[cam.name].std() > 0  # a rendered image, not a blank one
+    np.testing.assert_array_equal(obs[f"{cam.name}_depth"], robot.get_observation()[f"{cam.name}_depth"])
 
 
 def test_pose_target_reached_within_tolerance(robot):

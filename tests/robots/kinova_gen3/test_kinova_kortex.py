@@ -485,13 +485,17 @@ class GatedCamera:
         self.gate.set()
         self.blocked = threading.Event()
 
-    def async_read(self):
+    def _wait(self):
         if not self.gate.is_set():
             self.blocked.set()
             self.gate.wait(10.0)
+
+    def async_read(self):
+        self._wait()
         return np.zeros((48, 64, 3), dtype=np.uint8)
 
     def async_read_depth(self):
+        self._wait()
         return np.full((48, 64), 500, dtype=np.uint16)
 
     def disconnect(self):
