@@ -27,6 +27,11 @@ This package's collectors write the same entries (and the state and action layou
 ``"curveflow.layout"`` in those features' ``info``) besides their ``meta/curveflow_pointcloud.json``, so
 that their datasets keep their camera and layouts through LeRobot's tools, which drop that file.
 
+A robot that knows its camera writes a *robot file*, ``{"cameras": {depth key: calibration}, "layouts":
+{"observation.state": [...], "action": [...]}}`` (the Kinova Gen3 of this package writes one next to its
+LeRobot calibration on every ``connect()``, so also during ``lerobot-record``); ``curveflow-camera
+--calibration <that file>`` stores both, so such a recording trains with no flag.
+
 A dataset without such an entry but with LeRobot's per-frame intrinsics feature ``observation.intrinsics.<cam>``
 (float32 (3, 3), the convention of LeRobot's DP3 work) gets its intrinsics from the first frame, and its
 points in the camera frame.
@@ -238,6 +243,25 @@ def write_dataset_camera(*, root: str | Path, key: str, calibration: dict[str, A
     feature["info"] = {**(feature.get("info") or {}), INFO_KEY: stored}
     _write_info(path, info)
     return stored
+
+
+def write_dataset_layouts(*, root: str | Path, layouts: dict[str, list[str]]) -> None:
+    """Store state / action layouts (``{"observation.state": [...], "action": [...]}``) in those features'
+    ``info["curveflow.layout"]``; each must describe the feature's size (an error names the mismatch)."""
+    from lerobot_curveflow.geometry.layout import parse_layout
+
+    path = _info_path(root)
+    info = json.loads(path.read_text())
+    for key, layout in layouts.items():
+        if key not in ("observation.state", "action"):
+            raise ValueError(f"layouts: '{key}' is neither observation.state nor action")
+        if key not in info["features"]:
+            raise KeyError(f"{root}: no feature '{key}' for its layout {layout}")
+        size = int(np.prod(info["features"][key]["shape"]))
+        parse_layout([str(e) for e in layout], size=size, name=f"{key} layout")
+        feature = info["features"][key]
+        feature["info"] = {**(feature.get("info") or {}), LAYOUT_INFO_KEY: [str(e) for e in layout]}
+    _write_info(path, info)
 
 
 def write_collector_info(
@@ -485,7 +509,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--root", required=True, type=Path, help="the dataset root (the folder holding meta/)")
     p.add_argument("--key", help="the depth feature (default: the dataset's only one)")
-    p.add_argument("--calibration", type=Path, help="JSON file: one calibration, or {depth key: calibration}")
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        help="JSON file: one calibration, {depth key: calibration}, or a robot file "
+        '({"cameras": {depth key: calibration}, "layouts": {...}}, as the kinova_gen3 robot writes one)',
+    )
     p.add_argument("--fx", type=float)
     p.add_argument("--fy", type=float)
     p.add_argument("--cx", type=float)
@@ -530,6 +559,15 @@ def main(argv: list[str] | None = None) -> None:
             f"'{DATASET_POINTCLOUD_META}' is read first; edit or delete that file instead"
         )
     loaded = load_calibration(args.calibration) if args.calibration else {}
+    layouts = None
+    if isinstance(loaded, dict) and "cameras" in loaded:  # a robot file: {"cameras": ..., "layouts": ...}
+        unknown = sorted(set(loaded) - {"cameras", "layouts"})
+        if unknown:
+            raise SystemExit(
+                f"curveflow-camera: {args.calibration}: unknown entries {unknown} of a robot file"
+            )
+        layouts = loaded.get("layouts")
+        loaded = loaded["cameras"]
     per_key = None
     if loaded and all(
         isinstance(v, dict) for v in loaded.values()
@@ -589,4 +627,9 @@ def main(argv: list[str] | None = None) -> None:
             write_dataset_camera(root=root, key=key, calibration=calib)
         except (ValueError, KeyError) as e:
             raise SystemExit(f"curveflow-camera: {e}") from None
+    if layouts:
+        try:
+            write_dataset_layouts(root=root, layouts=layouts)
+        except (ValueError, KeyError) as e:
+            raise SystemExit(f"curveflow-camera: {args.calibration}: {e}") from None
     print(_summary(root))

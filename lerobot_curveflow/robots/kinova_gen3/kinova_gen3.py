@@ -25,12 +25,14 @@ itself when this process dies or freezes (kortex_backend.py: twist duration, con
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
 import time
 from collections import deque
 from functools import cached_property
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,7 +41,16 @@ from lerobot.robots.robot import Robot
 from .backend import ArmBackend, ArmConnectionError, ArmFaultError, KinovaGen3Error, SimulatedArmBackend
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import UnsafeActionError, Watchdog, make_safe, rotation_from_6d, rotation_to_6d
-from .schema import ACTION_KEYS, EE_POSITION_KEYS, EE_ROTATION_KEYS, GRIPPER_KEY, JOINT_KEYS, STATE_KEYS
+from .schema import (
+    ACTION_KEYS,
+    ACTION_LAYOUT,
+    EE_POSITION_KEYS,
+    EE_ROTATION_KEYS,
+    GRIPPER_KEY,
+    JOINT_KEYS,
+    STATE_KEYS,
+    STATE_LAYOUT,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -176,6 +187,7 @@ class KinovaGen3(Robot):
                 self._clock = lambda: twin.sim_time  # the synchronous twin's clock is simulated time
         self._start_supervisor()
         logger.info("%s connected (backend=%s)", self, self.config.backend)
+        self.write_camera_file()
 
     def disconnect(self) -> None:
         """Stop the arm, then close the session. Safe to call after a fault or a lost connection."""
@@ -472,6 +484,60 @@ class KinovaGen3(Robot):
                     )
                 twin.step_period()
             self.poll()
+
+    @property
+    def camera_file(self) -> Path:
+        """Where ``connect()`` writes this robot's camera and layouts (``dataset_calibration``): next to the
+        LeRobot calibration of ``--robot.id``, ``<calibration_dir>/<id>.curveflow_camera.json``."""
+        return self.calibration_dir / f"{self.id or self.name}.curveflow_camera.json"
+
+    def dataset_calibration(self) -> dict[str, Any]:
+        """This robot's camera (intrinsics, camera-to-base pose, the workspace crop of its collector, the unit
+        of its uint16 depth) and its state / action layouts, as a ``curveflow-camera`` robot file."""
+        from lerobot_curveflow.pointcloud.calibration import normalize_calibration
+
+        from .collect import CROP_MAX, CROP_MIN, PLANE_Z
+
+        spec = self.config.camera.depth_to_points_spec()
+        unit = {1e-3: "mm", 1.0: "m"}.get(float(spec["depth_scale"]))
+        if unit is None:
+            raise KinovaGen3Error(
+                f"camera.depth_scale={spec['depth_scale']}: a LeRobot dataset stores uint16 depth in mm (0.001) "
+                "or m (1.0)"
+            )
+        calib = {
+            **{n: spec[n] for n in ("fx", "fy", "cx", "cy", "extrinsic", "min_depth", "max_depth")},
+            "crop_min": list(CROP_MIN),
+            "crop_max": list(CROP_MAX),
+            "plane_z": PLANE_Z,
+            "depth_unit": unit,
+        }
+        return {
+            "cameras": {spec["key"]: normalize_calibration(calib, key=spec["key"])},
+            "layouts": {"observation.state": list(STATE_LAYOUT), "action": list(ACTION_LAYOUT)},
+        }
+
+    def write_camera_file(self) -> Path | None:
+        """Write ``dataset_calibration()`` to ``camera_file``, so that a ``lerobot-record`` dataset of this
+        robot gets its camera and layouts with ``curveflow-camera --root <dataset> --calibration <file>``.
+        A camera not fully configured yet (no intrinsics) writes nothing."""
+        try:
+            content = self.dataset_calibration()
+        except (ValueError, KinovaGen3Error) as e:
+            logger.warning("kinova_gen3: no camera file written (%s)", e)
+            return None
+        path = self.camera_file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(content, indent=2) + "\n")
+        tmp.replace(path)
+        logger.info(
+            "kinova_gen3: camera and layouts in %s; a dataset recorded with lerobot-record gets them with "
+            "`curveflow-camera --root <dataset root> --calibration %s`",
+            path,
+            path,
+        )
+        return path
 
     def depth_to_points_camera_spec(self) -> dict[str, Any]:
         """This robot's camera as a ``curveflow_depth_to_points`` camera spec (see the config)."""

@@ -1,0 +1,98 @@
+"""The Kinova writes its camera and layouts on connect(); a dataset recorded the way lerobot-record records
+one from this robot gets them with one curveflow-camera command and then needs no flag."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_curveflow.data.layouts import dataset_layouts
+from lerobot_curveflow.pointcloud.calibration import main as curveflow_camera
+from lerobot_curveflow.pointcloud.calibration import points_step_config_from_info
+from lerobot_curveflow.pointcloud.depth import CameraSpec, backproject
+from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
+
+
+def _record(robot, root, *, frames: int = 4):
+    """A dataset written like lerobot-record writes one: features from the robot's own feature dicts through
+    LeRobot's hw_to_dataset_features, LeRobot's default depth video, no file of this package."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
+
+    features = {
+        **hw_to_dataset_features(robot.action_features, "action"),
+        **hw_to_dataset_features(robot.observation_features, "observation"),
+    }
+    ds = LeRobotDataset.create(
+        repo_id="local/kinova_recorded",
+        fps=robot.config.fps,
+        features=features,
+        root=root,
+        robot_type=robot.name,
+    )
+    first = None
+    for _ in range(frames):
+        obs = robot.get_observation()
+        first = obs if first is None else first
+        action = {k: obs[k] for k in ACTION_KEYS}
+        ds.add_frame(
+            {
+                **build_dataset_frame(ds.features, obs, prefix="observation"),
+                **build_dataset_frame(ds.features, action, prefix="action"),
+                "task": "put the red part in the blue bin",
+            }
+        )
+    ds.save_episode()
+    ds.finalize()
+    return first
+
+
+def test_connect_writes_the_camera_file(robot):
+    path = robot.camera_file
+    assert path.parent == robot.calibration_dir and path.is_file()
+    content = json.loads(path.read_text())
+    assert content == json.loads(json.dumps(robot.dataset_calibration()))
+    spec = robot.depth_to_points_camera_spec()
+    ((key, calib),) = content["cameras"].items()
+    assert key == spec["key"] == "observation.images.front_depth"
+    assert [calib[n] for n in ("fx", "fy", "cx", "cy")] == [spec[n] for n in ("fx", "fy", "cx", "cy")]
+    np.testing.assert_allclose(calib["extrinsic"], spec["extrinsic"], atol=1e-12)
+    assert calib["depth_unit"] == "mm"  # camera.depth_scale 0.001: uint16 millimetres, as LeRobot stores them
+    assert content["layouts"] == {"observation.state": list(STATE_LAYOUT), "action": list(ACTION_LAYOUT)}
+
+
+def test_recorded_dataset_gets_the_robots_camera_and_layouts(robot, tmp_path):
+    root = tmp_path / "recorded"
+    obs = _record(robot, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["names"] == list(STATE_KEYS)
+    assert points_step_config_from_info(root) is None  # nothing yet: lerobot-record wrote no camera
+    assert dataset_layouts(root) == {"state_layout": None, "action_layout": None}
+
+    curveflow_camera(["--root", str(root), "--calibration", str(robot.camera_file)])
+
+    assert dataset_layouts(root) == {"state_layout": list(STATE_LAYOUT), "action_layout": list(ACTION_LAYOUT)}
+    step = points_step_config_from_info(root)
+    (cam,) = step["cameras"]
+    live = robot.depth_to_points_camera_spec()
+    for n in ("key", "height", "width", "fx", "fy", "cx", "cy"):
+        assert cam[n] == live[n], n
+    np.testing.assert_allclose(cam["extrinsic"], live["extrinsic"], atol=1e-12)
+    # The robot's own live frame back-projects to the same points through the dataset's camera.
+    depth = torch.from_numpy(obs["front_depth"][..., 0].astype(np.int32))[None]
+    a, va = backproject(depth=depth, camera=CameraSpec(**{**live, "min_depth": cam["min_depth"]}))
+    b, vb = backproject(depth=depth, camera=CameraSpec.from_dict(cam))
+    assert torch.equal(va, vb) and va.sum() > 100
+    torch.testing.assert_close(a[va], b[vb], atol=1e-6, rtol=0)
+
+
+def test_layouts_that_do_not_fit_the_dataset_are_refused(robot, tmp_path):
+    root = tmp_path / "recorded"
+    _record(robot, root, frames=2)
+    bad = json.loads(robot.camera_file.read_text())
+    bad["layouts"]["action"] = ["position:3", "scalar:1"]
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))
+    with pytest.raises(SystemExit, match="action layout.*adds up to 4 != 10"):
+        curveflow_camera(["--root", str(root), "--calibration", str(path)])
