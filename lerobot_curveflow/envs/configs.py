@@ -1,10 +1,12 @@
-"""`--env.type=curveflow_fetch` and `--env.type=curveflow_metaworld`: the point-cloud envs as LeRobot EnvConfigs.
+"""`--env.type=curveflow_fetch`, `curveflow_metaworld` and `curveflow_kinova`: the envs as LeRobot EnvConfigs.
 
 The envs output `agent_pos` -> `observation.state` (Fetch (8,), Meta-World (9,)), `points` ->
 `observation.points` (N, 3) and `environment_state` -> `observation.environment_state` (privileged object
 poses: Fetch (6,) where there is a block, Meta-World (17,))
 directly (computed with the same DepthToPointsStep code the policy preprocessor runs on depth datasets);
-the preprocessor's `curveflow_depth_to_points` step passes points through unchanged.
+the preprocessor's `curveflow_depth_to_points` step passes points through unchanged. The Kinova env outputs
+the robot's depth image instead (`images.front_depth` -> `observation.images.front_depth`, millimetres),
+which the checkpoint's own preprocessor turns into points, as on the robot.
 """
 
 from __future__ import annotations
@@ -157,6 +159,73 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         return _vector_envs(METAWORLD_ENV_TYPE, self.make_env, n_envs, use_async_envs)
+
+
+KINOVA_ENV_TYPE = "curveflow_kinova"
+
+
+@EnvConfig.register_subclass(KINOVA_ENV_TYPE)
+@dataclass
+class CurveFlowKinovaEnvConfig(EnvConfig):
+    """The Kinova Gen3 twin's task through the robot adapter (see envs/kinova.py): ``lerobot-eval
+    --env.type=curveflow_kinova --env.task=sort`` prints the success over its seeds.
+
+    ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
+    collector's dataset gives them; ``observation.environment_state`` (7,) is privileged (part position and
+    yaw, bin position), for state-based reference policies only.
+    """
+
+    task: str | None = "sort"
+    fps: int = 20
+    episode_length: int = 300
+    settle_periods: int = 10
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+        from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+
+        from .kinova import ENV_STATE_DIM, KINOVA_TASKS
+
+        if self.task not in KINOVA_TASKS:
+            raise ValueError(f"--env.task must be one of {list(KINOVA_TASKS)}, got '{self.task}'")
+        if self.episode_length < 1:
+            raise ValueError(f"--env.episode_length must be >= 1, got {self.episode_length}")
+        cam = KinovaGen3Config().camera
+        depth = f"images.{cam.name}_depth"
+        self.features = {
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
+            depth: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,)),
+        }
+        self.features_map = {
+            "action": "action",
+            "agent_pos": "observation.state",
+            depth: f"observation.{depth}",
+            "environment_state": "observation.environment_state",
+        }
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "task": self.task,
+            "settle_periods": self.settle_periods,
+            "render_mode": self.render_mode,
+            "max_episode_steps": self.episode_length,
+        }
+
+    def make_env(self) -> gym.Env:
+        from .kinova import make_kinova_env
+
+        return make_kinova_env(**self.gym_kwargs)
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        return _vector_envs(KINOVA_ENV_TYPE, self.make_env, n_envs, use_async_envs)
 
 
 def _vector_envs(

@@ -1,10 +1,12 @@
-"""The whole Kinova pipeline in simulation through LeRobot's CLIs: collect -> lerobot-train -> lerobot-rollout.
+"""The whole Kinova pipeline in simulation through LeRobot's CLIs: collect -> lerobot-train -> lerobot-rollout,
+and lerobot-eval on ``--env.type=curveflow_kinova``.
 
 Slow (about 3 minutes on 2 CPU cores): a 2-episode dataset, 2 training steps of a reduced CurveFlow
 (random-ish weights are enough for the plumbing), then ``lerobot-rollout --robot.type=kinova_gen3``
 drives the real-time twin for 4 seconds.
 """
 
+import json
 import os
 import re
 import subprocess
@@ -89,3 +91,22 @@ def test_collect_train_rollout_on_the_twin(tmp_path):
     m = re.search(r"disconnected \(arm stopped\): (\d+) commands sent", text)
     assert m is not None, text[-3000:]
     assert int(m.group(1)) >= 3  # a few policy actions reached the robot (CPU inference is slow)
+    # The same checkpoint through lerobot-eval on the twin's task as a gym env.
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=curveflow_kinova",
+            "--env.task=sort",
+            "--env.episode_length=12",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=1",
+            "--seed=100",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        tmp_path / "eval.log",
+    )
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    successes = [s for task in info["per_task"] for s in task["metrics"]["successes"]]
+    assert len(successes) == 2  # an untrained policy: the count, not the rate

@@ -1,0 +1,165 @@
+"""``--env.type=curveflow_kinova``: the Kinova Gen3 twin and its task as a gym env, for ``lerobot-eval``.
+
+The env drives the robot adapter that ``lerobot-rollout`` drives (``KinovaGen3`` on the synchronous twin:
+one 50 ms control period per step, the safety layer and the watchdog on every action) and observes what the
+robot gives, in the form LeRobot's dataset reader gives the recorded frames:
+
+- ``agent_pos`` (17,) -> ``observation.state`` (the robot's ``STATE_KEYS``);
+- ``images.<cam>_depth`` (1, H, W) float32 millimetres -> ``observation.images.<cam>_depth`` (a checkpoint
+  trained on the collector's or a ``lerobot-record`` dataset turns it into points in its own preprocessor);
+- ``environment_state`` (7,): the part's position, its yaw and the bin's position, privileged, for
+  state-based reference policies only.
+
+Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``). Success: the twin's task test
+(``info["is_success"]``), which ends the episode. ``reset(seed=s)`` lays the scene out as the collector's
+seed ``s`` does, so evaluation seeds that were not collected are held-out layouts.
+
+Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
+which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
+view, on which the policy holds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+KINOVA_TASKS = ("sort",)
+MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz: the expert needs 6-9 s
+ENV_STATE_DIM = 7
+
+
+class KinovaTwinEnv(gym.Env):
+    """The Kinova twin's task through the robot adapter (module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        *,
+        task: str = "sort",
+        render_mode: str | None = "rgb_array",
+        settle_periods: int = 10,
+        robot_config: Any = None,
+    ):
+        from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
+        from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+
+        if task not in KINOVA_TASKS:
+            raise ValueError(f"--env.task must be one of {list(KINOVA_TASKS)}, got '{task}'")
+        self.task = task
+        self.render_mode = render_mode
+        self.settle_periods = int(settle_periods)
+        config = robot_config or KinovaGen3Config(
+            twin_realtime=False, calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib"
+        )
+        if config.backend != "twin" or config.twin_realtime:
+            raise ValueError("KinovaTwinEnv needs the twin backend with twin_realtime=False")
+        self.robot = KinovaGen3(config)
+        self.robot.connect()
+        self.twin = self.robot.backend
+        cam = config.camera
+        self._state_keys = tuple(STATE_KEYS)
+        self._action_keys = tuple(ACTION_KEYS)
+        self.depth_obs_key = f"images.{cam.name}_depth"
+        self._depth_raw_key = f"{cam.name}_depth"
+        self._depth_to_mm = float(cam.depth_scale) * 1000.0
+        self.observation_space = gym.spaces.Dict(
+            {
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(STATE_KEYS),), np.float32),
+                self.depth_obs_key: gym.spaces.Box(0.0, np.inf, (1, cam.height, cam.width), np.float32),
+                "environment_state": gym.spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM,), np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Box(-np.inf, np.inf, (len(ACTION_KEYS),), np.float32)
+        self.rejected_actions = 0
+        self._episode_rejected = 0
+        self._last_depth: np.ndarray | None = None
+
+    # --- observation ---
+    def _observe(self) -> dict[str, np.ndarray]:
+        obs = self.robot.get_observation()
+        depth = np.asarray(obs[self._depth_raw_key], dtype=np.float32)[..., 0] * self._depth_to_mm  # (H, W)
+        self._last_depth = depth
+        return {
+            "agent_pos": np.array([obs[k] for k in self._state_keys], dtype=np.float32),
+            self.depth_obs_key: depth[None],
+            "environment_state": self.privileged_state(),
+        }
+
+    def privileged_state(self) -> np.ndarray:
+        """(7,): part position (3,), part yaw (rad), bin position (3,): the simulator's, not the camera's."""
+        pos, rot = self.twin.part_pose()
+        yaw = math.atan2(rot[1, 0], rot[0, 0])
+        return np.array([*pos, yaw, *self.twin.bin_position()], dtype=np.float32)
+
+    def _info(self, *, success: bool) -> dict[str, Any]:
+        return {
+            "is_success": bool(success),
+            "rejected_actions": self._episode_rejected,
+            "camera_failures": self.robot.camera_failures,
+        }
+
+    # --- gym API ---
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.twin.reset(seed=seed)
+        self._episode_rejected = 0
+        return self._observe(), self._info(success=False)
+
+    def step(self, action):
+        from lerobot_curveflow.robots.kinova_gen3.safety import UnsafeActionError
+
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (len(self._action_keys),):
+            raise ValueError(
+                f"KinovaTwinEnv: action of shape {action.shape}, expected ({len(self._action_keys)},) "
+                f"({list(self._action_keys)})"
+            )
+        try:
+            self.robot.send_action(dict(zip(self._action_keys, action.tolist())))
+        except UnsafeActionError as e:  # the robot holds the arm; this period passes without a command
+            self.rejected_actions += 1
+            self._episode_rejected += 1
+            if self._episode_rejected == 1:
+                logger.warning("curveflow_kinova: action refused (%s); the arm holds", e)
+            self.robot.advance_twin(1)
+        success = self.twin.is_success()
+        if success and self.settle_periods:  # judged again once the part has come to rest
+            self.robot.advance_twin(self.settle_periods)
+            success = self.twin.is_success()
+        obs = self._observe()
+        return obs, float(success), bool(success), False, self._info(success=success)
+
+    def render(self) -> np.ndarray | None:
+        """The last depth frame as a grey image (H, W, 3) uint8 (near = light), for lerobot-eval's videos."""
+        if self.render_mode != "rgb_array" or self._last_depth is None:
+            return None
+        depth = self._last_depth
+        valid = depth > 0
+        if not valid.any():
+            return np.zeros((*depth.shape, 3), dtype=np.uint8)
+        near, far = float(depth[valid].min()), float(depth[valid].max())
+        grey = np.where(valid, 255.0 * (far - depth) / max(far - near, 1e-6), 0.0)
+        return np.repeat(grey.astype(np.uint8)[..., None], 3, axis=-1)
+
+    def close(self):
+        if self.robot.is_connected:
+            self.robot.disconnect()
+        if self.rejected_actions:
+            logger.warning(
+                "curveflow_kinova: %d action(s) refused over the env's life", self.rejected_actions
+            )
+
+
+def make_kinova_env(*, max_episode_steps: int = MAX_EPISODE_STEPS, **kwargs) -> gym.Env:
+    """One ``TimeLimit``-wrapped ``KinovaTwinEnv``."""
+    return gym.wrappers.TimeLimit(KinovaTwinEnv(**kwargs), max_episode_steps=max_episode_steps)

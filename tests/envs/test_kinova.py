@@ -1,0 +1,105 @@
+"""`--env.type=curveflow_kinova`: the twin's task as a gym env (seeding, success, bad actions, LeRobot's keys)."""
+
+import numpy as np
+import pytest
+
+from lerobot_curveflow.envs.configs import CurveFlowKinovaEnvConfig
+from lerobot_curveflow.envs.kinova import KinovaTwinEnv
+from lerobot_curveflow.robots.kinova_gen3.expert import SortExpert
+from lerobot_curveflow.robots.kinova_gen3.safety import rotation_from_6d, rotation_to_6d
+from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+
+
+@pytest.fixture
+def env():
+    e = CurveFlowKinovaEnvConfig().make_env()
+    yield e
+    e.close()
+
+
+def _hold(obs) -> np.ndarray:
+    return obs["agent_pos"][: len(ACTION_KEYS)].copy()  # the state starts with the action's pose + gripper
+
+
+def test_spaces_and_keys_are_the_collectors_dataset_features(env):
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and info["is_success"] is False
+    assert obs["agent_pos"].shape == (len(STATE_KEYS),)
+    assert obs["images.front_depth"].shape == (1, 120, 160)
+    assert 400 < np.median(obs["images.front_depth"][obs["images.front_depth"] > 0]) < 3000  # millimetres
+    cfg = CurveFlowKinovaEnvConfig()
+    assert cfg.features_map["images.front_depth"] == "observation.images.front_depth"
+    assert cfg.features_map["agent_pos"] == "observation.state"
+    from lerobot.envs.utils import preprocess_observation
+
+    batch = preprocess_observation({k: v[None] for k, v in obs.items()})  # what lerobot-eval does
+    assert set(batch) == {
+        "observation.state",
+        "observation.images.front_depth",
+        "observation.environment_state",
+    }
+    assert tuple(batch["observation.images.front_depth"].shape) == (1, 1, 120, 160)
+    with pytest.raises(ValueError, match="--env.task"):
+        CurveFlowKinovaEnvConfig(task="stack")
+
+
+def test_seeds_give_reproducible_layouts(env):
+    a, _ = env.reset(seed=5)
+    b, _ = env.reset(seed=6)
+    c, _ = env.reset(seed=5)
+    np.testing.assert_array_equal(a["environment_state"], c["environment_state"])
+    np.testing.assert_array_equal(a["images.front_depth"], c["images.front_depth"])
+    assert np.abs(a["environment_state"] - b["environment_state"]).max() > 1e-3
+
+
+def test_the_expert_solves_a_layout_through_the_env(env):
+    obs, _ = env.reset(seed=1)
+    expert = SortExpert(period_s=env.unwrapped.robot.config.period_s)
+    twin = env.unwrapped.twin
+    for _ in range(300):
+        s = obs["agent_pos"]
+        part_pos, part_rot = twin.part_pose()
+        pos, rot, grip = expert(
+            ee_position=s[:3].astype(np.float64),
+            ee_rotation=rotation_from_6d(s[3:9].astype(np.float64)),
+            part_position=part_pos,
+            part_rotation=part_rot,
+            bin_position=twin.bin_position(),
+        )
+        obs, reward, terminated, truncated, info = env.step(np.array([*pos, *rotation_to_6d(rot), grip]))
+        if terminated or truncated:
+            break
+    assert terminated and not truncated and info["is_success"] and reward == 1.0
+
+
+def test_bad_actions_hold_the_arm_and_are_counted(env):
+    obs, _ = env.reset(seed=2)
+    hold = _hold(obs)
+    bad = hold.copy()
+    bad[0] = np.nan
+    obs, _, terminated, truncated, info = env.step(bad)
+    assert info["rejected_actions"] == 1 and not terminated and not truncated
+    np.testing.assert_allclose(obs["agent_pos"][:3], hold[:3], atol=2e-3)  # held where it was
+    degenerate = hold.copy()
+    degenerate[3:9] = 0.0  # no rotation in a zero 6-D vector
+    _, _, _, _, info = env.step(degenerate)
+    assert info["rejected_actions"] == 2
+    with pytest.raises(ValueError, match=r"action of shape \(4,\)"):
+        env.step(np.zeros(4))
+    env.reset(seed=3)
+    assert env.unwrapped.rejected_actions == 2  # over the env's life; per episode it starts again
+    _, _, _, _, info = env.step(_hold(env.reset(seed=3)[0]))
+    assert info["rejected_actions"] == 0
+
+
+def test_render_is_the_depth_frame(env):
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (120, 160, 3) and img.dtype == np.uint8 and img.std() > 0
+
+
+def test_env_refuses_a_real_time_twin():
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+
+    with pytest.raises(ValueError, match="twin_realtime=False"):
+        KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=True))
