@@ -1,0 +1,263 @@
+"""``curveflow-kinova-trials``: a policy's success over N trials on the twin through LeRobot's robot loop.
+
+Each trial resets the twin to one seed (the collector's layout of that seed: seeds not collected are
+held-out layouts), then runs the loop ``lerobot-rollout`` runs (``KinovaGen3.get_observation`` ->
+LeRobot's ``SyncInferenceEngine``: ``prepare_observation_for_inference`` -> the checkpoint's preprocessor ->
+``select_action`` -> postprocessor -> ``send_action``) at ``--fps`` (20) on the real-time twin, which
+simulates on the wall clock as the arm moves on its own, until the task's success test holds or
+``--max-seconds`` pass. Per step it records the time of each stage: ``observe`` (the camera read, depth
+render included, and the state), ``preprocess`` (the dataset frame, LeRobot's preparation and the
+checkpoint's preprocessor: depth -> points), ``chunk`` (``select_action`` on the steps that sample a new
+chunk; the others pop a queued action), ``postprocess``, ``send`` (safety layer and command) and the whole
+step, and counts the steps that overran the period. ``--no-realtime`` steps the synchronous twin one period
+per step instead (the same success, no timing pressure).
+
+    curveflow-kinova-trials --policy-path outputs/train/checkpoints/last/pretrained_model --trials 20 \\
+        --seed 1000 --output results/kinova_trials.json
+
+A trial that raises (a fault, a stop for lack of view) is a failure with its error kept; the run goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("observe", "preprocess", "chunk", "postprocess", "send", "step")
+
+
+class _Timed:
+    """Wraps a callable and appends each call's seconds to ``times`` (its ``last`` too)."""
+
+    def __init__(self, fn: Callable, times: list[float]):
+        self.fn, self.times, self.last = fn, times, 0.0
+
+    def __call__(self, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.last = time.perf_counter() - t
+            self.times.append(self.last)
+
+    def __getattr__(self, name):  # a processor pipeline's other attributes
+        return getattr(self.fn, name)
+
+
+def summarize_ms(samples: list[float]) -> dict[str, float] | None:
+    """Median, 95th percentile and max of ``samples`` (seconds) in ms; None when there are none."""
+    if not samples:
+        return None
+    ms = np.asarray(samples) * 1000.0
+    return {
+        "median": float(np.median(ms)),
+        "p95": float(np.percentile(ms, 95)),
+        "max": float(ms.max()),
+        "n": len(ms),
+    }
+
+
+def run_trials(
+    *,
+    policy_path: str | Path,
+    trials: int,
+    seed: int = 1000,
+    fps: int = 20,
+    max_seconds: float = 15.0,
+    realtime: bool = True,
+    settle_periods: int = 10,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run ``trials`` trials on seeds ``seed..``; returns the per-trial results and the stage latencies."""
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.rollout.inference.sync import SyncInferenceEngine
+    from lerobot.utils.constants import OBS_STR
+    from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dicts, hw_to_dataset_features
+    from tqdm import tqdm
+
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+
+    from .config_kinova_gen3 import KinovaGen3Config
+    from .kinova_gen3 import KinovaGen3
+    from .schema import ACTION_KEYS
+
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    policy = CurveFlowPolicy.from_pretrained(str(policy_path))
+    policy.config.device = device
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(policy_path),
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    config = KinovaGen3Config(
+        fps=fps,
+        twin_realtime=realtime,
+        calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
+    )
+    robot = KinovaGen3(config)
+    features = combine_feature_dicts(
+        hw_to_dataset_features(robot.action_features, "action"),
+        hw_to_dataset_features(robot.observation_features, OBS_STR),
+    )
+    times: dict[str, list[float]] = {k: [] for k in STAGES}
+    timed_pre = _Timed(pre, times["preprocess"])
+    timed_post = _Timed(post, times["postprocess"])
+    chunk_times: list[float] = []
+    select = policy.select_action
+
+    def select_action(batch):
+        new_chunk = len(policy._queues["action"]) == 0
+        t = time.perf_counter()
+        out = select(batch)
+        if new_chunk:
+            chunk_times.append(time.perf_counter() - t)
+        return out
+
+    policy.select_action = select_action
+    engine = SyncInferenceEngine(
+        policy=policy,
+        preprocessor=timed_pre,
+        postprocessor=timed_post,
+        dataset_features=features,
+        ordered_action_keys=list(ACTION_KEYS),
+        task="",
+        device=device,
+        robot_type=robot.name,
+    )
+    period = 1.0 / fps
+    results, overruns, steps_total = [], 0, 0
+    robot.connect()
+    try:
+        for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
+            s = seed + i
+            twin = robot.backend
+            twin.reset(seed=s)
+            engine.reset()
+            policy.reset()
+            start, steps, success, error = time.perf_counter(), 0, False, None
+            try:
+                while steps * period < max_seconds:
+                    t0 = time.perf_counter()
+                    obs = robot.get_observation()
+                    t1 = time.perf_counter()
+                    frame = build_dataset_frame(features, obs, prefix=OBS_STR)
+                    action = engine.get_action(frame)
+                    t2 = time.perf_counter()
+                    robot.send_action({k: float(action[j]) for j, k in enumerate(ACTION_KEYS)})
+                    t3 = time.perf_counter()
+                    times["observe"].append(t1 - t0)
+                    times["send"].append(t3 - t2)
+                    times["step"].append(t3 - t0)
+                    steps += 1
+                    if t3 - t0 > period:
+                        overruns += 1
+                    if twin.is_success():
+                        if not realtime:
+                            robot.advance_twin(settle_periods)
+                        else:
+                            time.sleep(settle_periods * period)
+                            twin.tick()
+                        success = twin.is_success()
+                        if success:
+                            break
+                    if realtime:
+                        time.sleep(max(0.0, period - (time.perf_counter() - t0)))
+            except Exception as e:  # one bad trial must not end the run
+                error = f"{type(e).__name__}: {e}"
+                logger.warning("trial %d (seed %d) failed with %s", i, s, error)
+                if not robot.is_connected:
+                    robot.connect()
+                else:
+                    robot.backend.stop()
+            steps_total += steps
+            results.append(
+                {
+                    "seed": s,
+                    "success": bool(success),
+                    "steps": steps,
+                    "seconds": time.perf_counter() - start,
+                    "error": error,
+                }
+            )
+    finally:
+        robot.disconnect()
+        policy.select_action = select
+    times["chunk"] = chunk_times
+    n_ok = sum(r["success"] for r in results)
+    return {
+        "policy_path": str(policy_path),
+        "trials": results,
+        "success_rate": n_ok / len(results),
+        "seeds": [seed, seed + trials - 1],
+        "fps": fps,
+        "realtime": realtime,
+        "max_seconds": max_seconds,
+        "latency_ms": {k: summarize_ms(v) for k, v in times.items()},
+        "steps_over_period": overruns,
+        "steps": steps_total,
+        "num_inference_steps": policy.config.num_inference_steps,
+    }
+
+
+def format_report(report: dict[str, Any]) -> str:
+    lines = [
+        f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
+        f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
+        f" at {report['fps']} Hz, NFE {report['num_inference_steps']})",
+        f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
+        "| stage | median ms | p95 ms | max ms | n |",
+        "|---|---|---|---|---|",
+    ]
+    for stage, s in report["latency_ms"].items():
+        if s is not None:
+            lines.append(f"| {stage} | {s['median']:.1f} | {s['p95']:.1f} | {s['max']:.1f} | {s['n']} |")
+    errors = [r for r in report["trials"] if r["error"]]
+    if errors:
+        lines.append(
+            f"{len(errors)} trial(s) ended with an error, e.g. seed {errors[0]['seed']}: {errors[0]['error']}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="curveflow-kinova-trials", description=__doc__.splitlines()[0])
+    p.add_argument("--policy-path", required=True, help="a checkpoint's pretrained_model folder")
+    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1000, help="first layout seed (collectors start at 0)")
+    p.add_argument("--fps", type=int, default=20)
+    p.add_argument("--max-seconds", type=float, default=15.0)
+    p.add_argument("--no-realtime", action="store_true", help="step the synchronous twin instead")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--output", type=Path, help="write the report as JSON here")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    report = run_trials(
+        policy_path=a.policy_path,
+        trials=a.trials,
+        seed=a.seed,
+        fps=a.fps,
+        max_seconds=a.max_seconds,
+        realtime=not a.no_realtime,
+        device=a.device,
+    )
+    print(format_report(report))
+    if a.output:
+        a.output.parent.mkdir(parents=True, exist_ok=True)
+        a.output.write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""``curveflow-kinova-trials``: trials through LeRobot's robot loop on the twin, with per-stage latency."""
+
+import json
+
+import pytest
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
+from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
+from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
+from lerobot_curveflow.robots.kinova_gen3.collect import CROP_MAX, CROP_MIN, PLANE_Z
+from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
+from lerobot_curveflow.robots.kinova_gen3.trials import STAGES, format_report, main, run_trials
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A tiny untrained CurveFlow saved as a checkpoint, its preprocessor built from the robot's camera."""
+    root = tmp_path_factory.mktemp("ckpt")
+    config_robot = KinovaGen3Config(twin_realtime=False, calibration_dir=root / "calib")
+    cam = config_robot.camera
+    depth_key = f"observation.images.{cam.name}_depth"
+    spec = {**KinovaGen3(config_robot).depth_to_points_camera_spec(), "key": depth_key, "depth_scale": 1e-3}
+    step = DepthToPointsStep(
+        cameras=[spec], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), plane_z=PLANE_Z, num_points=64
+    )
+    write_pointcloud_meta(root=root, step=step)
+    config = CurveFlowConfig(
+        device="cpu",
+        input_features={
+            depth_key: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),))},
+        state_layout=list(STATE_LAYOUT),
+        action_layout=list(ACTION_LAYOUT),
+        num_points=64,
+        down_dims=(16, 32),
+        horizon=8,
+        n_action_steps=4,
+        drop_n_last_frames=3,
+        time_embed_dim=16,
+        dp3_channels=(16, 32),
+        dp3_out_channels=16,
+        num_inference_steps=2,
+        use_ema=False,
+    )
+    config._runtime_dataset_meta = root
+    policy = CurveFlowPolicy(config).eval()
+    pre, post = make_curveflow_pre_post_processors(config)
+    out = root / "pretrained_model"
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+def test_synchronous_trials_report_success_and_every_stage(checkpoint):
+    report = run_trials(
+        policy_path=checkpoint, trials=2, seed=1000, realtime=False, max_seconds=1.0, progress=False
+    )
+    assert [t["seed"] for t in report["trials"]] == [1000, 1001]
+    assert all(t["steps"] == 20 and t["error"] is None for t in report["trials"])  # 1 s at 20 Hz each
+    assert report["success_rate"] == 0.0  # untrained: it never puts the part in the bin
+    lat = report["latency_ms"]
+    assert set(lat) == set(STAGES)
+    assert lat["step"]["n"] == lat["observe"]["n"] == lat["send"]["n"] == 40
+    assert lat["preprocess"]["n"] == lat["postprocess"]["n"] == 40
+    assert lat["chunk"]["n"] == 2 * 5  # a new chunk every n_action_steps = 4 steps
+    assert "success 0.0% over 2 trials" in format_report(report)
+
+
+def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
+    out = tmp_path / "trials.json"
+    main(["--policy-path", str(checkpoint), "--trials", "1", "--max-seconds", "0.5", "--output", str(out)])
+    report = json.loads(out.read_text())
+    assert report["realtime"] and len(report["trials"]) == 1
+    assert 1 <= report["trials"][0]["steps"] <= 10  # at most 0.5 s of 50 ms periods
+    assert "| chunk |" in capsys.readouterr().out
