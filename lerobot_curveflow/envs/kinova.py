@@ -16,7 +16,7 @@ seed ``s`` does, so evaluation seeds that were not collected are held-out layout
 
 Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
 which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
-view, on which the policy holds.
+view, on which the policy holds (``info["camera_failures"]``; both count the episode so far).
 """
 
 from __future__ import annotations
@@ -55,11 +55,18 @@ class KinovaTwinEnv(gym.Env):
 
         if task not in KINOVA_TASKS:
             raise ValueError(f"--env.task must be one of {list(KINOVA_TASKS)}, got '{task}'")
+        from lerobot_curveflow.robots.kinova_gen3.task import TASK_DESCRIPTION
+
         self.task = task
+        self.task_description = (
+            TASK_DESCRIPTION  # the collector's dataset task string (lerobot-eval reads it)
+        )
         self.render_mode = render_mode
         self.settle_periods = int(settle_periods)
         config = robot_config or KinovaGen3Config(
-            twin_realtime=False, calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib"
+            twin_realtime=False,
+            calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
+            write_camera_file=False,
         )
         if config.backend != "twin" or config.twin_realtime:
             raise ValueError("KinovaTwinEnv needs the twin backend with twin_realtime=False")
@@ -82,6 +89,7 @@ class KinovaTwinEnv(gym.Env):
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (len(ACTION_KEYS),), np.float32)
         self.rejected_actions = 0
         self._episode_rejected = 0
+        self._camera_failures_at_reset = 0
         self._last_depth: np.ndarray | None = None
 
     # --- observation ---
@@ -105,14 +113,15 @@ class KinovaTwinEnv(gym.Env):
         return {
             "is_success": bool(success),
             "rejected_actions": self._episode_rejected,
-            "camera_failures": self.robot.camera_failures,
+            "camera_failures": self.robot.camera_failures - self._camera_failures_at_reset,
         }
 
     # --- gym API ---
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.twin.reset(seed=seed)
+        self.robot.reset_twin(seed=seed)
         self._episode_rejected = 0
+        self._camera_failures_at_reset = self.robot.camera_failures
         return self._observe(), self._info(success=False)
 
     def step(self, action):

@@ -606,6 +606,19 @@ def main(argv: list[str] | None = None) -> None:
     given = {k: v for k, v in flags.items() if v is not None}
     if ("xyz" in given) != ("quaternion_xyzw" in given):
         raise SystemExit("curveflow-camera: --xyz and --quaternion-xyzw go together (or give --extrinsic)")
+    if layouts:  # checked before anything is written, so that a bad file changes nothing
+        from lerobot_curveflow.geometry.layout import parse_layout
+
+        for fkey, layout in layouts.items():
+            feature = info["features"].get(fkey)
+            if fkey not in ("observation.state", "action") or feature is None:
+                raise SystemExit(f"curveflow-camera: {args.calibration}: no layout for '{fkey}' in {root}")
+            try:
+                parse_layout(
+                    [str(e) for e in layout], size=int(np.prod(feature["shape"])), name=f"{fkey} layout"
+                )
+            except ValueError as e:
+                raise SystemExit(f"curveflow-camera: {args.calibration}: {e}") from None
     for key in targets:
         # What is stored stays unless replaced: the file's entries, then the flags, each replacing its rivals.
         # A dataset with per-frame intrinsics (observation.intrinsics.<cam>) starts from them.

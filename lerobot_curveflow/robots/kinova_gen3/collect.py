@@ -137,7 +137,9 @@ def collect(
             raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
         shutil.rmtree(root)
     config = config or KinovaGen3Config(
-        twin_realtime=False, calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib"
+        twin_realtime=False,
+        calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
+        write_camera_file=False,
     )
     if config.backend != "twin" or config.twin_realtime:
         raise ValueError("the collector needs backend='twin' with twin_realtime=False")

@@ -201,6 +201,9 @@ class KinovaGen3Config(RobotConfig):
     # starts at its own ready pose and would be teleported). Kortex "Home" points the tool forward,
     # outside the default max_tilt_deg: the first commands then turn it down one rotation step at a time.
     home_on_connect: bool = False
+    # Write the camera and layouts on connect() (``KinovaGen3.camera_file``), for datasets recorded with
+    # lerobot-record. The twin's env, trial runner and collector turn it off.
+    write_camera_file: bool = True
 
     # --- twin ---
     # True: the simulation follows the wall clock (lerobot-rollout); False: one period per send_action.

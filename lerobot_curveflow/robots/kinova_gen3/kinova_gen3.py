@@ -28,6 +28,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import tempfile
 import threading
 import time
 from collections import deque
@@ -185,9 +187,10 @@ class KinovaGen3(Robot):
             self.watchdog = Watchdog(periods=self.config.watchdog_periods, period_s=self.config.period_s)
             if (twin := self._synchronous_twin()) is not None:
                 self._clock = lambda: twin.sim_time  # the synchronous twin's clock is simulated time
+        if self.config.write_camera_file:
+            self.write_camera_file()
         self._start_supervisor()
         logger.info("%s connected (backend=%s)", self, self.config.backend)
-        self.write_camera_file()
 
     def disconnect(self) -> None:
         """Stop the arm, then close the session. Safe to call after a fault or a lost connection."""
@@ -471,6 +474,15 @@ class KinovaGen3(Robot):
         backend = self.backend
         return backend if isinstance(backend, SimulatedArmBackend) and not self.config.twin_realtime else None
 
+    def reset_twin(self, *, seed: int | None = None):
+        """Twin only: a new episode (``KinovaTwin.reset``: the arm at its ready pose, the layout of ``seed``),
+        under the adapter's lock, so that the real-time twin's supervisor thread never steps it meanwhile."""
+        if self.config.backend != "twin":
+            raise KinovaGen3Error("reset_twin() needs backend='twin'")
+        with self._lock:
+            self._ensure_ok()
+            return self.backend.reset(seed=seed)
+
     def advance_twin(self, periods: int) -> None:
         """Synchronous twin: let ``periods`` control periods pass without a command (watchdog included)."""
         if self.config.backend != "twin" or self.config.twin_realtime:
@@ -520,17 +532,23 @@ class KinovaGen3(Robot):
     def write_camera_file(self) -> Path | None:
         """Write ``dataset_calibration()`` to ``camera_file``, so that a ``lerobot-record`` dataset of this
         robot gets its camera and layouts with ``curveflow-camera --root <dataset> --calibration <file>``.
-        A camera not fully configured yet (no intrinsics) writes nothing."""
+        A camera not fully configured yet (no intrinsics) or a file that cannot be written (a read-only folder)
+        writes nothing, with a warning: never a reason for ``connect()`` to fail."""
         try:
             content = self.dataset_calibration()
         except (ValueError, KinovaGen3Error) as e:
             logger.warning("kinova_gen3: no camera file written (%s)", e)
             return None
         path = self.camera_file
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(content, indent=2) + "\n")
-        tmp.replace(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(json.dumps(content, indent=2) + "\n")
+            os.replace(tmp, path)  # atomic: concurrent writers each replace the whole file
+        except OSError as e:
+            logger.warning("kinova_gen3: could not write the camera file %s (%s)", path, e)
+            return None
         logger.info(
             "kinova_gen3: camera and layouts in %s; a dataset recorded with lerobot-record gets them with "
             "`curveflow-camera --root <dataset root> --calibration %s`",

@@ -5,17 +5,20 @@ held-out layouts), then runs the loop ``lerobot-rollout`` runs (``KinovaGen3.get
 LeRobot's ``SyncInferenceEngine``: ``prepare_observation_for_inference`` -> the checkpoint's preprocessor ->
 ``select_action`` -> postprocessor -> ``send_action``) at ``--fps`` (20) on the real-time twin, which
 simulates on the wall clock as the arm moves on its own, until the task's success test holds or
-``--max-seconds`` pass. Per step it records the time of each stage: ``observe`` (the camera read, depth
-render included, and the state), ``preprocess`` (the dataset frame, LeRobot's preparation and the
-checkpoint's preprocessor: depth -> points), ``chunk`` (``select_action`` on the steps that sample a new
-chunk; the others pop a queued action), ``postprocess``, ``send`` (safety layer and command) and the whole
+``--max-seconds`` of simulated time pass (on the real-time twin, wall-clock time: a slow policy gets fewer
+steps, as on the arm). Per step it records the time of each stage: ``observe`` (``get_observation``: the
+camera read, depth render included, the state, and on the real-time twin the simulation catching up with the
+clock), ``preprocess`` (the checkpoint's preprocessor: depth -> points), ``chunk`` (``select_action`` on
+the steps that sample a new chunk; the others pop a queued action), ``postprocess``, ``send``
+(``send_action``: safety layer and command; on the synchronous twin also the simulated period) and the whole
 step, and counts the steps that overran the period. ``--no-realtime`` steps the synchronous twin one period
 per step instead (the same success, no timing pressure).
 
     curveflow-kinova-trials --policy-path outputs/train/checkpoints/last/pretrained_model --trials 20 \\
         --seed 1000 --output results/kinova_trials.json
 
-A trial that raises (a fault, a stop for lack of view) is a failure with its error kept; the run goes on.
+A trial that raises (a fault, a stop for lack of view) is a failure with its error kept; the run goes on
+(a fault is cleared, a lost connection reconnected, before the next trial).
 """
 
 from __future__ import annotations
@@ -67,6 +70,23 @@ def summarize_ms(samples: list[float]) -> dict[str, float] | None:
     }
 
 
+def _recover(robot) -> None:
+    """After a failed trial: a fault cleared, a lost connection reconnected (a failure here is logged; the next
+    trial then fails with its own error)."""
+    from .backend import ArmConnectionError, ArmFaultError
+
+    try:
+        if isinstance(robot._error, ArmFaultError):
+            robot.clear_fault()
+        elif isinstance(robot._error, ArmConnectionError) or not robot.is_connected:
+            robot.disconnect()
+            robot.connect()
+        else:
+            robot.backend.stop()
+    except Exception as e:
+        logger.warning("could not recover the robot after a failed trial (%s: %s)", type(e).__name__, e)
+
+
 def run_trials(
     *,
     policy_path: str | Path,
@@ -106,6 +126,7 @@ def run_trials(
         fps=fps,
         twin_realtime=realtime,
         calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
+        write_camera_file=False,
     )
     robot = KinovaGen3(config)
     features = combine_feature_dicts(
@@ -143,13 +164,13 @@ def run_trials(
     try:
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
             s = seed + i
-            twin = robot.backend
-            twin.reset(seed=s)
-            engine.reset()
-            policy.reset()
             start, steps, success, error = time.perf_counter(), 0, False, None
             try:
-                while steps * period < max_seconds:
+                robot.reset_twin(seed=s)
+                engine.reset()
+                policy.reset()
+                twin = robot.backend
+                while twin.sim_time < max_seconds:
                     t0 = time.perf_counter()
                     obs = robot.get_observation()
                     t1 = time.perf_counter()
@@ -165,11 +186,10 @@ def run_trials(
                     if t3 - t0 > period:
                         overruns += 1
                     if twin.is_success():
-                        if not realtime:
-                            robot.advance_twin(settle_periods)
-                        else:
+                        if realtime:  # the supervisor thread keeps simulating on the clock
                             time.sleep(settle_periods * period)
-                            twin.tick()
+                        else:
+                            robot.advance_twin(settle_periods)
                         success = twin.is_success()
                         if success:
                             break
@@ -178,10 +198,7 @@ def run_trials(
             except Exception as e:  # one bad trial must not end the run
                 error = f"{type(e).__name__}: {e}"
                 logger.warning("trial %d (seed %d) failed with %s", i, s, error)
-                if not robot.is_connected:
-                    robot.connect()
-                else:
-                    robot.backend.stop()
+                _recover(robot)
             steps_total += steps
             results.append(
                 {

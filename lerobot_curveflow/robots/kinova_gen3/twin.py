@@ -41,6 +41,9 @@ DOWN_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 # (a coarse FK grid search over joints 2, 4, 6, refined with the IK below).
 READY_JOINTS_DEG = (0.149, 20.745, 180.032, -86.049, -0.012, -73.205, 0.183)
 MAX_CATCH_UP_PERIODS = 5
+# How far the "twist" setpoint may lead the measured tool (m): about twice the actuators' own lag at the
+# 0.25 m/s speed limit (9 mm measured at 0.15 m/s).
+MAX_SETPOINT_LEAD_M = 0.03
 
 
 class InverseKinematics:
@@ -296,7 +299,14 @@ class KinovaTwin(SimulatedArmBackend):
                     max_speed=self._max_speed,
                     max_angular_speed=self._max_ang,
                 )
-                self._servo_pos = self._servo_pos + v * self.period_s
+                servo = self._servo_pos + v * self.period_s
+                # A blocked tool (contact) must not wind the setpoint up past the target or out of the box:
+                # it leads the measured tool by at most MAX_SETPOINT_LEAD_M and stays in the workspace.
+                lead = servo - pos
+                n = float(np.linalg.norm(lead))
+                if n > MAX_SETPOINT_LEAD_M:
+                    servo = pos + lead * (MAX_SETPOINT_LEAD_M / n)
+                self._servo_pos = np.clip(servo, self.config.workspace_min, self.config.workspace_max)
                 angle = float(np.linalg.norm(w)) * self.period_s
                 if angle > 0.0:
                     self._servo_rot = axis_angle_matrix(w, angle) @ self._servo_rot

@@ -96,3 +96,14 @@ def test_layouts_that_do_not_fit_the_dataset_are_refused(robot, tmp_path):
     path.write_text(json.dumps(bad))
     with pytest.raises(SystemExit, match="action layout.*adds up to 4 != 10"):
         curveflow_camera(["--root", str(root), "--calibration", str(path)])
+    assert points_step_config_from_info(root) is None  # a refused file changes nothing
+
+
+def test_a_camera_file_that_cannot_be_written_does_not_stop_connect(make_twin_robot, tmp_path, caplog):
+    calib = tmp_path / "calib"
+    (calib / "kinova_gen3.curveflow_camera.json").mkdir(parents=True)  # a folder where the file would go
+    with caplog.at_level("WARNING"):
+        robot = make_twin_robot(calibration_dir=calib)
+    assert robot.is_connected and "could not write the camera file" in caplog.text
+    quiet = make_twin_robot(calibration_dir=tmp_path / "quiet", write_camera_file=False)
+    assert quiet.is_connected and not quiet.camera_file.exists()

@@ -1,6 +1,7 @@
 """``curveflow-kinova-trials``: trials through LeRobot's robot loop on the twin, with per-stage latency."""
 
 import json
+import time
 
 import pytest
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -77,5 +78,38 @@ def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
     main(["--policy-path", str(checkpoint), "--trials", "1", "--max-seconds", "0.5", "--output", str(out)])
     report = json.loads(out.read_text())
     assert report["realtime"] and len(report["trials"]) == 1
-    assert 1 <= report["trials"][0]["steps"] <= 10  # at most 0.5 s of 50 ms periods
+    assert 1 <= report["trials"][0]["steps"] <= 11  # 0.5 s of 50 ms periods
     assert "| chunk |" in capsys.readouterr().out
+
+
+def test_a_slow_policy_gets_fewer_steps_in_real_time(checkpoint, monkeypatch):
+    """The trial's budget is time on the real-time twin's clock, not a step count."""
+    original = CurveFlowPolicy.select_action
+
+    def slow(self, batch, *args, **kwargs):
+        time.sleep(0.15)  # three periods at 20 Hz
+        return original(self, batch, *args, **kwargs)
+
+    monkeypatch.setattr(CurveFlowPolicy, "select_action", slow)
+    report = run_trials(policy_path=checkpoint, trials=1, max_seconds=0.6, progress=False)
+    steps = report["trials"][0]["steps"]
+    assert 1 <= steps <= 5  # 0.6 s at >= 0.15 s a step (12 at 20 Hz)
+    assert report["steps_over_period"] == steps
+
+
+def test_a_trial_that_raises_is_a_failure_and_the_run_goes_on(checkpoint, monkeypatch):
+    calls = []
+    original = KinovaGen3.reset_twin
+
+    def flaky(self, **kwargs):
+        calls.append(kwargs["seed"])
+        if len(calls) == 1:
+            raise RuntimeError("injected")
+        return original(self, **kwargs)
+
+    monkeypatch.setattr(KinovaGen3, "reset_twin", flaky)
+    report = run_trials(policy_path=checkpoint, trials=2, realtime=False, max_seconds=0.2, progress=False)
+    first, second = report["trials"]
+    assert first["error"] == "RuntimeError: injected" and not first["success"] and first["steps"] == 0
+    assert second["error"] is None and second["steps"] == 4
+    assert "1 trial(s) ended with an error" in format_report(report)

@@ -112,3 +112,27 @@ def test_twin_lags_like_the_kortex_twist_servo():
     assert left < 1e-3  # no steady offset once the target stops
     exact_lag, exact_left, _ = _ramp_lag("exact", speed=speed)
     assert exact_lag < 0.01 and exact_left < 1e-3  # the lag-free model, for comparison
+
+
+def test_a_blocked_tool_does_not_wind_the_setpoint_up():
+    """Pressing the closed gripper onto the part with the target at the workspace floor: the twist setpoint
+    stays in the workspace box and at most MAX_SETPOINT_LEAD_M ahead of the measured tool."""
+    from lerobot_curveflow.robots.kinova_gen3.twin import MAX_SETPOINT_LEAD_M
+
+    cfg = KinovaGen3Config(backend="twin", twin_realtime=False)
+    twin = KinovaTwin(cfg)
+    twin.connect()
+    twin.reset(seed=3)
+    p0, r0 = twin.measured_pose()
+    part, _ = twin.part_pose()
+    floor = np.array([part[0], part[1], cfg.workspace_min[2]])
+    leads = []
+    for k in range(120):
+        target = p0 + min(1.0, (k + 1) / 40) * (floor - p0)
+        twin.command_pose(position=target, rotation=r0, gripper=0.0, max_speed=0.25, max_angular_speed=1.5)
+        twin.step_period()
+        measured, _ = twin.measured_pose()
+        assert twin._servo_pos[2] >= cfg.workspace_min[2] - 1e-9
+        leads.append(float(np.linalg.norm(twin._servo_pos - measured)))
+    assert max(leads[60:]) <= MAX_SETPOINT_LEAD_M + 1e-9
+    twin.close()
