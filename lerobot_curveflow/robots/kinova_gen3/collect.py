@@ -1,6 +1,9 @@
-"""Collect scripted-expert demonstrations of the twin's sorting task into a LeRobotDataset v3.
+"""Collect scripted-expert demonstrations of a twin task into a LeRobotDataset v3.
 
-    python -m lerobot_curveflow.robots.kinova_gen3.collect --episodes 50 --root <dir>
+    python -m lerobot_curveflow.robots.kinova_gen3.collect --episodes 50 --root <dir> [--task sort_shapes]
+
+``--task``: one of the twin's tasks (``tasks/``: sort, sort_shapes, ring_peg, battery_slot,
+tool_container; default sort), ``--split unseen`` for its held-out objects.
 
 Layouts (``--layout``), those of the Fetch collector (``lerobot_curveflow.data.collect``, whose functions
 this one uses):
@@ -49,7 +52,7 @@ from .config_kinova_gen3 import KinovaGen3Config
 from .kinova_gen3 import KinovaGen3
 from .safety import rotation_from_6d, rotation_to_6d
 from .schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
-from .task import TASK_DESCRIPTION
+from .tasks import DEFAULT_TASK, SPLITS, TASK_NAMES, get_task
 
 # Point-cloud crop for the sorting scene (base frame): the table area in reach, up to 0.6 m; the table
 # plane (z = 0) is removed at 4 mm (depth quantisation at ~1.2 m is ~1 mm).
@@ -76,22 +79,50 @@ def dataset_features(*, config: KinovaGen3Config, rgb: bool, layout: str = DEFAU
     return features
 
 
-def run_expert_episode(robot: KinovaGen3, *, seed: int, max_steps: int, on_frame=None) -> bool:
-    """Reset the twin with ``seed`` and run the expert; ``on_frame(obs, sent)`` per step. True on success."""
-    from .expert import SortExpert
+def run_expert_episode(
+    robot: KinovaGen3,
+    *,
+    seed: int,
+    max_steps: int | None = None,
+    on_frame=None,
+    force_yaw_zero: bool = False,
+    observe_camera: bool = True,
+) -> bool:
+    """Reset the twin with ``seed`` and run its task's expert; ``on_frame(obs, sent)`` per step.
+
+    True on success. ``max_steps`` None: the task's. ``observe_camera=False`` (no ``on_frame``) reads the
+    arm state without rendering: the same episode, several times faster (success-rate measurements).
+    """
+    from .expert import TaskExpert
 
     twin = robot.backend
-    twin.reset(seed=seed)
-    expert = SortExpert(period_s=robot.config.period_s)
-    for _ in range(max_steps):
-        obs = robot.get_observation()
-        part_pos, part_rot = twin.part_pose()
+    layout = twin.reset(seed=seed)
+    task = twin.task
+    expert = TaskExpert(
+        task=task,
+        variant=task.variant(layout.object, split=twin.split),
+        period_s=robot.config.period_s,
+        force_yaw_zero=force_yaw_zero,
+    )
+    if not observe_camera and on_frame is not None:
+        raise ValueError("on_frame needs the camera observation (observe_camera=True)")
+    for _ in range(task.max_steps if max_steps is None else max_steps):
+        if observe_camera:
+            obs = robot.get_observation()
+            ee_pos = np.array([obs["ee.x.pos"], obs["ee.y.pos"], obs["ee.z.pos"]])
+            ee_rot = rotation_from_6d(np.array([obs[f"ee.r6_{i}.pos"] for i in range(6)]))
+        else:
+            state = twin.read_state()
+            ee_pos, ee_rot = state.position, state.rotation
+        obj_pos, obj_rot = twin.object_pose()
+        target_pos, target_yaw = twin.target_pose()
         pos, rot, grip = expert(
-            ee_position=np.array([obs["ee.x.pos"], obs["ee.y.pos"], obs["ee.z.pos"]]),
-            ee_rotation=rotation_from_6d(np.array([obs[f"ee.r6_{i}.pos"] for i in range(6)])),
-            part_position=part_pos,
-            part_rotation=part_rot,
-            bin_position=twin.bin_position(),
+            ee_position=ee_pos,
+            ee_rotation=ee_rot,
+            object_position=obj_pos,
+            object_rotation=obj_rot,
+            target_position=target_pos,
+            target_yaw=target_yaw,
         )
         action = dict(zip(ACTION_KEYS, [*pos, *rotation_to_6d(rot), grip]))
         sent = robot.send_action(action)
@@ -99,7 +130,7 @@ def run_expert_episode(robot: KinovaGen3, *, seed: int, max_steps: int, on_frame
             on_frame(obs, sent)
         if expert.done:
             break
-    robot.advance_twin(10)  # let the part settle before judging
+    robot.advance_twin(10)  # let the object settle before judging
     return twin.is_success()
 
 
@@ -107,9 +138,11 @@ def collect(
     *,
     episodes: int = 50,
     root: str | Path,
+    task: str | None = None,
+    split: str | None = None,
     repo_id: str | None = None,
     seed: int = 0,
-    max_steps: int = 300,
+    max_steps: int | None = None,
     rgb: bool = False,
     num_points: int = 512,
     overwrite: bool = False,
@@ -122,6 +155,8 @@ def collect(
 ):
     """Write ``episodes`` successful expert episodes to a LeRobotDataset v3 at ``root``; returns it.
 
+    ``task`` / ``split``: the twin's task and object split (None: the config's; default ``sort``,
+    ``train``); the frames' task string is the task's description. ``max_steps`` None: the task's.
     ``layout``: ``depth_video`` (default) or ``depth`` (module docstring); ``mask_depth`` stores 0 for the
     pixels outside the crop box (grown by 1 mm), which the step's crop drops anyway.
     """
@@ -141,6 +176,15 @@ def collect(
     )
     if config.backend != "twin" or config.twin_realtime:
         raise ValueError("the collector needs backend='twin' with twin_realtime=False")
+    if task is not None:
+        get_task(task)  # a clear error for an unknown name
+        config.task = task
+    if split is not None:
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {list(SPLITS)}, got '{split}'")
+        config.task_split = split
+    twin_task = get_task(config.task)
+    suffix = "" if config.task_split == "train" else f"_{config.task_split}"
     config.camera_failure = "error"  # a demo frame must be a real view
     cam = config.camera
     depth_key = f"observation.images.{cam.name}_depth"
@@ -148,7 +192,7 @@ def collect(
     spec_m = {**spec, "depth_scale": 1.0}  # the frames below hold depth in metres
     video = layout == "depth_video"
     ds = LeRobotDataset.create(
-        repo_id=repo_id or "local/kinova_gen3_sort",
+        repo_id=repo_id or f"local/kinova_gen3_{twin_task.name}{suffix}",
         fps=config.fps,
         features=dataset_features(config=config, rgb=rgb, layout=layout),
         root=root,
@@ -171,13 +215,13 @@ def collect(
             "observation.state": np.array([obs[k] for k in STATE_KEYS], dtype=np.float32),
             "action": np.array([sent[k] for k in ACTION_KEYS], dtype=np.float32),
             depth_key: depth,
-            "task": TASK_DESCRIPTION,
+            "task": twin_task.description,
         }
         if rgb:
             frame[f"observation.images.{cam.name}"] = obs[cam.name]
         ds.add_frame(frame)
 
-    bar = tqdm(total=episodes, desc="collect kinova sort", disable=not progress)
+    bar = tqdm(total=episodes, desc=f"collect kinova {twin_task.name}{suffix}", disable=not progress)
     try:
         while len(kept) < episodes:
             if run_expert_episode(robot, seed=s, max_steps=max_steps, on_frame=on_frame):
@@ -209,7 +253,9 @@ def collect(
         {
             "layout": layout,
             **depth_layout_meta(layout=layout, gop=depth_video_gop, mask_depth=mask_depth),
-            "task": "kinova_gen3_sort",
+            "task": f"kinova_gen3_{twin_task.name}",
+            "task_split": config.task_split,
+            "task_description": twin_task.description,
             "seeds": kept,
             "failed_seeds": failed,
             "state_keys": list(STATE_KEYS),
@@ -232,9 +278,13 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--root", required=True)
+    p.add_argument("--task", default=DEFAULT_TASK, choices=TASK_NAMES, help="the twin's task")
+    p.add_argument(
+        "--split", default="train", choices=SPLITS, help="the task's objects: train or unseen (held out)"
+    )
     p.add_argument("--repo-id", default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=300)
+    p.add_argument("--max-steps", type=int, default=None, help="per episode (default: the task's)")
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--rgb", action="store_true", help="also store the RGB image")
     p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=DEPTH_LAYOUTS)
@@ -250,6 +300,8 @@ def main(argv: list[str] | None = None) -> None:
     ds = collect(
         episodes=a.episodes,
         root=a.root,
+        task=a.task,
+        split=a.split,
         repo_id=a.repo_id,
         seed=a.seed,
         max_steps=a.max_steps,

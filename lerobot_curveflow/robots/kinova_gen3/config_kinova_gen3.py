@@ -203,6 +203,10 @@ class KinovaGen3Config(RobotConfig):
     twin_realtime: bool = True
     twin_seed: int = 0
     twin_timestep: float = 0.002
+    # The twin's scene, layouts and success test: one of ``tasks.TASK_NAMES`` (sort, sort_shapes,
+    # ring_peg, battery_slot, tool_container), and its objects: "train" or "unseen" (held-out shapes/sizes).
+    task: str = "sort"
+    task_split: str = "train"
 
     camera: KinovaGen3CameraConfig = field(default_factory=KinovaGen3CameraConfig)
     # A failed camera read once the camera has delivered a frame: "blank" (rollout: a frame without a view,
@@ -232,6 +236,12 @@ class KinovaGen3Config(RobotConfig):
                 f"at most {MAX_UNATTENDED_MOTION_MS} ms (the arm's own stop when the process dies), got "
                 f"{self.connection_timeout_ms}"
             )
+        from .tasks import SPLITS, TASK_NAMES
+
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"kinova_gen3 task must be one of {list(TASK_NAMES)}, got '{self.task}'")
+        if self.task_split not in SPLITS:
+            raise ValueError(f"kinova_gen3 task_split must be one of {list(SPLITS)}, got '{self.task_split}'")
         if self.safety_event_log_size < 1:
             raise ValueError(f"safety_event_log_size must be >= 1, got {self.safety_event_log_size}")
         if len(self.home_joints_deg) != 7:

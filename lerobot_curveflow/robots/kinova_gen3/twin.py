@@ -23,7 +23,8 @@ import numpy as np
 from .backend import ArmConnectionError, ArmFaultError, ArmState, SimulatedArmBackend
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import axis_angle_matrix, limit_position_step, limit_rotation_step
-from .task import SortLayout, part_in_bin, sample_layout
+from .tasks import SceneState, TaskLayout, get_task
+from .tasks.base import quat_yaw
 from .twin_model import (
     FINGER_JOINTS,
     FINGER_TRAVEL,
@@ -73,10 +74,12 @@ class InverseKinematics:
 
 
 class KinovaTwin(SimulatedArmBackend):
-    """The simulated Gen3 with its depth camera and the sorting task."""
+    """The simulated Gen3 with its depth camera and one task (``config.task``, ``config.task_split``)."""
 
     def __init__(self, config: KinovaGen3Config):
         self.config = config
+        self.task = get_task(config.task)
+        self.split = config.task_split
         cam = config.camera
         self.model = mujoco.MjModel.from_xml_string(
             scene_xml(
@@ -86,6 +89,7 @@ class KinovaTwin(SimulatedArmBackend):
                 width=cam.width,
                 height=cam.height,
                 timestep=config.twin_timestep,
+                objects_xml=get_task(config.task).objects_xml(split=config.task_split),
             )
         )
         self.data = mujoco.MjData(self.model)
@@ -97,9 +101,11 @@ class KinovaTwin(SimulatedArmBackend):
         self._act = np.array([self.model.actuator(f"act_{n}").id for n in JOINT_NAMES])
         self._fact = np.array([self.model.actuator(f"act_{n}").id for n in FINGER_JOINTS])
         self._site = self.model.site(TCP_SITE).id
-        self._part_q = self.model.joint("part_free").qposadr[0]
-        self._part_d = self.model.joint("part_free").dofadr[0]
-        self._bin = self.model.body("bin").id
+        self._object_q = {
+            v.name: self.model.joint(f"{v.name}_free").qposadr[0] for v in self.task.objects(split=self.split)
+        }
+        self._fixture_ids = {f.name: self.model.body(f.name).id for f in self.task.fixtures(split=self.split)}
+        self._fixture_parked = {n: self.model.body_pos[i].copy() for n, i in self._fixture_ids.items()}
         self.ready_joints = np.radians(READY_JOINTS_DEG)
         self.ik = InverseKinematics(posture=self.ready_joints)
         self.rng = np.random.default_rng(config.twin_seed)
@@ -110,7 +116,7 @@ class KinovaTwin(SimulatedArmBackend):
         self.camera_blind = False
         self.stopped = True
         self._halt_pending = False
-        self.layout: SortLayout | None = None
+        self.layout: TaskLayout | None = None
         self._target_pos = np.zeros(3)
         self._target_rot = np.eye(3)
         self._servo_pos = np.zeros(3)
@@ -123,16 +129,21 @@ class KinovaTwin(SimulatedArmBackend):
         self.reset()
 
     # --- task / episode ---
-    def reset(self, *, seed: int | None = None, layout: SortLayout | None = None) -> SortLayout:
+    def reset(self, *, seed: int | None = None, layout: TaskLayout | None = None) -> TaskLayout:
         """Arm at the ready pose, gripper open, a new random (or given) layout; clock restarted."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        mujoco.mj_resetData(self.model, self.data)
-        self.layout = layout if layout is not None else sample_layout(self.rng)
-        self.model.body_pos[self._bin] = self.layout.bin_position
-        yaw = self.layout.part_yaw
-        self.data.qpos[self._part_q : self._part_q + 3] = self.layout.part_position
-        self.data.qpos[self._part_q + 3 : self._part_q + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_resetData(self.model, self.data)  # every object back to its parked pose
+        self.layout = layout if layout is not None else self.task.sample_layout(self.rng, split=self.split)
+        placed = {self.layout.target: (self.layout.target_position, self.layout.target_yaw)}
+        placed.update(self.layout.fixtures)
+        for name, body in self._fixture_ids.items():
+            pos, yaw = placed.get(name, (self._fixture_parked[name], 0.0))
+            self.model.body_pos[body] = pos
+            self.model.body_quat[body] = quat_yaw(yaw)
+        q = self._object_q[self.layout.object]
+        self.data.qpos[q : q + 3] = self.layout.object_position
+        self.data.qpos[q + 3 : q + 7] = quat_yaw(self.layout.object_yaw)
         self._set_joints(self.ready_joints)
         self.data.qpos[self._fadr] = FINGER_TRAVEL
         self.data.ctrl[self._fact] = FINGER_TRAVEL
@@ -149,17 +160,39 @@ class KinovaTwin(SimulatedArmBackend):
         self._q_set = np.array(q, dtype=np.float64)
 
     def part_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Part centre (3,) and rotation (3, 3) in the base frame."""
-        pos = self.data.qpos[self._part_q : self._part_q + 3].copy()
+        """The episode's object (the part): centre (3,) and rotation (3, 3) in the base frame."""
+        q = self._object_q[self.layout.object]
+        pos = self.data.qpos[q : q + 3].copy()
         rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, self.data.qpos[self._part_q + 3 : self._part_q + 7])
+        mujoco.mju_quat2Mat(rot, self.data.qpos[q + 3 : q + 7])
         return pos, rot.reshape(3, 3)
 
+    object_pose = part_pose
+
+    def target_pose(self) -> tuple[np.ndarray, float]:
+        """The episode's target fixture (the bin, peg, slot, container): position (3,) and yaw (rad)."""
+        body = self._fixture_ids[self.layout.target]
+        w, _, _, z = self.model.body_quat[body]
+        return self.model.body_pos[body].copy(), float(2 * np.arctan2(z, w))
+
     def bin_position(self) -> np.ndarray:
-        return self.model.body_pos[self._bin].copy()
+        """The target fixture's position (3,)."""
+        return self.target_pose()[0]
+
+    def scene_state(self) -> SceneState:
+        """What the task's success predicate reads."""
+        pos, rot = self.part_pose()
+        target, yaw = self.target_pose()
+        return SceneState(
+            object_position=pos,
+            object_rotation=rot,
+            target_position=target,
+            target_yaw=yaw,
+            layout=self.layout,
+        )
 
     def is_success(self) -> bool:
-        return part_in_bin(part_position=self.part_pose()[0], bin_position=self.bin_position())
+        return self.task.is_success(self.scene_state())
 
     @property
     def sim_time(self) -> float:

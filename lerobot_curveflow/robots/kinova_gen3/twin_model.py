@@ -1,4 +1,4 @@
-"""MJCF of the Kinova Gen3 7-DoF twin: arm, 2F-85-like parallel gripper, tabletop, bin, part, camera.
+"""MJCF of the Kinova Gen3 7-DoF twin: arm, 2F-85-like parallel gripper, tabletop, camera (+ a task's bodies).
 
 Written for this project from Kinova's published Gen3 7-DoF kinematics (the joint-to-joint offsets and
 frame rotations of the user guide's kinematic description, joint axes along each frame's z, the
@@ -44,7 +44,7 @@ BIN_WALL = 0.01
 BIN_HEIGHT = 0.05
 
 _ARM_GEOM = 'contype="2" conaffinity="0"'
-_WORLD_GEOM = 'contype="1" conaffinity="3"'
+_WORLD_GEOM = 'contype="1" conaffinity="3"'  # as tasks.base.WORLD_GEOM
 
 
 def _vec(v) -> str:
@@ -142,25 +142,17 @@ def scene_xml(
     width: int = 160,
     height: int = 120,
     timestep: float = 0.002,
+    objects_xml: str | None = None,
 ) -> str:
-    """MJCF of the whole twin: table (top at z = 0), arm + gripper, sorting bin and part, the camera."""
+    """MJCF of the whole twin: table (top at z = 0), arm + gripper, a task's bodies, the camera.
+
+    ``objects_xml``: the task's ``<body>`` s (``TwinTask.objects_xml``); None: the sorting task's.
+    """
     cam_pos, cam_xy = mujoco_camera_axes(np.asarray(camera_to_base, dtype=np.float64))
-    wall = (
-        f'      <geom type="box" pos="0 0 {BIN_WALL / 2}" size="{BIN_INNER_HALF + BIN_WALL} '
-        f'{BIN_INNER_HALF + BIN_WALL} {BIN_WALL / 2}" rgba="0.2 0.4 0.8 1" {_WORLD_GEOM}/>\n'
-    )
-    c = BIN_INNER_HALF + BIN_WALL / 2
-    hz = BIN_HEIGHT / 2
-    for x, y, sx, sy in (
-        (c, 0, BIN_WALL / 2, BIN_INNER_HALF + BIN_WALL),
-        (-c, 0, BIN_WALL / 2, BIN_INNER_HALF + BIN_WALL),
-        (0, c, BIN_INNER_HALF, BIN_WALL / 2),
-        (0, -c, BIN_INNER_HALF, BIN_WALL / 2),
-    ):
-        wall += (
-            f'      <geom type="box" pos="{x:.4f} {y:.4f} {hz:.4f}" size="{sx:.4f} {sy:.4f} {hz:.4f}" '
-            f'rgba="0.2 0.4 0.8 1" {_WORLD_GEOM}/>\n'
-        )
+    if objects_xml is None:
+        from .tasks.sort import SortTask
+
+        objects_xml = SortTask().objects_xml(split="train")
     return (
         '<mujoco model="kinova_gen3_twin">\n'
         '  <compiler angle="radian" autolimits="true"/>\n'
@@ -177,14 +169,7 @@ def scene_xml(
         '    <geom name="base" type="cylinder" pos="0 0 0.075" size="0.05 0.075" rgba="0.25 0.27 0.3 1" '
         'contype="0" conaffinity="0"/>\n'
         f"{_arm_bodies(with_fingers=True)}"
-        '    <body name="bin" pos="0.55 0.25 0">\n'
-        f"{wall}"
-        "    </body>\n"
-        f'    <body name="part" pos="0.5 -0.15 {PART_HALF}">\n'
-        '      <freejoint name="part_free"/>\n'
-        f'      <geom name="part" type="box" size="{PART_HALF} {PART_HALF} {PART_HALF}" mass="0.05" '
-        f'friction="1.0 0.02 0.001" rgba="0.85 0.2 0.15 1" {_WORLD_GEOM}/>\n'
-        "    </body>\n"
+        f"{objects_xml}"
         f'    <camera name="{camera_name}" pos="{_vec(cam_pos)}" xyaxes="{_vec(cam_xy)}" fovy="{fovy_deg}"/>\n'
         "  </worldbody>\n"
         f"{_actuators(with_fingers=True)}"
