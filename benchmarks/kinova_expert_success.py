@@ -1,0 +1,87 @@
+"""Success rate of the Kinova twin's scripted experts, per task and split (and with the yaw forced to 0).
+
+    OMP_NUM_THREADS=1 uv run python benchmarks/kinova_expert_success.py [--seeds 100] [--task battery_slot]
+        [--split train unseen] [--yaw-zero] [--json out.json]
+
+Seeds 0..N-1, the same episodes the collector records (``run_expert_episode``, through the robot's safety
+layer) without rendering the camera. ``--yaw-zero`` also runs the expert with its tool yaw forced to 0 on
+the tasks where orientation matters. Prints one line per run and the failed seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def measure(*, task: str, split: str, seeds: range, force_yaw_zero: bool) -> dict:
+    """{task, split, yaw_zero, successes, episodes, rate, failed_seeds, seconds}."""
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
+    from lerobot_curveflow.robots.kinova_gen3.collect import run_expert_episode
+
+    config = KinovaGen3Config(
+        twin_realtime=False, calibration_dir=Path(tempfile.mkdtemp()), task=task, task_split=split
+    )
+    robot = KinovaGen3(config)
+    robot.connect()
+    t0 = time.monotonic()
+    failed = []
+    try:
+        for s in seeds:
+            if not run_expert_episode(robot, seed=s, observe_camera=False, force_yaw_zero=force_yaw_zero):
+                failed.append(s)
+    finally:
+        robot.disconnect()
+    n = len(seeds)
+    return {
+        "task": task,
+        "split": split,
+        "yaw_zero": force_yaw_zero,
+        "successes": n - len(failed),
+        "episodes": n,
+        "rate": (n - len(failed)) / n,
+        "failed_seeds": failed,
+        "seconds": round(time.monotonic() - t0, 1),
+    }
+
+
+def main() -> None:
+    from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS, TASK_NAMES, get_task
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=100)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--task", nargs="*", default=list(TASK_NAMES), choices=TASK_NAMES)
+    p.add_argument("--split", nargs="*", default=["train"], choices=SPLITS)
+    p.add_argument(
+        "--yaw-zero", action="store_true", help="also with the yaw forced to 0 (orientation tasks)"
+    )
+    p.add_argument("--json", default=None, help="append the results (one JSON object per line)")
+    a = p.parse_args()
+    logging.disable(logging.WARNING)  # the watchdog's stop after each episode
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    for task in a.task:
+        runs = [False] + ([True] if a.yaw_zero and get_task(task).orientation_matters else [])
+        for split in a.split:
+            for yaw_zero in runs:
+                r = measure(task=task, split=split, seeds=seeds, force_yaw_zero=yaw_zero)
+                print(
+                    f"{task:15s} {split:7s} {'yaw 0' if yaw_zero else 'expert':7s} "
+                    f"{r['successes']:4d}/{r['episodes']} = {100 * r['rate']:5.1f}%  ({r['seconds']} s)  "
+                    f"failed: {r['failed_seeds'][:20]}",
+                    flush=True,
+                )
+                if a.json:
+                    with open(a.json, "a") as f:
+                        f.write(json.dumps(r) + "\n")
+
+
+if __name__ == "__main__":
+    main()
