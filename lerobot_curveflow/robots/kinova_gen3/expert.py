@@ -68,12 +68,11 @@ class TaskExpert:
             and self.stage + 1 >= len(self.task.stages())
         )
 
-    def _context(self, **state) -> PlanContext:
+    def _context(self, *, target_yaw: float, **poses: np.ndarray) -> PlanContext:
+        arrays = {k: np.asarray(v, dtype=np.float64) for k, v in poses.items()}
         return PlanContext(
-            **{
-                k: np.asarray(v, dtype=np.float64) if k != "target_yaw" else float(v)
-                for k, v in state.items()
-            },
+            **arrays,
+            target_yaw=float(target_yaw),
             variant=self.variant,
             hover_z=self.hover_z,
             force_yaw_zero=self.force_yaw_zero,

@@ -89,7 +89,7 @@ class KinovaTwin(SimulatedArmBackend):
                 width=cam.width,
                 height=cam.height,
                 timestep=config.twin_timestep,
-                objects_xml=get_task(config.task).objects_xml(split=config.task_split),
+                objects_xml=self.task.objects_xml(split=self.split),
             )
         )
         self.data = mujoco.MjData(self.model)
@@ -130,7 +130,10 @@ class KinovaTwin(SimulatedArmBackend):
 
     # --- task / episode ---
     def reset(self, *, seed: int | None = None, layout: TaskLayout | None = None) -> TaskLayout:
-        """Arm at the ready pose, gripper open, a new random (or given) layout; clock restarted."""
+        """Arm at the ready pose, gripper open, a new random (or given) layout of the task; clock restarted.
+
+        ``layout``: a ``TaskLayout`` (the sorting task: its ``SortLayout``) naming objects of this scene.
+        """
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)  # every object back to its parked pose
