@@ -168,14 +168,16 @@ KINOVA_ENV_TYPE = "curveflow_kinova"
 @dataclass
 class CurveFlowKinovaEnvConfig(EnvConfig):
     """The Kinova Gen3 twin's task through the robot adapter (see envs/kinova.py): ``lerobot-eval
-    --env.type=curveflow_kinova --env.task=sort`` prints the success over its seeds.
+    --env.type=curveflow_kinova --env.task=battery_slot [--env.task_split=unseen]`` prints the success over
+    its seeds.
 
     ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
-    collector's dataset gives them; ``observation.environment_state`` (7,) is privileged (part position and
-    yaw, bin position), for state-based reference policies only.
+    collector's dataset gives them; ``observation.environment_state`` (8,) is privileged (object and target
+    positions and yaws), for state-based reference policies only.
     """
 
     task: str | None = "sort"
+    task_split: str = "train"
     fps: int = 20
     episode_length: int = 300
     settle_periods: int = 10
@@ -186,11 +188,14 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     def __post_init__(self):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
         from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+        from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS, TASK_NAMES
 
-        from .kinova import ENV_STATE_DIM, KINOVA_TASKS
+        from .kinova import ENV_STATE_DIM
 
-        if self.task not in KINOVA_TASKS:
-            raise ValueError(f"--env.task must be one of {list(KINOVA_TASKS)}, got '{self.task}'")
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got '{self.task}'")
+        if self.task_split not in SPLITS:
+            raise ValueError(f"--env.task_split must be one of {list(SPLITS)}, got '{self.task_split}'")
         if self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1, got {self.episode_length}")
         cam = KinovaGen3Config().camera
@@ -212,6 +217,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     def gym_kwargs(self) -> dict:
         return {
             "task": self.task,
+            "task_split": self.task_split,
             "settle_periods": self.settle_periods,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,

@@ -7,12 +7,13 @@ robot gives, in the form LeRobot's dataset reader gives the recorded frames:
 - ``agent_pos`` (17,) -> ``observation.state`` (the robot's ``STATE_KEYS``);
 - ``images.<cam>_depth`` (1, H, W) float32 millimetres -> ``observation.images.<cam>_depth`` (a checkpoint
   trained on the collector's or a ``lerobot-record`` dataset turns it into points in its own preprocessor);
-- ``environment_state`` (7,): the part's position, its yaw and the bin's position, privileged, for
-  state-based reference policies only.
+- ``environment_state`` (8,): the object's position and yaw, the target fixture's (bin, peg, slot, box)
+  position and yaw, privileged, for state-based reference policies only.
 
-Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``). Success: the twin's task test
-(``info["is_success"]``), which ends the episode. ``reset(seed=s)`` lays the scene out as the collector's
-seed ``s`` does, so evaluation seeds that were not collected are held-out layouts.
+Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``). ``task`` is one of the twin's
+tasks (``robots/kinova_gen3/tasks``) and ``task_split`` its objects (``train`` or ``unseen``). Success: the
+task's simulator test (``info["is_success"]``), which ends the episode. ``reset(seed=s)`` lays the scene out
+as the collector's seed ``s`` does, so evaluation seeds that were not collected are held-out layouts.
 
 Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
 which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
@@ -32,9 +33,8 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-KINOVA_TASKS = ("sort",)
-MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz: the expert needs 6-9 s
-ENV_STATE_DIM = 7
+MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz
+ENV_STATE_DIM = 8
 
 
 class KinovaTwinEnv(gym.Env):
@@ -46,28 +46,30 @@ class KinovaTwinEnv(gym.Env):
         self,
         *,
         task: str = "sort",
+        task_split: str = "train",
         render_mode: str | None = "rgb_array",
         settle_periods: int = 10,
         robot_config: Any = None,
     ):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
         from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+        from lerobot_curveflow.robots.kinova_gen3.tasks import TASK_NAMES, get_task
 
-        if task not in KINOVA_TASKS:
-            raise ValueError(f"--env.task must be one of {list(KINOVA_TASKS)}, got '{task}'")
-        from lerobot_curveflow.robots.kinova_gen3.task import TASK_DESCRIPTION
-
+        if task not in TASK_NAMES:
+            raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got '{task}'")
         self.task = task
-        self.task_description = (
-            TASK_DESCRIPTION  # the collector's dataset task string (lerobot-eval reads it)
-        )
+        self.task_description = get_task(task).description  # the collector's dataset task string
         self.render_mode = render_mode
         self.settle_periods = int(settle_periods)
         config = robot_config or KinovaGen3Config(
             twin_realtime=False,
             calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
             write_camera_file=False,
+            task=task,
+            task_split=task_split,
         )
+        if config.task != task:
+            raise ValueError(f"robot_config.task={config.task!r} differs from task={task!r}")
         if config.backend != "twin" or config.twin_realtime:
             raise ValueError("KinovaTwinEnv needs the twin backend with twin_realtime=False")
         self.robot = KinovaGen3(config)
@@ -104,10 +106,12 @@ class KinovaTwinEnv(gym.Env):
         }
 
     def privileged_state(self) -> np.ndarray:
-        """(7,): part position (3,), part yaw (rad), bin position (3,): the simulator's, not the camera's."""
-        pos, rot = self.twin.part_pose()
+        """(8,): object position (3,) and yaw (rad), target fixture position (3,) and yaw: the simulator's,
+        not the camera's."""
+        pos, rot = self.twin.object_pose()
+        target, target_yaw = self.twin.target_pose()
         yaw = math.atan2(rot[1, 0], rot[0, 0])
-        return np.array([*pos, yaw, *self.twin.bin_position()], dtype=np.float32)
+        return np.array([*pos, yaw, *target, target_yaw], dtype=np.float32)
 
     def _info(self, *, success: bool) -> dict[str, Any]:
         return {

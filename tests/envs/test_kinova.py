@@ -103,3 +103,24 @@ def test_env_refuses_a_real_time_twin():
 
     with pytest.raises(ValueError, match="twin_realtime=False"):
         KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=True))
+
+
+@pytest.mark.parametrize("task", ["battery_slot", "tool_container"])
+def test_other_tasks_and_the_unseen_split(task):
+    from lerobot_curveflow.robots.kinova_gen3.tasks import get_task
+
+    train = CurveFlowKinovaEnvConfig(task=task).make_env()
+    unseen = CurveFlowKinovaEnvConfig(task=task, task_split="unseen").make_env()
+    try:
+        assert train.unwrapped.task_description == get_task(task).description != ""
+        a, _ = train.reset(seed=4)
+        b, _ = unseen.reset(seed=4)
+        assert a["environment_state"].shape == (8,)
+        twin = train.unwrapped.twin
+        np.testing.assert_allclose(a["environment_state"][4:7], twin.target_pose()[0], atol=1e-6)
+        assert train.unwrapped.twin.layout.object != unseen.unwrapped.twin.layout.object  # held-out objects
+    finally:
+        train.close()
+        unseen.close()
+    with pytest.raises(ValueError, match="--env.task_split"):
+        CurveFlowKinovaEnvConfig(task=task, task_split="test")

@@ -95,6 +95,8 @@ def run_trials(
     fps: int = 20,
     max_seconds: float = 15.0,
     realtime: bool = True,
+    task: str = "sort",
+    task_split: str = "train",
     settle_periods: int = 10,
     device: str = "cpu",
     progress: bool = True,
@@ -127,6 +129,8 @@ def run_trials(
         twin_realtime=realtime,
         calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
         write_camera_file=False,
+        task=task,
+        task_split=task_split,
     )
     robot = KinovaGen3(config)
     features = combine_feature_dicts(
@@ -216,6 +220,8 @@ def run_trials(
     n_ok = sum(r["success"] for r in results)
     return {
         "policy_path": str(policy_path),
+        "task": task,
+        "task_split": task_split,
         "trials": results,
         "success_rate": n_ok / len(results),
         "seeds": [seed, seed + trials - 1],
@@ -231,6 +237,7 @@ def run_trials(
 
 def format_report(report: dict[str, Any]) -> str:
     lines = [
+        f"{report['task']} ({report['task_split']} objects): "
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
         f" at {report['fps']} Hz, NFE {report['num_inference_steps']})",
@@ -252,6 +259,8 @@ def format_report(report: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="curveflow-kinova-trials", description=__doc__.splitlines()[0])
     p.add_argument("--policy-path", required=True, help="a checkpoint's pretrained_model folder")
+    p.add_argument("--task", default="sort", help="the twin's task (robots/kinova_gen3/tasks)")
+    p.add_argument("--split", default="train", choices=["train", "unseen"], help="the task's objects")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--seed", type=int, default=1000, help="first layout seed (collectors start at 0)")
     p.add_argument("--fps", type=int, default=20)
@@ -268,6 +277,8 @@ def main(argv: list[str] | None = None) -> None:
         fps=a.fps,
         max_seconds=a.max_seconds,
         realtime=not a.no_realtime,
+        task=a.task,
+        task_split=a.split,
         device=a.device,
     )
     print(format_report(report))
