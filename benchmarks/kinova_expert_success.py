@@ -44,6 +44,7 @@ def measure(*, task: str, split: str, seeds: range, force_yaw_zero: bool) -> dic
         "task": task,
         "split": split,
         "yaw_zero": force_yaw_zero,
+        "twin_tracking": config.twin_tracking,
         "successes": n - len(failed),
         "episodes": n,
         "rate": (n - len(failed)) / n,

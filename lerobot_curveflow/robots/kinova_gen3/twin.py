@@ -109,6 +109,11 @@ class KinovaTwin(SimulatedArmBackend):
         self._object_q = {
             v.name: self.model.joint(f"{v.name}_free").qposadr[0] for v in self.task.objects(split=self.split)
         }
+        self._object_body = {
+            v.name: int(self.model.jnt_bodyid[self.model.joint(f"{v.name}_free").id])
+            for v in self.task.objects(split=self.split)
+        }
+        self._finger_bodies = frozenset(self.model.body(f"finger_{s}_link").id for s in ("left", "right"))
         self._fixture_ids = {f.name: self.model.body(f.name).id for f in self.task.fixtures(split=self.split)}
         self._fixture_parked = {n: self.model.body_pos[i].copy() for n, i in self._fixture_ids.items()}
         self.ready_joints = np.radians(READY_JOINTS_DEG)
@@ -199,8 +204,20 @@ class KinovaTwin(SimulatedArmBackend):
             layout=self.layout,
         )
 
+    def object_held(self) -> bool:
+        """Whether a finger of the gripper touches the episode's object (a MuJoCo contact)."""
+        obj = self._object_body[self.layout.object]
+        body = self.model.geom_bodyid
+        for c in self.data.contact[: self.data.ncon]:
+            pair = {int(body[c.geom1]), int(body[c.geom2])}
+            if obj in pair and pair & self._finger_bodies:
+                return True
+        return False
+
     def is_success(self) -> bool:
-        return self.task.is_success(self.scene_state())
+        """The task's test on the scene, once the gripper has let the object go (an object pushed into its
+        target and still held does not count)."""
+        return self.task.is_success(self.scene_state()) and not self.object_held()
 
     @property
     def sim_time(self) -> float:

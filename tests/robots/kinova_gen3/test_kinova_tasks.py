@@ -223,3 +223,24 @@ def test_collect_rejects_an_unknown_task_or_split(tmp_path):
         collect(episodes=1, root=tmp_path / "b", task="ring_peg", split="test", progress=False)
     with pytest.raises(SystemExit):
         main(["--root", str(tmp_path / "c"), "--task", "stack"])
+
+
+@pytest.mark.parametrize("name", ["battery_slot", "tool_container"])
+def test_an_object_still_held_in_its_target_is_no_success(make_twin_robot, name):
+    """The expert pushes the block into its slot (the tool into its box) before it opens the fingers: on those
+    steps the task's geometric test holds, but the twin's success waits for the release."""
+    robot = make_twin_robot(task=name)
+    twin = robot.backend
+    held_in_target = []
+    send = robot.send_action
+
+    def spy(action):
+        out = send(action)
+        if twin.task.is_success(twin.scene_state()) and twin.object_held():
+            held_in_target.append(twin.is_success())
+        return out
+
+    robot.send_action = spy
+    assert run_expert_episode(robot, seed=0, observe_camera=False)
+    assert held_in_target and not any(held_in_target)
+    assert not twin.object_held() and twin.is_success()

@@ -202,8 +202,9 @@ def in_box(*, point: np.ndarray, centre: np.ndarray, yaw: float, half: tuple[flo
 
 
 def upright(rotation: np.ndarray, *, max_tilt_deg: float = 10.0) -> bool:
-    """Whether a body's z axis is within ``max_tilt_deg`` of the vertical (rotation (3, 3))."""
-    return float(np.asarray(rotation)[2, 2]) >= math.cos(math.radians(max_tilt_deg))
+    """Whether a body's z axis is within ``max_tilt_deg`` of the vertical, up or down (rotation (3, 3)): the
+    objects are symmetric top to bottom, so an upside-down one fits as well."""
+    return abs(float(np.asarray(rotation)[2, 2])) >= math.cos(math.radians(max_tilt_deg))
 
 
 class TwinTask:
