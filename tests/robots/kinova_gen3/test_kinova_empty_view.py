@@ -7,58 +7,21 @@ CurveFlow whose preprocessor is built from this robot's camera like a trained ch
 
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.rollout.inference.sync import SyncInferenceEngine
 from lerobot.utils.constants import OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dicts, hw_to_dataset_features
 
-from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
-from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
-from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, EmptyViewError, write_pointcloud_meta
-from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
-from lerobot_curveflow.robots.kinova_gen3.collect import CROP_MAX, CROP_MIN, PLANE_Z
+from lerobot_curveflow.pointcloud.processor import EmptyViewError
 from lerobot_curveflow.robots.kinova_gen3.schema import (
     ACTION_KEYS,
-    ACTION_LAYOUT,
-    STATE_KEYS,
-    STATE_LAYOUT,
 )
 
 MAX_EMPTY = 4
 
 
-def _engine(robot, tmp_path):
+def _engine(robot, tmp_path, tiny_depth_policy):
     cam = robot.config.camera
-    depth_key = f"observation.images.{cam.name}_depth"
-    spec = {**robot.depth_to_points_camera_spec(), "key": depth_key, "depth_scale": 1e-3}
-    step = DepthToPointsStep(
-        cameras=[spec], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), plane_z=PLANE_Z, num_points=64
-    )
-    write_pointcloud_meta(root=tmp_path, step=step)  # what the collector writes next to the dataset
-    config = CurveFlowConfig(
-        device="cpu",
-        input_features={
-            depth_key: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),))},
-        state_layout=list(STATE_LAYOUT),
-        action_layout=list(ACTION_LAYOUT),
-        num_points=64,
-        down_dims=(16, 32),
-        horizon=8,
-        n_action_steps=4,
-        drop_n_last_frames=3,
-        time_embed_dim=16,
-        dp3_channels=(16, 32),
-        dp3_out_channels=16,
-        num_inference_steps=2,
-        use_ema=False,
-        max_empty_frames=MAX_EMPTY,
-    )
-    config._runtime_dataset_meta = tmp_path
-    policy = CurveFlowPolicy(config).eval()
-    pre, post = make_curveflow_pre_post_processors(config)
+    policy, pre, post = tiny_depth_policy(robot, tmp_path, max_empty_frames=MAX_EMPTY)
     obs_hw = {k: v for k, v in robot.observation_features.items() if k != cam.name}  # depth + state
     features = combine_feature_dicts(
         hw_to_dataset_features(robot.action_features, "action"), hw_to_dataset_features(obs_hw, OBS_STR)
@@ -94,10 +57,12 @@ def _pose(robot):
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, tmp_path, caplog):
+def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(
+    make_twin_robot, tmp_path, caplog, tiny_depth_policy
+):
     torch.manual_seed(0)
     robot = make_twin_robot()
-    engine, features = _engine(robot, tmp_path)
+    engine, features = _engine(robot, tmp_path, tiny_depth_policy)
     for _ in range(3):  # a few real frames
         last, _ = _tick(robot, engine, features)
     robot.backend.blind_camera()
@@ -116,10 +81,12 @@ def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(make_twin_robot, 
     assert (_pose(robot)[:3] - start[:3]).norm() < 0.01  # the arm stayed (it was moving before)
 
 
-def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(make_twin_robot, tmp_path):
+def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(
+    make_twin_robot, tmp_path, tiny_depth_policy
+):
     torch.manual_seed(0)
     robot = make_twin_robot()
-    engine, features = _engine(robot, tmp_path)
+    engine, features = _engine(robot, tmp_path, tiny_depth_policy)
     _tick(robot, engine, features)
     robot.backend.blind_camera()
     for _ in range(MAX_EMPTY - 1):
@@ -135,7 +102,7 @@ def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(make_twin_ro
         assert held == (i % 2 == 1)  # seen frames get the policy's action, blind ones the hold
 
 
-def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch):
+def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch, tiny_depth_policy):
     torch.manual_seed(0)
     robot = make_twin_robot()
 
@@ -147,7 +114,7 @@ def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch):
     with pytest.raises(TimeoutError):  # no frame since connect(): misconfigured, not a dropped frame
         robot.get_observation()
     monkeypatch.setattr(robot.backend, "read_camera", working)
-    engine, features = _engine(robot, tmp_path)
+    engine, features = _engine(robot, tmp_path, tiny_depth_policy)
     _tick(robot, engine, features)
     monkeypatch.setattr(robot.backend, "read_camera", timeout)
     before = torch.tensor(robot.backend.read_state().position, dtype=torch.float32)

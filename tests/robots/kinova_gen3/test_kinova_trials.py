@@ -4,53 +4,18 @@ import json
 import time
 
 import pytest
-from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
-from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
-from lerobot_curveflow.processor_curveflow import make_curveflow_pre_post_processors
 from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
-from lerobot_curveflow.robots.kinova_gen3.collect import CROP_MAX, CROP_MIN, PLANE_Z
-from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
 from lerobot_curveflow.robots.kinova_gen3.trials import STAGES, format_report, main, run_trials
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, tiny_depth_policy):
     """A tiny untrained CurveFlow saved as a checkpoint, its preprocessor built from the robot's camera."""
     root = tmp_path_factory.mktemp("ckpt")
-    config_robot = KinovaGen3Config(twin_realtime=False, calibration_dir=root / "calib")
-    cam = config_robot.camera
-    depth_key = f"observation.images.{cam.name}_depth"
-    spec = {**KinovaGen3(config_robot).depth_to_points_camera_spec(), "key": depth_key, "depth_scale": 1e-3}
-    step = DepthToPointsStep(
-        cameras=[spec], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), plane_z=PLANE_Z, num_points=64
-    )
-    write_pointcloud_meta(root=root, step=step)
-    config = CurveFlowConfig(
-        device="cpu",
-        input_features={
-            depth_key: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),))},
-        state_layout=list(STATE_LAYOUT),
-        action_layout=list(ACTION_LAYOUT),
-        num_points=64,
-        down_dims=(16, 32),
-        horizon=8,
-        n_action_steps=4,
-        drop_n_last_frames=3,
-        time_embed_dim=16,
-        dp3_channels=(16, 32),
-        dp3_out_channels=16,
-        num_inference_steps=2,
-        use_ema=False,
-    )
-    config._runtime_dataset_meta = root
-    policy = CurveFlowPolicy(config).eval()
-    pre, post = make_curveflow_pre_post_processors(config)
+    robot = KinovaGen3(KinovaGen3Config(twin_realtime=False, calibration_dir=root / "calib"))
+    policy, pre, post = tiny_depth_policy(robot, root)
     out = root / "pretrained_model"
     policy.save_pretrained(out)
     pre.save_pretrained(out)
