@@ -99,6 +99,7 @@ def run_trials(
     task_split: str = "train",
     settle_periods: int = 10,
     device: str = "cpu",
+    num_inference_steps: int | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run ``trials`` trials on seeds ``seed..``; returns the per-trial results and the stage latencies."""
@@ -116,8 +117,14 @@ def run_trials(
 
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
-    policy = CurveFlowPolicy.from_pretrained(str(policy_path))
-    policy.config.device = device
+    from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+
+    config = CurveFlowConfig.from_pretrained(str(policy_path))
+    config.device = device
+    if num_inference_steps is not None:  # the sampler's steps (None: the checkpoint's), as --policy.* would
+        config.num_inference_steps = int(num_inference_steps)
+        config.inference_time_grid = None
+    policy = CurveFlowPolicy.from_pretrained(str(policy_path), config=config)
     policy.to(device).eval()
     pre, post = make_pre_post_processors(
         policy.config,
@@ -267,6 +274,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-seconds", type=float, default=15.0)
     p.add_argument("--no-realtime", action="store_true", help="step the synchronous twin instead")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--num-inference-steps", type=int, help="the sampler's steps (default: the checkpoint's)")
     p.add_argument("--output", type=Path, help="write the report as JSON here")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
@@ -280,6 +288,7 @@ def main(argv: list[str] | None = None) -> None:
         task=a.task,
         task_split=a.split,
         device=a.device,
+        num_inference_steps=a.num_inference_steps,
     )
     print(format_report(report))
     if a.output:

@@ -36,6 +36,16 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
     assert lat["preprocess"]["n"] == lat["postprocess"]["n"] == 40
     assert lat["chunk"]["n"] == 2 * 5  # a new chunk every n_action_steps = 4 steps
     assert "success 0.0% over 2 trials" in format_report(report)
+    assert report["num_inference_steps"] == 2  # the checkpoint's
+    one = run_trials(
+        policy_path=checkpoint,
+        trials=1,
+        realtime=False,
+        max_seconds=0.2,
+        num_inference_steps=1,
+        progress=False,
+    )
+    assert one["num_inference_steps"] == 1 and "NFE 1" in format_report(one)
 
 
 def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
