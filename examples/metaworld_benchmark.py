@@ -236,8 +236,18 @@ def train(
     return _run(cmd, log=log, env=env)
 
 
-def evaluate(*, checkpoint: Path, task: str, episodes: int, out: Path, env: dict, log: Path) -> list[bool]:
-    """Per-episode successes of ``lerobot-eval`` on layouts EVAL_SEED.. (kept: a rerun reads them back)."""
+def evaluate(
+    *,
+    checkpoint: Path,
+    task: str,
+    episodes: int,
+    out: Path,
+    env: dict,
+    log: Path,
+    extra: tuple[str, ...] = (),
+) -> list[bool]:
+    """Per-episode successes of ``lerobot-eval`` on layouts EVAL_SEED.. (kept: a rerun reads them back);
+    ``extra``: more ``lerobot-eval`` flags (e.g. ``--policy.num_inference_steps=2``)."""
     if (out / "eval_info.json").exists():
         return _successes(out)
     tmp = out.with_name(out.name + ".tmp")
@@ -245,6 +255,7 @@ def evaluate(*, checkpoint: Path, task: str, episodes: int, out: Path, env: dict
     cmd = [
         _bin("lerobot-eval"),
         f"--policy.path={checkpoint}",
+        *extra,
         "--env.type=curveflow_metaworld",
         f"--env.task={task}",
         f"--eval.n_episodes={episodes}",

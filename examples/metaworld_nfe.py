@@ -20,8 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from main_job import _bin, _run  # noqa: E402
-from metaworld_benchmark import EVAL_SEED, _git_commit, _successes  # noqa: E402
+from metaworld_benchmark import _git_commit, _successes, evaluate  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -48,26 +47,17 @@ def evaluate_at(
     *, checkpoint: Path, task: str, nfe: int, episodes: int, out: Path, threads: int | None
 ) -> list[bool]:
     """Per-episode successes of the checkpoint sampled with ``nfe`` Euler steps (read back when done)."""
-    if (out / "eval_info.json").exists():
-        return _successes(out)[:episodes]
-    tmp = out.with_name(out.name + ".tmp")
-    cmd = [
-        _bin("lerobot-eval"),
-        f"--policy.path={checkpoint}",
-        f"--policy.num_inference_steps={nfe}",
-        "--policy.inference_time_grid=null",
-        "--env.type=curveflow_metaworld",
-        f"--env.task={task}",
-        f"--eval.n_episodes={episodes}",
-        "--eval.batch_size=1",
-        f"--seed={EVAL_SEED}",
-        f"--output_dir={tmp}",
-        "--policy.device=cpu",
-    ]
     env = {"OMP_NUM_THREADS": str(threads)} if threads else {}
-    _run(cmd, log=out.with_suffix(".log"), env=env)
-    tmp.rename(out)
-    return _successes(out)[:episodes]
+    flags = (f"--policy.num_inference_steps={nfe}", "--policy.inference_time_grid=null")
+    return evaluate(
+        checkpoint=checkpoint,
+        task=task,
+        episodes=episodes,
+        out=out,
+        env=env,
+        log=out.with_suffix(".log"),
+        extra=flags,
+    )[:episodes]
 
 
 def write(table: dict, results: Path) -> None:
