@@ -29,6 +29,7 @@ Episode i uses twin seed ``seed + i``; seeds where the expert fails are skipped 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import shutil
 import tempfile
@@ -171,7 +172,8 @@ def collect(
         if not overwrite:
             raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
         shutil.rmtree(root)
-    config = config or KinovaGen3Config(
+    # the caller's config is left as given: task, split, camera_failure and use_rgb are set on a copy
+    config = copy.deepcopy(config) or KinovaGen3Config(
         twin_realtime=False,
         calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
         write_camera_file=False,
