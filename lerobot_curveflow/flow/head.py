@@ -300,7 +300,7 @@ class CurveFlowHead(nn.Module):
             if weight.device.type != "cpu":
                 return self.unet, weight.dtype
             dtype = weight.dtype
-        key = tuple(
+        key = (dtype,) + tuple(
             (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
             for p in (*self.unet.parameters(), *self.unet.buffers())
         )

@@ -107,6 +107,20 @@ def test_bfloat16_sampling_is_close_deterministic_and_follows_weight_changes(obj
     assert ((low - full).norm() / full.norm()).item() < 0.05
 
 
+def test_switching_the_inference_dtype_rebuilds_the_copy_in_the_new_dtype():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL)
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    full = head.sample(c, num_steps=2, noise=noise)
+    for dtype, name in ((torch.bfloat16, "bfloat16"), (torch.float32, "float32")):
+        head.inference_dtype = name
+        net, net_dtype = head._solver_network()
+        assert net_dtype == dtype and all(p.dtype == dtype for p in net.state_dict().values())
+        out = head.sample(c, num_steps=2, noise=noise)
+        assert out.dtype == torch.float32 and ((out - full).norm() / full.norm()).item() < 0.05
+    torch.testing.assert_close(out, full, rtol=1e-6, atol=1e-6)
+
+
 def test_an_unknown_inference_dtype_raises():
     with pytest.raises(ValueError, match="inference_dtype"):
         CurveFlowHead(**SMALL, inference_dtype="float16")
