@@ -5,13 +5,11 @@ For the main job's configuration (N = 256, reduced widths, the state-defined fra
 main job's U-Net widths, for each head objective ("velocity", eq. 24; "mean_velocity", the one-step
 MeanFlow head; "shortcut", the same network as MeanFlow's trained by self-consistency) at NFE 1, 2, 4 and
 10: the median time of preprocessor -> select_action right after reset (so a whole chunk is sampled) ->
-postprocessor, measured side by side in one run: under ``torch.inference_mode`` and ``torch.no_grad`` (the
-solver steps on the float32 copy of the U-Net with its convolutions as matrix products,
-``flow/matmul_copy.py``, built in the warm-up call), on the U-Net's own ``nn.Conv1d`` layers ("native
-convolutions"), with ``--policy.inference_dtype=bfloat16`` (the same copy in bfloat16) and, with
-``--compile``, with the encoder and the U-Net's solver step under ``torch.compile`` (float32,
-inference_mode; compilation happens in the warm-up call); with the ratios to the velocity head at NFE 10,
-of the copy to the native convolutions and of bfloat16 to float32. Untrained weights (latency does not depend on them).
+postprocessor, measured side by side in one run, under ``torch.inference_mode`` and ``torch.no_grad``, with
+``--policy.inference_dtype=bfloat16`` (the solver steps on a bfloat16 copy of the U-Net, ``flow/lowp.py``;
+the copy is built in the warm-up call) and, with ``--compile``, with the encoder and the U-Net's solver step
+under ``torch.compile`` (float32, inference_mode; compilation happens in the warm-up call), with the ratio to
+the velocity head at NFE 10 and of bfloat16 to float32. Untrained weights (latency does not depend on them).
 
 Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20 --compile]``.
 """
@@ -125,11 +123,6 @@ def main(argv: list[str] | None = None) -> None:
                     with ctx():
                         times[mode] = median_ms(chunk, args.repeats)
                 head = policy._inference_model().head
-                # the solver steps on the U-Net's own nn.Conv1d / ConvTranspose1d instead of its matmul copy
-                head._solver_network = lambda head=head: (head.unet, torch.float32)
-                with torch.inference_mode():
-                    times["native"] = median_ms(chunk, args.repeats)
-                del head._solver_network
                 head.inference_dtype = "bfloat16"  # the same weights; the copy is made in the warm-up call
                 with torch.inference_mode():
                     times["bfloat16"] = median_ms(chunk, args.repeats)
@@ -143,15 +136,14 @@ def main(argv: list[str] | None = None) -> None:
         print(f"\n{size_name}: ms per chunk (ratio to the velocity head at NFE 10, inference_mode)")
         extra = " compiled ms | compiled / inference_mode |" if args.compile else ""
         print(
-            "| head | NFE | inference_mode ms | no_grad ms | ratio | native convolutions ms | matmul copy / native |"
-            " bfloat16 ms | bfloat16 / float32 |" + extra
+            "| head | NFE | inference_mode ms | no_grad ms | ratio | bfloat16 ms | bfloat16 / float32 |"
+            + extra
         )
-        print("|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
+        print("|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
         for objective, nfe, t in rows:
             line = (
                 f"| {objective} | {nfe} | {t['inference_mode']:.1f} | {t['no_grad']:.1f} | "
-                f"{t['inference_mode'] / base:.2f} | {t['native']:.1f} | {t['inference_mode'] / t['native']:.2f} | "
-                f"{t['bfloat16']:.1f} | "
+                f"{t['inference_mode'] / base:.2f} | {t['bfloat16']:.1f} | "
                 f"{t['bfloat16'] / t['inference_mode']:.2f} |"
             )
             if args.compile:

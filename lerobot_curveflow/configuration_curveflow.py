@@ -20,7 +20,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot_curveflow.constants import ACTION, OBS_POINTS, OBS_STATE
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
 from lerobot_curveflow.flow.head import OBJECTIVES
-from lerobot_curveflow.flow.matmul_copy import INFERENCE_DTYPES
+from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.flow.shortcut import MAX_LEVELS
@@ -142,9 +142,8 @@ class CurveFlowConfig(PreTrainedConfig):
         time_scale: t in [0, 1] is multiplied by this before the U-Net's sinusoidal features (100: DP's
             integer-like timesteps; a smaller value makes the network smoother in t, which the mean-velocity
             head differentiates).
-        inference_dtype: "float32" (default) or "bfloat16": the dtype of the cached copy of the U-Net, its
-            convolutions as matrix products, that the sampler's solver steps run on CPU (``flow/matmul_copy.py``;
-            float32 on CUDA runs the U-Net itself). bfloat16 (on CPUs with
+        inference_dtype: "float32" (default) or "bfloat16": the sampler's solver steps run a cached bfloat16
+            copy of the U-Net with its convolutions as matrix products (``flow/lowp.py``; on CPUs with
             bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower
             at the main job's widths: results/README.md). FiLM terms are computed in float32 and rounded to
             bfloat16; the ODE state stays float32; training is unaffected.
@@ -243,9 +242,7 @@ class CurveFlowConfig(PreTrainedConfig):
     head_objective: str = "velocity"  # "velocity" (eq. 24) | "mean_velocity" (MeanFlow) | "shortcut"
     mean_fraction: float = 0.25
     shortcut_levels: int = 7
-    inference_dtype: str = (
-        "float32"  # "float32" | "bfloat16" (the sampler's U-Net steps; flow/matmul_copy.py)
-    )
+    inference_dtype: str = "float32"  # "float32" | "bfloat16" (the sampler's U-Net steps; flow/lowp.py)
     loss_power: float = 0.0
     time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regulariser
-from lerobot_curveflow.flow.matmul_copy import INFERENCE_DTYPES, matmul_copy
+from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES, low_precision_copy
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
@@ -56,10 +56,9 @@ class CurveFlowHead(nn.Module):
         mean_fraction: share of each batch trained on r < t with the mean-velocity or shortcut objective (the
             rest has r = t, which is eq. 24).
         shortcut_levels: jump lengths 2^-k, k = 0 .. shortcut_levels - 1, of the shortcut objective.
-        inference_dtype: "float32" or "bfloat16": the dtype of the cached copy of the U-Net, convolutions as
-            matrix products, that the sampler's solver steps run (``matmul_copy.py``; "float32" means the
-            U-Net's own dtype, and on CUDA the U-Net itself; in bfloat16 the FiLM terms are computed in float32
-            and rounded, the ODE state stays float32). Training is unaffected.
+        inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
+            U-Net (``lowp.py``; FiLM terms are computed in float32 and rounded, the ODE state stays float32).
+            Training is unaffected.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -117,7 +116,7 @@ class CurveFlowHead(nn.Module):
                 f"unknown inference_dtype {inference_dtype!r}; expected one of {tuple(INFERENCE_DTYPES)}"
             )
         self.inference_dtype = inference_dtype
-        self._sampling_copy: tuple[tuple, nn.Module] | None = None
+        self._lowp_cache: tuple[tuple, nn.Module] | None = None
         # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
         self.register_load_state_dict_post_hook(_drop_inference_copy)
         self.objective = objective
@@ -264,10 +263,10 @@ class CurveFlowHead(nn.Module):
             flow, weighted = flow.mean(), weighted.mean()
         return weighted + curv, {"flow_loss": flow, "curvature_loss": curv}
 
-    # ---- the sampling copy's lifetime ----------------------------------------------------------
+    # ---- the low-precision copy's lifetime ----------------------------------------------------------
     def clear_inference_cache(self) -> None:
-        """Drop the sampling copy of the U-Net; the next ``sample`` rebuilds it from the current weights."""
-        self._sampling_copy = None
+        """Drop the bfloat16 copy of the U-Net; the next ``sample`` rebuilds it from the current weights."""
+        self._lowp_cache = None
 
     def train(self, mode: bool = True) -> CurveFlowHead:
         self.clear_inference_cache()
@@ -279,14 +278,13 @@ class CurveFlowHead(nn.Module):
 
     def __getstate__(self) -> dict:  # deepcopy / pickle carry the weights, not the derived copy
         state = super().__getstate__()
-        state["_sampling_copy"] = None
+        state["_lowp_cache"] = None
         return state
 
     # ---- sampling -----------------------------------------------------------------------------------
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
-        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net's matmul copy
-        (``matmul_copy.py``) in the U-Net's own dtype ("float32": whatever the weights are, float64 after
-        ``.double()``) or in bfloat16; the U-Net itself for "float32" on a non-CPU device.
+        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
+        own dtype ("float32": whatever the weights are, float64 after ``.double()``), or its bfloat16 copy.
 
         The copy is rebuilt when a weight or buffer changed: an in-place update (the EMA's ``lerp_``) bumps
         its version; ``load_state_dict``, a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop
@@ -296,17 +294,14 @@ class CurveFlowHead(nn.Module):
         """
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
-            weight = next(self.unet.parameters())
-            if weight.device.type != "cpu":
-                return self.unet, weight.dtype
-            dtype = weight.dtype
-        key = (dtype,) + tuple(
+            return self.unet, next(self.unet.parameters()).dtype
+        key = tuple(
             (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
             for p in (*self.unet.parameters(), *self.unet.buffers())
         )
-        if self._sampling_copy is None or self._sampling_copy[0] != key:
-            self._sampling_copy = (key, matmul_copy(self.unet, dtype))
-        return self._sampling_copy[1], dtype
+        if self._lowp_cache is None or self._lowp_cache[0] != key:
+            self._lowp_cache = (key, low_precision_copy(self.unet, dtype))
+        return self._lowp_cache[1], dtype
 
     @torch.no_grad()
     def sample(

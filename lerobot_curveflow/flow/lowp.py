@@ -1,14 +1,13 @@
-"""The sampler's copy of the U-Net on CPUs: every convolution as one matrix product.
+"""A bfloat16 copy of the U-Net for sampling on CPUs (``--policy.inference_dtype=bfloat16``).
 
-At B = 1 the U-Net's convolutions are small (an action chunk of 16 steps, 4 after two down-samplings), and
-PyTorch's CPU convolution picks its slow im2col path for them (oneDNN only from B > 1 or large inputs); the
-transposed convolution is slower still. One 2-D product over the unfolded windows (``MatmulConv1d``) and one
-product with an overlap-add (``MatmulConvTranspose1d``) compute the same numbers several times faster at
-these sizes (results/README.md, chunk latency). So the head's sampler runs a frozen copy of the U-Net holding
-each convolution's weight once, reshaped for that product, in one of two dtypes (``--policy.inference_dtype``):
-the U-Net's own ("float32", the default; float64 after ``.double()``) or bfloat16 (the weights' bytes
-halved, every other layer cast too; FiLM terms computed in float32 and rounded, the ODE state in float32,
-``CurveFlowHead.sample``). Training, and float32 sampling on CUDA, run the U-Net itself.
+At B = 1 the U-Net's solver step is bound by reading its weights (the full-size 256-512-1024 U-Net holds
+about 70 M parameters, ~0.27 GB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's
+CPU bfloat16 convolution re-packs the weights on every call and measured no faster than float32; one matrix
+product over the unfolded windows (oneDNN's bfloat16 GEMM, AMX where the CPU has it) is. So the copy holds
+each convolution's weight once, reshaped for that product (``MatmulConv1d``, ``MatmulConvTranspose1d``),
+and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms are computed in float32
+and rounded to bfloat16, the ODE state stays in float32 (``CurveFlowHead.sample``). Numbers:
+results/README.md, chunk latency.
 """
 
 from __future__ import annotations
@@ -86,18 +85,18 @@ class MatmulConvTranspose1d(nn.Module):
         return out if self.bias is None else out + self.bias[:, None]
 
 
-def matmul_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     """A frozen copy of ``module`` in ``dtype`` with every Conv1d / ConvTranspose1d as a matrix product."""
     for sub in module.modules():
         # a deep copy keeps instance attributes: a forward replaced by a function (e.g. a torch.compile'd
-        # bound method) would run the original weights, not the copy's
+        # bound method) would run the original float32 weights on bfloat16 inputs
         shadowed = [
             name for name, v in vars(sub).items() if callable(v) and callable(getattr(type(sub), name, None))
         ]
         if shadowed:
             raise ValueError(
                 f"{type(sub).__name__} has methods replaced on the instance ({shadowed}); make the "
-                "matmul copy from the plain module"
+                "low-precision copy from the plain module"
             )
     out = copy.deepcopy(module).requires_grad_(False).eval()
     for parent in list(out.modules()):

@@ -1,4 +1,4 @@
-"""The sampling copy of the U-Net: convolutions as matrix products, the cache, the head option."""
+"""The bfloat16 sampling copy of the U-Net: convolutions as matrix products, the cache, the head option."""
 
 import copy
 import pickle
@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from lerobot_curveflow.flow.head import CurveFlowHead
-from lerobot_curveflow.flow.matmul_copy import MatmulConv1d, MatmulConvTranspose1d, matmul_copy
+from lerobot_curveflow.flow.lowp import MatmulConv1d, MatmulConvTranspose1d, low_precision_copy
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
 
 SMALL = dict(
@@ -54,34 +54,14 @@ def test_a_float64_copy_is_the_unet_and_a_bfloat16_copy_is_close():
     film = unet.film(torch.tensor([0.3, 0.9], dtype=torch.float64), c)
     with torch.no_grad():
         ref = unet.forward_with_film(z, film)
-        same = matmul_copy(unet, torch.float64)
+        same = low_precision_copy(unet, torch.float64)
         torch.testing.assert_close(same.forward_with_film(z, film), ref, rtol=1e-12, atol=1e-12)
-        low = matmul_copy(unet, torch.bfloat16)
+        low = low_precision_copy(unet, torch.bfloat16)
         out = low.forward_with_film(z.bfloat16(), [f.bfloat16() for f in film]).double()
     assert all(p.dtype == torch.bfloat16 for p in low.state_dict().values())
     assert not any(isinstance(m, nn.Conv1d | nn.ConvTranspose1d) for m in low.modules())
     rel = ((out - ref).norm() / ref.norm()).item()
     assert 0 < rel < 0.05  # bfloat16 (8 mantissa bits) is not float64, and not far from it
-
-
-@pytest.mark.parametrize("objective", ["velocity", "shortcut"])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_default_sampling_runs_a_matmul_copy_in_the_unets_own_dtype_with_the_unets_numbers(objective, dtype):
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective=objective).to(dtype)
-    net, net_dtype = head._solver_network()
-    assert net is not head.unet and net_dtype == dtype
-    assert not any(isinstance(m, nn.Conv1d | nn.ConvTranspose1d) for m in net.modules())
-    assert all(p.dtype == dtype for p in net.state_dict().values())
-    c, noise = torch.randn(3, 5, dtype=dtype), torch.randn(3, 8, 3, dtype=dtype)
-    tol = 1e-12 if dtype == torch.float64 else 1e-5
-    for steps in (1, 3):
-        out = head.sample(c, num_steps=steps, noise=noise)
-        head._solver_network = lambda: (head.unet, dtype)  # the U-Net itself, as before the copy
-        ref = head.sample(c, num_steps=steps, noise=noise)
-        del head._solver_network
-        assert out.dtype == dtype
-        torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
 
 
 @pytest.mark.parametrize("objective", ["velocity", "shortcut"])
@@ -105,20 +85,6 @@ def test_bfloat16_sampling_is_close_deterministic_and_follows_weight_changes(obj
     assert head._solver_network()[0] is not copy_before
     low, full = head.sample(c, num_steps=1, noise=noise), ref.sample(c, num_steps=1, noise=noise)
     assert ((low - full).norm() / full.norm()).item() < 0.05
-
-
-def test_switching_the_inference_dtype_rebuilds_the_copy_in_the_new_dtype():
-    torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL)
-    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
-    full = head.sample(c, num_steps=2, noise=noise)
-    for dtype, name in ((torch.bfloat16, "bfloat16"), (torch.float32, "float32")):
-        head.inference_dtype = name
-        net, net_dtype = head._solver_network()
-        assert net_dtype == dtype and all(p.dtype == dtype for p in net.state_dict().values())
-        out = head.sample(c, num_steps=2, noise=noise)
-        assert out.dtype == torch.float32 and ((out - full).norm() / full.norm()).item() < 0.05
-    torch.testing.assert_close(out, full, rtol=1e-6, atol=1e-6)
 
 
 def test_an_unknown_inference_dtype_raises():
@@ -157,9 +123,9 @@ def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_p
             p.mul_(0.5)
     low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
     assert ((low - full).norm() / full.norm()).item() < 0.05
-    assert head._sampling_copy is not None
-    assert copy.deepcopy(head)._sampling_copy is None
-    assert pickle.loads(pickle.dumps(head))._sampling_copy is None
+    assert head._lowp_cache is not None
+    assert copy.deepcopy(head)._lowp_cache is None
+    assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
 def test_a_head_built_under_inference_mode_samples_in_bfloat16_and_follows_a_load():
@@ -183,9 +149,9 @@ def test_a_compiled_module_is_copied_and_a_compiled_head_pickles():
     torch.manual_seed(0)
     head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
     head.unet.compile()  # stores _compiled_call_impl on the instance; nothing is compiled until called
-    assert not any(isinstance(m, nn.Conv1d) for m in matmul_copy(head.unet, torch.bfloat16).modules())
+    assert not any(isinstance(m, nn.Conv1d) for m in low_precision_copy(head.unet, torch.bfloat16).modules())
     head.compile()
-    assert pickle.loads(pickle.dumps(head))._sampling_copy is None
+    assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
 def test_a_module_with_a_replaced_method_is_refused_by_name():
@@ -193,4 +159,4 @@ def test_a_module_with_a_replaced_method_is_refused_by_name():
                              time_embed_dim=16)  # fmt: skip
     unet.forward_with_film = lambda z, film: z  # as torch.compile(unet.forward_with_film) would be bound
     with pytest.raises(ValueError, match="forward_with_film"):
-        matmul_copy(unet, torch.bfloat16)
+        low_precision_copy(unet, torch.bfloat16)
