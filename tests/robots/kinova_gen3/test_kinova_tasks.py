@@ -208,7 +208,9 @@ def test_collect_a_task_demo_with_its_description(tmp_path):
     collect(episodes=1, root=root, task="battery_slot", split="unseen", seed=3, progress=False, config=config,
             num_points=64, layout="depth")  # fmt: skip
     assert (config.task, config.task_split, config.camera_failure) == (
-        KinovaGen3Config.task, KinovaGen3Config.task_split, KinovaGen3Config.camera_failure
+        KinovaGen3Config.task,
+        KinovaGen3Config.task_split,
+        KinovaGen3Config.camera_failure,
     )  # the caller's config is not changed
     ds = LeRobotDataset("local/kinova_gen3_battery_slot_unseen", root=root)
     assert ds.meta.total_episodes == 1
