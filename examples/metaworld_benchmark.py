@@ -425,6 +425,25 @@ def _mean(xs: list[float]) -> float:
     return sum(xs) / len(xs)
 
 
+def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) -> str:
+    """The table's last row: each column's mean over the tasks it ran, next to DP3's published mean on those."""
+
+    def published_mean(ts: list[str], key: str) -> str:
+        vals = [PUBLISHED[t][key] for t in ts if key in PUBLISHED.get(t, {})]
+        return f"{_mean(vals):.1f}" if vals else "-"
+
+    cells = []
+    for m in methods:
+        ran = [t for t in tasks if groups[m].get(t)]
+        p = _mean([_mean([r["protocol"] for r in groups[m][t]]) for t in ran])
+        f = _mean([_mean([r["final_success"] for r in groups[m][t]]) for t in ran])
+        cells.append(f"**{p:.1f}** / {f:.1f}% ({len(ran)} tasks; DP3 {published_mean(ran, 'DP3')} on them)")
+    return (
+        f"| mean ({len(tasks)} tasks) | | | {published_mean(tasks, 'DP3')} | "
+        f"{published_mean(tasks, 'Diffusion Policy')} | " + " | ".join(cells) + " |"
+    )
+
+
 def write_markdown(table: dict, path: Path) -> None:
     from lerobot_curveflow.envs.metaworld import task_level
 
@@ -463,6 +482,7 @@ def write_markdown(table: dict, path: Path) -> None:
             f"| {t} | {task_level(t)} | {'-' if floor is None else f'{floor:.0f}%'} | {pub.get('DP3', '-')} | "
             f"{pub.get('Diffusion Policy', '-')} | " + " | ".join(cells) + " |"
         )
+    lines.append(_mean_row(tasks, groups, methods))
     lines += ["", "Runs (one line each):", ""]
     for key, r in sorted(table["runs"].items()):
         evals = ", ".join(f"{e['step']}: {e['success_20']:.0f}%" for e in r["evaluations"])
@@ -480,7 +500,19 @@ def write_markdown(table: dict, path: Path) -> None:
 
 
 COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
-VARIANT_SHADES = {"gripper": 1.0, "none": 0.65, "vn": 0.4, "-": 1.0}
+# How strongly a column takes its policy's colour: one policy's variants (frames, sweep tags) step down this
+# list in sorted order, the untagged default first, so that no two columns of one policy share a shade.
+SHADES = (1.0, 0.6, 0.35, 0.2)
+
+
+def _shades(methods: list[tuple[str, str]]) -> dict[tuple[str, str], float]:
+    """{(policy, variant): shade}; a policy's variants in sorted order, untagged ones first."""
+    out: dict = {}
+    for pol in sorted({p for p, _ in methods}):
+        variants = sorted((v for p, v in methods if p == pol), key=lambda v: ("+" in v, v))
+        for i, var in enumerate(variants):
+            out[(pol, var)] = SHADES[min(i, len(SHADES) - 1)]
+    return out
 
 
 def plot(table: dict, path: Path) -> None:
@@ -497,6 +529,7 @@ def plot(table: dict, path: Path) -> None:
     if not tasks:
         return
     methods = sorted(groups)
+    shades = _shades(methods)
     series = [
         (
             "DP3 (published)",
@@ -510,8 +543,7 @@ def plot(table: dict, path: Path) -> None:
             for t in tasks
         ]
         base = np.array(mcolors.to_rgb(COLOURS.get(pol, "#2ca02c")))
-        shade = VARIANT_SHADES.get(var, 0.8)
-        series.append((_label(pol, var), vals, tuple(1 - shade * (1 - base))))
+        series.append((_label(pol, var), vals, tuple(1 - shades[(pol, var)] * (1 - base))))
     fig, ax = plt.subplots(figsize=(max(7, 1.1 * len(tasks) + 3), 4.5))
     width = 0.8 / len(series)
     x = np.arange(len(tasks))

@@ -81,6 +81,9 @@ def test_table_markdown_and_plot(tmp_path):
     # Published DP3 24 and 2-D Diffusion Policy 18; CurveFlow the mean over its two seeds; diffusion alone.
     assert "| 24 | 18 |" in row and "**50** / 43% (10 min, n=2)" in row and "**10** / 8% (10 min)" in row
     assert "| 2% |" in row
+    mean = next(line for line in md.splitlines() if line.startswith("| mean ("))
+    assert mean.startswith("| mean (1 tasks) | | | 24.0 | 18.0 |")
+    assert "**50.0** / 43.0% (1 tasks; DP3 24.0 on them)" in mean and "**10.0** / 8.0% (1 tasks" in mean
     assert results.with_suffix(".png").stat().st_size > 1000
 
 
@@ -163,3 +166,32 @@ def test_diffusion_runs_at_diffusion_policys_horizon():
         and "--policy.n_action_steps=8" in bench.DIFFUSION_FLAGS
     )
     assert "64 / 32" in bench.DIFFUSION_CHANGES and "(64, 128, 256)" in bench.DIFFUSION_CHANGES
+
+
+def test_each_column_of_one_policy_gets_its_own_shade():
+    methods = [
+        ("curveflow", "gripper"),
+        ("curveflow", "none"),
+        ("diffusion", "-"),
+        ("diffusion", "-+lr1e-3"),
+        ("diffusion", "-+lr3e-4"),
+    ]
+    shades = bench._shades(methods)
+    assert shades[("diffusion", "-")] == 1.0  # the untagged default keeps the full colour
+    for pol in ("curveflow", "diffusion"):
+        mine = [shades[m] for m in methods if m[0] == pol]
+        assert len(set(mine)) == len(mine)
+
+
+def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
+    runs = {
+        "reach|curveflow|gripper|seed0": _run("reach", "curveflow", "gripper", 40.0, 30.0),
+        "hammer|curveflow|gripper|seed0": _run("hammer", "curveflow", "gripper", 90.0, 100.0),
+        "reach|diffusion|-|seed0": _run("reach", "diffusion", "-", 10.0, 8.0),
+    }
+    bench.write_markdown({"runs": runs}, tmp_path / "t.md")
+    mean = next(line for line in (tmp_path / "t.md").read_text().splitlines() if line.startswith("| mean ("))
+    # DP3 published reach 24, hammer 76; 2-D Diffusion Policy 18, 15.
+    assert mean.startswith("| mean (2 tasks) | | | 50.0 | 16.5 |")
+    assert "**65.0** / 65.0% (2 tasks; DP3 50.0 on them)" in mean
+    assert "**10.0** / 8.0% (1 tasks; DP3 24.0 on them)" in mean
