@@ -16,6 +16,11 @@ layouts (a user's dataset has none): training it with the main job's command giv
 next to ``examples/main_job.py --keep --output outputs/own_push`` on the source, which measures whether a
 LeRobot-recorded dataset learns as well as the package's own format (results/README.md, "A dataset
 recorded with LeRobot's tools").
+
+``--joint-space`` (a Kinova twin dataset, ``curveflow-kinova-collect``) writes what a joint-space arm would
+have recorded instead: joint angles and gripper in the state, joint-angle targets and gripper in the
+action (``lerobot_curveflow/robots/kinova_gen3/joint_space.py``), trained with ``--policy.joint_space=true``
+and evaluated with ``--env.type=curveflow_kinova --env.control=joint``.
 """
 
 from __future__ import annotations
@@ -56,7 +61,7 @@ def calibration_of(src: Path) -> dict:
     }
 
 
-def rewrite(*, src: Path, dst: Path) -> Path:
+def rewrite(*, src: Path, dst: Path, joint_space: bool = False) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
@@ -75,6 +80,18 @@ def rewrite(*, src: Path, dst: Path) -> Path:
         "observation.state": {k: feats["observation.state"][k] for k in ("dtype", "shape", "names")},
         "action": {k: feats["action"][k] for k in ("dtype", "shape", "names")},
     }
+    to_joints = None
+    if joint_space:
+        from lerobot_curveflow.robots.kinova_gen3.joint_space import JointSpaceFrames
+        from lerobot_curveflow.robots.kinova_gen3.schema import JOINT_ACTION_KEYS, JOINT_STATE_KEYS
+
+        if source.meta.robot_type != "kinova_gen3":
+            raise SystemExit(
+                f"--joint-space needs a Kinova twin dataset; {src} is {source.meta.robot_type!r}"
+            )
+        to_joints = JointSpaceFrames()
+        for name, keys in (("observation.state", JOINT_STATE_KEYS), ("action", JOINT_ACTION_KEYS)):
+            features[name] = {"dtype": "float32", "shape": (len(keys),), "names": list(keys)}
     shutil.rmtree(dst, ignore_errors=True)
     out = LeRobotDataset.create(
         repo_id=f"local/{dst.name}",
@@ -91,10 +108,13 @@ def rewrite(*, src: Path, dst: Path) -> Path:
             out.save_episode()
         episode = ep
         depth_mm = np.rint(item[key].numpy()[0]).clip(0, 65535).astype(np.uint16)[..., None]
+        state, action = item["observation.state"].numpy(), item["action"].numpy()
+        if to_joints is not None:
+            state, action = to_joints(state, action)
         out.add_frame(
             {
-                "observation.state": item["observation.state"].numpy(),
-                "action": item["action"].numpy(),
+                "observation.state": state,
+                "action": action,
                 key: depth_mm,
                 "task": item["task"],
             }
@@ -111,8 +131,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--src", type=Path, required=True, help="a dataset of this package's collectors")
     p.add_argument("--dst", type=Path, required=True)
+    p.add_argument(
+        "--joint-space", action="store_true", help="a Kinova dataset as a joint-space arm would record it"
+    )
     args = p.parse_args()
-    rewrite(src=args.src, dst=args.dst)
+    rewrite(src=args.src, dst=args.dst, joint_space=args.joint_space)
 
 
 if __name__ == "__main__":

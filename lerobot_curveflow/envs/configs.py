@@ -171,6 +171,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     --env.type=curveflow_kinova --env.task=battery_slot [--env.task_split=unseen]`` prints the success over
     its seeds.
 
+    ``--env.control=joint``: joint-angle state (8,) and actions (8,) instead of the tool pose (envs/kinova.py).
     ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
     collector's dataset gives them; ``observation.environment_state`` (8,) is privileged (object and target
     positions and yaws), for state-based reference policies only.
@@ -178,6 +179,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
 
     task: str | None = "sort"
     task_split: str = "train"
+    control: str = "pose"
     fps: int = 20
     episode_length: int = 300
     settle_periods: int = 10
@@ -187,22 +189,32 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
 
     def __post_init__(self):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
-        from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+        from lerobot_curveflow.robots.kinova_gen3.schema import (
+            ACTION_KEYS,
+            JOINT_ACTION_KEYS,
+            JOINT_STATE_KEYS,
+            STATE_KEYS,
+        )
         from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS, TASK_NAMES
 
-        from .kinova import ENV_STATE_DIM
+        from .kinova import CONTROLS, ENV_STATE_DIM
 
         if self.task not in TASK_NAMES:
             raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got '{self.task}'")
         if self.task_split not in SPLITS:
             raise ValueError(f"--env.task_split must be one of {list(SPLITS)}, got '{self.task_split}'")
+        if self.control not in CONTROLS:
+            raise ValueError(f"--env.control must be one of {list(CONTROLS)}, got '{self.control}'")
+        joint = self.control == "joint"
+        state_keys = JOINT_STATE_KEYS if joint else STATE_KEYS
+        action_keys = JOINT_ACTION_KEYS if joint else ACTION_KEYS
         if self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1, got {self.episode_length}")
         cam = KinovaGen3Config().camera
         depth = f"images.{cam.name}_depth"
         self.features = {
-            "action": PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_KEYS),)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_KEYS),)),
+            "action": PolicyFeature(type=FeatureType.ACTION, shape=(len(action_keys),)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(state_keys),)),
             depth: PolicyFeature(type=FeatureType.VISUAL, shape=(1, cam.height, cam.width)),
             "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,)),
         }
@@ -218,6 +230,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
         return {
             "task": self.task,
             "task_split": self.task_split,
+            "control": self.control,
             "settle_periods": self.settle_periods,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,

@@ -10,7 +10,16 @@ robot gives, in the form LeRobot's dataset reader gives the recorded frames:
 - ``environment_state`` (8,): the object's position and yaw, the target fixture's (bin, peg, slot, box)
   position and yaw, privileged, for state-based reference policies only.
 
-Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``). ``task`` is one of the twin's
+Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``).
+
+``control="joint"`` makes it the arm of a joint-space user (an SO-100's kind of data): ``agent_pos`` (8,) =
+joint angles (7, rad) and gripper opening, action (8,) = joint-angle targets and gripper
+(``JOINT_STATE_KEYS``, ``JOINT_ACTION_KEYS``). A joint target becomes the tool pose it puts the TCP at
+(forward kinematics of the twin's arm), which goes through the same safety layer and servo; the 7-DoF arm's
+redundancy is resolved by the servo's IK, so the joints reached may differ from the targets by a motion
+along the null space, never in the tool's pose.
+
+``task`` is one of the twin's
 tasks (``robots/kinova_gen3/tasks``) and ``task_split`` its objects (``train`` or ``unseen``). Success: the
 task's simulator test (``info["is_success"]``), which ends the episode. ``reset(seed=s)`` lays the scene out
 as the collector's seed ``s`` does, so evaluation seeds that were not collected are held-out layouts.
@@ -34,6 +43,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz
+CONTROLS = ("pose", "joint")
 ENV_STATE_DIM = 8
 
 
@@ -50,13 +60,22 @@ class KinovaTwinEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         settle_periods: int = 10,
         robot_config: Any = None,
+        control: str = "pose",
     ):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
-        from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
+        from lerobot_curveflow.robots.kinova_gen3.schema import (
+            ACTION_KEYS,
+            JOINT_ACTION_KEYS,
+            JOINT_STATE_KEYS,
+            STATE_KEYS,
+        )
         from lerobot_curveflow.robots.kinova_gen3.tasks import TASK_NAMES, get_task
 
         if task not in TASK_NAMES:
             raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got '{task}'")
+        if control not in CONTROLS:
+            raise ValueError(f"--env.control must be one of {list(CONTROLS)}, got '{control}'")
+        self.control = control
         self.task = task
         self.task_description = get_task(task).description  # the collector's dataset task string
         self.render_mode = render_mode
@@ -76,19 +95,21 @@ class KinovaTwinEnv(gym.Env):
         self.robot.connect()
         self.twin = self.robot.backend
         cam = config.camera
-        self._state_keys = tuple(STATE_KEYS)
-        self._action_keys = tuple(ACTION_KEYS)
+        joint = control == "joint"
+        self._state_keys = tuple(JOINT_STATE_KEYS if joint else STATE_KEYS)
+        self._action_keys = tuple(JOINT_ACTION_KEYS if joint else ACTION_KEYS)
+        self._pose_keys = tuple(ACTION_KEYS)
         self.depth_obs_key = f"images.{cam.name}_depth"
         self._depth_raw_key = f"{cam.name}_depth"
         self._depth_to_mm = float(cam.depth_scale) * 1000.0
         self.observation_space = gym.spaces.Dict(
             {
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(STATE_KEYS),), np.float32),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(self._state_keys),), np.float32),
                 self.depth_obs_key: gym.spaces.Box(0.0, np.inf, (1, cam.height, cam.width), np.float32),
                 "environment_state": gym.spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM,), np.float32),
             }
         )
-        self.action_space = gym.spaces.Box(-np.inf, np.inf, (len(ACTION_KEYS),), np.float32)
+        self.action_space = gym.spaces.Box(-np.inf, np.inf, (len(self._action_keys),), np.float32)
         self.rejected_actions = 0
         self._episode_rejected = 0
         self._camera_failures_at_reset = 0
@@ -138,7 +159,7 @@ class KinovaTwinEnv(gym.Env):
                 f"({list(self._action_keys)})"
             )
         try:
-            self.robot.send_action(dict(zip(self._action_keys, action.tolist())))
+            self.robot.send_action(self._pose_action(action))
         except UnsafeActionError as e:  # the robot holds the arm; this period passes without a command
             self.rejected_actions += 1
             self._episode_rejected += 1
@@ -151,6 +172,19 @@ class KinovaTwinEnv(gym.Env):
             success = self.twin.is_success()
         obs = self._observe()
         return obs, float(success), bool(success), False, self._info(success=success)
+
+    def _pose_action(self, action: np.ndarray) -> dict[str, float]:
+        """The robot's pose action for the env's action (10,) or, in joint control, (8,)."""
+        if self.control == "pose":
+            return dict(zip(self._action_keys, action.tolist()))
+        from lerobot_curveflow.robots.kinova_gen3.safety import UnsafeActionError, rotation_to_6d
+
+        bad = [k for k, v in zip(self._action_keys, action) if not math.isfinite(v)]
+        if bad:
+            self.twin.stop()  # as the robot does with a refused pose: the arm holds
+            raise UnsafeActionError(f"non-finite joint action at {bad}")
+        pos, rot = self.twin.ik.forward(action[:7])
+        return dict(zip(self._pose_keys, [*pos, *rotation_to_6d(rot), float(action[7])]))
 
     def render(self) -> np.ndarray | None:
         """The last depth frame as a grey image (H, W, 3) uint8 (near = light), for lerobot-eval's videos."""

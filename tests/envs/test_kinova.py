@@ -124,3 +124,67 @@ def test_other_tasks_and_the_unseen_split(task):
         unseen.close()
     with pytest.raises(ValueError, match="--env.task_split"):
         CurveFlowKinovaEnvConfig(task=task, task_split="test")
+
+
+@pytest.fixture
+def joint_env():
+    e = CurveFlowKinovaEnvConfig(control="joint").make_env()
+    yield e
+    e.close()
+
+
+def test_joint_control_spaces_and_features(joint_env):
+    from lerobot_curveflow.robots.kinova_gen3.schema import JOINT_ACTION_KEYS, JOINT_STATE_KEYS
+
+    obs, _ = joint_env.reset(seed=0)
+    assert obs["agent_pos"].shape == (len(JOINT_STATE_KEYS),) == (8,)
+    assert joint_env.action_space.shape == (len(JOINT_ACTION_KEYS),)
+    state = joint_env.unwrapped.twin.read_state()
+    np.testing.assert_allclose(obs["agent_pos"][:7], state.joints, atol=1e-6)
+    cfg = CurveFlowKinovaEnvConfig(control="joint")
+    assert cfg.features["agent_pos"].shape == (8,) and cfg.features["action"].shape == (8,)
+    assert cfg.gym_kwargs["control"] == "joint"
+    with pytest.raises(ValueError, match="--env.control"):
+        CurveFlowKinovaEnvConfig(control="velocity")
+
+
+def test_the_expert_solves_a_layout_in_joint_space(joint_env):
+    """The expert's pose targets, turned into joint targets as the joint-space dataset turns them, solve the
+    task through joint control: nothing the task needs is lost in joint space."""
+    from lerobot_curveflow.robots.kinova_gen3.joint_space import JointSpaceFrames
+
+    obs, _ = joint_env.reset(seed=1)
+    expert = SortExpert(period_s=joint_env.unwrapped.robot.config.period_s)
+    to_joints = JointSpaceFrames()
+    twin = joint_env.unwrapped.twin
+    for _ in range(300):
+        s = twin.read_state()
+        part_pos, part_rot = twin.part_pose()
+        pos, rot, grip = expert(
+            ee_position=s.position,
+            ee_rotation=s.rotation,
+            part_position=part_pos,
+            part_rotation=part_rot,
+            bin_position=twin.bin_position(),
+        )
+        full_state = np.array([*s.position, *rotation_to_6d(s.rotation), s.gripper, *s.joints])
+        joint_state, joint_action = to_joints(full_state, np.array([*pos, *rotation_to_6d(rot), grip]))
+        np.testing.assert_allclose(joint_state, obs["agent_pos"], atol=1e-5)
+        obs, reward, terminated, truncated, info = joint_env.step(joint_action)
+        if terminated or truncated:
+            break
+    assert terminated and not truncated and info["is_success"] and reward == 1.0
+
+
+def test_a_bad_joint_action_holds_the_arm_and_is_counted(joint_env):
+    obs, _ = joint_env.reset(seed=2)
+    hold = obs["agent_pos"].copy()
+    tool = joint_env.unwrapped.twin.measured_pose()[0]
+    bad = hold.copy()
+    bad[2] = np.inf
+    obs, _, terminated, _, info = joint_env.step(bad)
+    assert info["rejected_actions"] == 1 and not terminated
+    np.testing.assert_allclose(joint_env.unwrapped.twin.measured_pose()[0], tool, atol=2e-3)
+    _, _, _, _, info = joint_env.step(hold)  # its own joints: the arm stays
+    assert info["rejected_actions"] == 1
+    np.testing.assert_allclose(joint_env.unwrapped.twin.measured_pose()[0], tool, atol=2e-3)

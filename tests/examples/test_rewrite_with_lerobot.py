@@ -5,6 +5,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "rewrite_with_lerobot.py"
@@ -57,3 +58,39 @@ def _cropped(step, depth):
         depth=depth, camera=step._specs[0], box_min=step.crop_min, box_max=step.crop_max, plane_z=step.plane_z
     )
     return pts
+
+
+def test_joint_space_rewrite_of_a_kinova_dataset(tmp_path, make_tiny_dataset):
+    """``--joint-space``: joint state and joint-target actions (what the env's joint control plays back), the
+    depth and camera as in the plain rewrite, no layouts: ``--policy.joint_space=true`` gives them."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.pointcloud.processor import (
+        DATASET_POINTCLOUD_META,
+        depth_to_points_step_from_dataset_meta,
+    )
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+    from lerobot_curveflow.robots.kinova_gen3.collect import collect
+    from lerobot_curveflow.robots.kinova_gen3.joint_space import JointSpaceFrames
+    from lerobot_curveflow.robots.kinova_gen3.schema import JOINT_ACTION_KEYS, JOINT_STATE_KEYS
+
+    src = tmp_path / "kinova_sort"
+    config = KinovaGen3Config(twin_realtime=False, calibration_dir=tmp_path / "calib")
+    collect(episodes=1, root=src, seed=5, progress=False, config=config, num_points=128)
+    script = _script()
+    dst = script.rewrite(src=src, dst=tmp_path / "lerobot" / "kinova_sort_joint", joint_space=True)
+    assert not (dst / DATASET_POINTCLOUD_META).exists()
+    a, b = LeRobotDataset("local/kinova_sort", root=src), LeRobotDataset("local/joint", root=dst)
+    assert len(a) == len(b)
+    assert b.meta.features["observation.state"]["names"] == list(JOINT_STATE_KEYS)
+    assert b.meta.features["action"]["names"] == list(JOINT_ACTION_KEYS)
+    assert depth_to_points_step_from_dataset_meta(dst) is not None  # the camera, given by curveflow-camera
+    frames = JointSpaceFrames()
+    for i in (0, len(a) // 2, len(a) - 1):
+        state, action = frames(a[i]["observation.state"].numpy(), a[i]["action"].numpy())
+        assert torch.equal(b[i]["observation.state"], torch.from_numpy(state))
+        assert torch.equal(b[i]["action"], torch.from_numpy(action))
+    fetch = tmp_path / "fetch"
+    make_tiny_dataset(fetch, task="push", episodes=1, max_steps=4, num_points=64, image_size=64)
+    with pytest.raises(SystemExit, match="Kinova"):
+        script.rewrite(src=fetch, dst=tmp_path / "x", joint_space=True)

@@ -7,6 +7,12 @@ takes them) and the tests import these.
 - ``observation.state`` (17,) = tool centre point position (3, base frame), tool rotation as the first two
   columns of its matrix (6), gripper opening (1), joint angles (7).
 - ``action`` (10,) = the absolute tool pose target and the gripper: the state's first 10 values.
+
+Joint space (``--env.control=joint``, ``examples/kinova_joint_space.py``: the arm as a joint-space user's,
+e.g. an SO-100's, with no pose in its state):
+
+- ``observation.state`` (8,) = joint angles (7, rad), gripper opening (1);
+- ``action`` (8,) = joint-angle targets (7, rad), gripper command (1); both all scalars.
 """
 
 from __future__ import annotations
@@ -19,6 +25,10 @@ ACTION_KEYS = (*EE_POSITION_KEYS, *EE_ROTATION_KEYS, GRIPPER_KEY)
 STATE_KEYS = (*ACTION_KEYS, *JOINT_KEYS)
 ACTION_LAYOUT = ("position:3", "rotation6d:6", "scalar:1")
 STATE_LAYOUT = ("position:3", "rotation6d:6", "scalar:1", "scalar:7")
+
+JOINT_STATE_KEYS = (*JOINT_KEYS, GRIPPER_KEY)
+JOINT_ACTION_KEYS = JOINT_STATE_KEYS
+JOINT_LAYOUT = ("scalar:7", "scalar:1")
 
 STATE_DIM = len(STATE_KEYS)
 ACTION_DIM = len(ACTION_KEYS)

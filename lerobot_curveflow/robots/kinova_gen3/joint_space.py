@@ -1,0 +1,49 @@
+"""The Kinova's frames in joint space: what a joint-space arm (an SO-100, a Koch) would have recorded.
+
+A frame of the collector's pose dataset, state (17,) = [tool position (3), rotation 6-D (6), gripper (1),
+joints (7)] and action (10,) = [tool pose target (9), gripper (1)] (``schema.py``), becomes
+
+- state (8,) = joints (7, rad), gripper opening (1): ``JOINT_STATE_KEYS``;
+- action (8,) = the joint angles that put the tool at the pose target (the twin's IK, started from the
+  frame's joints, as the servo starts from the measured ones), gripper command (1): ``JOINT_ACTION_KEYS``.
+
+``--env.control=joint`` plays such actions back through forward kinematics of the same arm
+(``envs/kinova.py``), so a joint target reproduces the tool pose it was solved for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .safety import rotation_from_6d
+from .schema import ACTION_KEYS, GRIPPER_KEY, JOINT_KEYS, STATE_KEYS
+
+
+class JointSpaceFrames:
+    """Turns (state (17,), action (10,)) pairs into joint-space ones (module docstring)."""
+
+    def __init__(self):
+        from .twin import READY_JOINTS_DEG, InverseKinematics
+
+        self.ik = InverseKinematics(posture=np.radians(READY_JOINTS_DEG))
+        self._joints = [STATE_KEYS.index(k) for k in JOINT_KEYS]
+        self._gripper = STATE_KEYS.index(GRIPPER_KEY)
+        self._action_gripper = ACTION_KEYS.index(GRIPPER_KEY)
+
+    def __call__(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(state (17,), action (10,)) -> (state (8,), action (8,)), float32."""
+        state = np.asarray(state, dtype=np.float64)
+        action = np.asarray(action, dtype=np.float64)
+        if state.shape != (len(STATE_KEYS),) or action.shape != (len(ACTION_KEYS),):
+            raise ValueError(
+                f"expected the Kinova collector's state ({len(STATE_KEYS)},) and action ({len(ACTION_KEYS)},), "
+                f"got {state.shape} and {action.shape}"
+            )
+        q = state[self._joints]
+        target = self.ik.solve(q_start=q, position=action[:3], rotation=rotation_from_6d(action[3:9]))
+        joint_state = np.append(q, state[self._gripper])
+        joint_action = np.append(target, action[self._action_gripper])
+        return joint_state.astype(np.float32), joint_action.astype(np.float32)
+
+
+__all__ = ["JointSpaceFrames"]
