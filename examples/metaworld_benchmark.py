@@ -501,15 +501,16 @@ def write_markdown(table: dict, path: Path) -> None:
 
 COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
 # How strongly a column takes its policy's colour: one policy's variants (frames, sweep tags) step down this
-# list in sorted order, the untagged default first, so that no two columns of one policy share a shade.
+# list, the one run on the most tasks first (the reference carried forward, not a two-task sweep point), so
+# that no two columns of one policy share a shade.
 SHADES = (1.0, 0.6, 0.35, 0.2)
 
 
-def _shades(methods: list[tuple[str, str]]) -> dict[tuple[str, str], float]:
-    """{(policy, variant): shade}; a policy's variants in sorted order, untagged ones first."""
+def _shades(groups: dict[tuple[str, str], dict[str, list[dict]]]) -> dict[tuple[str, str], float]:
+    """{(policy, variant): shade}; a policy's variants by the number of tasks they ran, most first."""
     out: dict = {}
-    for pol in sorted({p for p, _ in methods}):
-        variants = sorted((v for p, v in methods if p == pol), key=lambda v: ("+" in v, v))
+    for pol in sorted({p for p, _ in groups}):
+        variants = sorted((v for p, v in groups if p == pol), key=lambda v: (-len(groups[(pol, v)]), v))
         for i, var in enumerate(variants):
             out[(pol, var)] = SHADES[min(i, len(SHADES) - 1)]
     return out
@@ -529,7 +530,7 @@ def plot(table: dict, path: Path) -> None:
     if not tasks:
         return
     methods = sorted(groups)
-    shades = _shades(methods)
+    shades = _shades(groups)
     series = [
         (
             "DP3 (published)",

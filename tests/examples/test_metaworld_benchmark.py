@@ -169,17 +169,18 @@ def test_diffusion_runs_at_diffusion_policys_horizon():
 
 
 def test_each_column_of_one_policy_gets_its_own_shade():
-    methods = [
-        ("curveflow", "gripper"),
-        ("curveflow", "none"),
-        ("diffusion", "-"),
-        ("diffusion", "-+lr1e-3"),
-        ("diffusion", "-+lr3e-4"),
-    ]
-    shades = bench._shades(methods)
-    assert shades[("diffusion", "-")] == 1.0  # the untagged default keeps the full colour
+    groups = {
+        ("curveflow", "gripper"): {"reach": [], "hammer": []},
+        ("curveflow", "none"): {"reach": []},
+        ("diffusion", "-"): {"reach": [], "hammer": []},
+        ("diffusion", "-+lr1e-3"): {"hammer": []},
+        ("diffusion", "-+lr3e-4"): {"reach": [], "hammer": [], "push": []},
+    }
+    shades = bench._shades(groups)
+    assert shades[("diffusion", "-+lr3e-4")] == 1.0  # the column on the most tasks keeps the full colour
+    assert shades[("curveflow", "gripper")] == 1.0
     for pol in ("curveflow", "diffusion"):
-        mine = [shades[m] for m in methods if m[0] == pol]
+        mine = [shades[m] for m in groups if m[0] == pol]
         assert len(set(mine)) == len(mine)
 
 
