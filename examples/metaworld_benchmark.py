@@ -425,6 +425,10 @@ def _mean(xs: list[float]) -> float:
     return sum(xs) / len(xs)
 
 
+def _tasks(n: int) -> str:
+    return f"{n} task" + ("" if n == 1 else "s")
+
+
 def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) -> str:
     """The table's last row: each column's mean over the tasks it ran, next to DP3's published mean on those."""
 
@@ -437,9 +441,9 @@ def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) ->
         ran = [t for t in tasks if groups[m].get(t)]
         p = _mean([_mean([r["protocol"] for r in groups[m][t]]) for t in ran])
         f = _mean([_mean([r["final_success"] for r in groups[m][t]]) for t in ran])
-        cells.append(f"**{p:.1f}** / {f:.1f}% ({len(ran)} tasks; DP3 {published_mean(ran, 'DP3')} on them)")
+        cells.append(f"**{p:.1f}** / {f:.1f}% ({_tasks(len(ran))}; DP3 {published_mean(ran, 'DP3')} on them)")
     return (
-        f"| mean ({len(tasks)} tasks) | | | {published_mean(tasks, 'DP3')} | "
+        f"| mean ({_tasks(len(tasks))}) | | | {published_mean(tasks, 'DP3')} | "
         f"{published_mean(tasks, 'Diffusion Policy')} | " + " | ".join(cells) + " |"
     )
 
@@ -502,7 +506,7 @@ def write_markdown(table: dict, path: Path) -> None:
 COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
 # How strongly a column takes its policy's colour: one policy's variants (frames, sweep tags) step down this
 # list, the one run on the most tasks first (the reference carried forward, not a two-task sweep point), so
-# that no two columns of one policy share a shade.
+# that no two of a policy's first four columns share a shade (a fifth and later take the palest).
 SHADES = (1.0, 0.6, 0.35, 0.2)
 
 

@@ -82,7 +82,11 @@ def rewrite(*, src: Path, dst: Path, joint_space: bool = False) -> Path:
     }
     to_joints = None
     if joint_space:
-        from lerobot_curveflow.robots.kinova_gen3.joint_space import JointSpaceFrames
+        from lerobot_curveflow.robots.kinova_gen3.joint_space import (
+            MAX_RESIDUAL_DEG,
+            MAX_RESIDUAL_M,
+            JointSpaceFrames,
+        )
         from lerobot_curveflow.robots.kinova_gen3.schema import JOINT_ACTION_KEYS, JOINT_STATE_KEYS
 
         if source.meta.robot_type != "kinova_gen3":
@@ -121,6 +125,12 @@ def rewrite(*, src: Path, dst: Path, joint_space: bool = False) -> Path:
         )
     out.save_episode()
     out.finalize()
+    if to_joints is not None:
+        print(
+            f"joint targets: {to_joints.unsolved} of {len(source)} frames missed their pose target by more than "
+            f"{MAX_RESIDUAL_M * 1e3:g} mm / {MAX_RESIDUAL_DEG:g} deg (largest miss {to_joints.max_residual_m * 1e3:.2f} mm, "
+            f"{to_joints.max_residual_deg:.3f} deg)"
+        )
     calib_file = dst.parent / f"{dst.name}_camera.json"
     calib_file.write_text(json.dumps(calib, indent=2))
     calibration.main(["--root", str(dst), "--key", key, "--calibration", str(calib_file)])

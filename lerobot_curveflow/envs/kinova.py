@@ -15,14 +15,15 @@ Action (10,): the absolute tool pose target and gripper (``ACTION_KEYS``).
 ``control="joint"`` makes it the arm of a joint-space user (an SO-100's kind of data): ``agent_pos`` (8,) =
 joint angles (7, rad) and gripper opening, action (8,) = joint-angle targets and gripper
 (``JOINT_STATE_KEYS``, ``JOINT_ACTION_KEYS``). A joint target becomes the tool pose it puts the TCP at
-(forward kinematics of the twin's arm), which goes through the same safety layer and servo; the 7-DoF arm's
-redundancy is resolved by the servo's IK, so the joints reached may differ from the targets by a motion
-along the null space, never in the tool's pose.
+(forward kinematics of the twin's arm), which goes through the same safety layer and servo as a pose
+action: the tool goes where the target puts it up to the safety layer's clamps (workspace, step and speed
+limits) and the servo's tracking, and the 7-DoF arm's redundancy is resolved by the servo's IK, so the
+joints reached may differ from the targets by a motion along the null space.
 
-``task`` is one of the twin's
-tasks (``robots/kinova_gen3/tasks``) and ``task_split`` its objects (``train`` or ``unseen``). Success: the
-task's simulator test (``info["is_success"]``), which ends the episode. ``reset(seed=s)`` lays the scene out
-as the collector's seed ``s`` does, so evaluation seeds that were not collected are held-out layouts.
+``task`` is one of the twin's tasks (``robots/kinova_gen3/tasks``) and ``task_split`` its objects (``train``
+or ``unseen``). Success: the task's simulator test (``info["is_success"]``), which ends the episode.
+``reset(seed=s)`` lays the scene out as the collector's seed ``s`` does, so evaluation seeds that were not
+collected are held-out layouts.
 
 Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
 which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
@@ -164,7 +165,9 @@ class KinovaTwinEnv(gym.Env):
             self.rejected_actions += 1
             self._episode_rejected += 1
             if self._episode_rejected == 1:
-                logger.warning("curveflow_kinova: action refused (%s); the arm holds", e)
+                bad = [k for k, v in zip(self._action_keys, action) if not math.isfinite(v)]
+                named = f" (non-finite {bad})" if bad and self.control == "joint" else ""
+                logger.warning("curveflow_kinova: action refused (%s)%s; the arm holds", e, named)
             self.robot.advance_twin(1)
         success = self.twin.is_success()
         if success and self.settle_periods:  # judged again once the part has come to rest
@@ -174,17 +177,18 @@ class KinovaTwinEnv(gym.Env):
         return obs, float(success), bool(success), False, self._info(success=success)
 
     def _pose_action(self, action: np.ndarray) -> dict[str, float]:
-        """The robot's pose action for the env's action (10,) or, in joint control, (8,)."""
+        """The robot's pose action for the env's action (10,) or, in joint control, (8,): the pose that
+        forward kinematics gives. A non-finite joint target gives a NaN pose, which the robot refuses and
+        holds the arm for, as it does a NaN pose action (its safety events record it)."""
         if self.control == "pose":
             return dict(zip(self._action_keys, action.tolist()))
-        from lerobot_curveflow.robots.kinova_gen3.safety import UnsafeActionError, rotation_to_6d
+        from lerobot_curveflow.robots.kinova_gen3.safety import rotation_to_6d
 
-        bad = [k for k, v in zip(self._action_keys, action) if not math.isfinite(v)]
-        if bad:
-            self.twin.stop()  # as the robot does with a refused pose: the arm holds
-            raise UnsafeActionError(f"non-finite joint action at {bad}")
-        pos, rot = self.twin.ik.forward(action[:7])
-        return dict(zip(self._pose_keys, [*pos, *rotation_to_6d(rot), float(action[7])]))
+        n = len(self._action_keys) - 1  # the joints; the last value is the gripper
+        if not np.isfinite(action[:n]).all():
+            return dict.fromkeys(self._pose_keys[:-1], math.nan) | {self._pose_keys[-1]: float(action[n])}
+        pos, rot = self.twin.ik.forward(action[:n])
+        return dict(zip(self._pose_keys, [*pos, *rotation_to_6d(rot), float(action[n])]))
 
     def render(self) -> np.ndarray | None:
         """The last depth frame as a grey image (H, W, 3) uint8 (near = light), for lerobot-eval's videos."""

@@ -177,14 +177,22 @@ def test_the_expert_solves_a_layout_in_joint_space(joint_env):
 
 
 def test_a_bad_joint_action_holds_the_arm_and_is_counted(joint_env):
+    env = joint_env.unwrapped
     obs, _ = joint_env.reset(seed=2)
-    hold = obs["agent_pos"].copy()
-    tool = joint_env.unwrapped.twin.measured_pose()[0]
-    bad = hold.copy()
+    twin = env.twin
+    start = twin.measured_pose()[0]
+    pos, rot = twin.measured_pose()
+    far = twin.ik.solve(q_start=obs["agent_pos"][:7], position=pos + np.array([0.0, 0.08, 0.0]), rotation=rot)
+    moving = np.append(far, obs["agent_pos"][7])
+    for _ in range(3):
+        obs, _, _, _, info = joint_env.step(moving)
+    assert info["rejected_actions"] == 0 and np.linalg.norm(twin.measured_pose()[0] - start) > 0.005
+    bad = moving.copy()
     bad[2] = np.inf
     obs, _, terminated, _, info = joint_env.step(bad)
     assert info["rejected_actions"] == 1 and not terminated
-    np.testing.assert_allclose(joint_env.unwrapped.twin.measured_pose()[0], tool, atol=2e-3)
-    _, _, _, _, info = joint_env.step(hold)  # its own joints: the arm stays
-    assert info["rejected_actions"] == 1
-    np.testing.assert_allclose(joint_env.unwrapped.twin.measured_pose()[0], tool, atol=2e-3)
+    assert any("rejected" in e for e in map(str, env.robot.safety_events))  # the robot's own refusal
+    held = twin.measured_pose()[0]
+    twin.advance(5)  # no new command: the arm stays where the refusal stopped it, short of the target
+    assert np.linalg.norm(twin.measured_pose()[0] - held) < 0.005
+    assert np.linalg.norm(twin.measured_pose()[0] - (pos + [0.0, 0.08, 0.0])) > 0.03

@@ -82,8 +82,8 @@ def test_table_markdown_and_plot(tmp_path):
     assert "| 24 | 18 |" in row and "**50** / 43% (10 min, n=2)" in row and "**10** / 8% (10 min)" in row
     assert "| 2% |" in row
     mean = next(line for line in md.splitlines() if line.startswith("| mean ("))
-    assert mean.startswith("| mean (1 tasks) | | | 24.0 | 18.0 |")
-    assert "**50.0** / 43.0% (1 tasks; DP3 24.0 on them)" in mean and "**10.0** / 8.0% (1 tasks" in mean
+    assert mean.startswith("| mean (1 task) | | | 24.0 | 18.0 |")
+    assert "**50.0** / 43.0% (1 task; DP3 24.0 on them)" in mean and "**10.0** / 8.0% (1 task" in mean
     assert results.with_suffix(".png").stat().st_size > 1000
 
 
@@ -195,4 +195,4 @@ def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
     # DP3 published reach 24, hammer 76; 2-D Diffusion Policy 18, 15.
     assert mean.startswith("| mean (2 tasks) | | | 50.0 | 16.5 |")
     assert "**65.0** / 65.0% (2 tasks; DP3 50.0 on them)" in mean
-    assert "**10.0** / 8.0% (1 tasks; DP3 24.0 on them)" in mean
+    assert "**10.0** / 8.0% (1 task; DP3 24.0 on them)" in mean

@@ -8,8 +8,9 @@ takes them) and the tests import these.
   columns of its matrix (6), gripper opening (1), joint angles (7).
 - ``action`` (10,) = the absolute tool pose target and the gripper: the state's first 10 values.
 
-Joint space (``--env.control=joint``, ``examples/kinova_joint_space.py``: the arm as a joint-space user's,
-e.g. an SO-100's, with no pose in its state):
+Joint space (``--env.control=joint``; ``joint_space.py`` and ``examples/rewrite_with_lerobot.py
+--joint-space`` turn the collector's frames into these): the arm as a joint-space user's, e.g. an SO-100's,
+with no pose in its state:
 
 - ``observation.state`` (8,) = joint angles (7, rad), gripper opening (1);
 - ``action`` (8,) = joint-angle targets (7, rad), gripper command (1); both all scalars.
@@ -28,7 +29,6 @@ STATE_LAYOUT = ("position:3", "rotation6d:6", "scalar:1", "scalar:7")
 
 JOINT_STATE_KEYS = (*JOINT_KEYS, GRIPPER_KEY)
 JOINT_ACTION_KEYS = JOINT_STATE_KEYS
-JOINT_LAYOUT = ("scalar:7", "scalar:1")
 
 STATE_DIM = len(STATE_KEYS)
 ACTION_DIM = len(ACTION_KEYS)

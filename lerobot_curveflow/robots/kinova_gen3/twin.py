@@ -61,6 +61,7 @@ class InverseKinematics:
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.iterations = iterations
         self._fk_data: mujoco.MjData | None = None
+        self._site = self.model.site(TCP_SITE).id
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The TCP's position (3,) and rotation (3, 3) in the base frame at joint angles ``q`` (7,) (rad)."""
@@ -68,7 +69,7 @@ class InverseKinematics:
             self._fk_data = mujoco.MjData(self.model)
         self._fk_data.qpos[:] = np.asarray(q, dtype=np.float64)
         mujoco.mj_kinematics(self.model, self._fk_data)
-        site = self.model.site(TCP_SITE).id
+        site = self._site
         return self._fk_data.site_xpos[site].copy(), self._fk_data.site_xmat[site].reshape(3, 3).copy()
 
     def solve(self, *, q_start: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:

@@ -46,5 +46,9 @@ def test_joint_targets_put_the_tool_at_the_pose_target(robot):
     assert np.linalg.norm(fk_pos - target_pos) < 1e-3
     angle = np.degrees(np.arccos(np.clip((np.trace(fk_rot.T @ target_rot) - 1) / 2, -1.0, 1.0)))
     assert angle < 0.5
+    assert frames.unsolved == 0 and frames.max_residual_m < 1e-3
+    unreachable = np.array([*(pos + [1.5, 0.0, 0.0]), *rotation_to_6d(target_rot), 0.25])
+    frames(state, unreachable)  # kept, but counted: the arm cannot reach 1.5 m further out
+    assert frames.unsolved == 1 and frames.max_residual_m > 0.1
     with pytest.raises(ValueError, match=r"\(17,\).*\(10,\)"):
         frames(state[:10], action)
