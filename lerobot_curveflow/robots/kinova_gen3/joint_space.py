@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .safety import rotation_from_6d
+from .safety import rotation_angle, rotation_from_6d
 from .schema import ACTION_KEYS, GRIPPER_KEY, JOINT_KEYS, STATE_KEYS
 
 # A joint target whose forward kinematics misses the pose target by more than this is counted (an
@@ -57,7 +57,7 @@ class JointSpaceFrames:
         target = self.ik.solve(q_start=q, position=action[:3], rotation=rotation)
         pos, rot = self.ik.forward(target)
         miss_m = float(np.linalg.norm(pos - action[:3]))
-        miss_deg = float(np.degrees(np.arccos(np.clip((np.trace(rot.T @ rotation) - 1.0) / 2.0, -1.0, 1.0))))
+        miss_deg = float(np.degrees(rotation_angle(rot, rotation)))
         self.max_residual_m = max(self.max_residual_m, miss_m)
         self.max_residual_deg = max(self.max_residual_deg, miss_deg)
         self.unsolved += miss_m > MAX_RESIDUAL_M or miss_deg > MAX_RESIDUAL_DEG

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lerobot_curveflow.robots.kinova_gen3.joint_space import JointSpaceFrames
-from lerobot_curveflow.robots.kinova_gen3.safety import rotation_from_6d, rotation_to_6d
+from lerobot_curveflow.robots.kinova_gen3.safety import rotation_angle, rotation_from_6d, rotation_to_6d
 from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
 
 
@@ -44,7 +44,7 @@ def test_joint_targets_put_the_tool_at_the_pose_target(robot):
     assert joint_action[7] == pytest.approx(0.25)
     fk_pos, fk_rot = frames.ik.forward(joint_action[:7].astype(np.float64))
     assert np.linalg.norm(fk_pos - target_pos) < 1e-3
-    angle = np.degrees(np.arccos(np.clip((np.trace(fk_rot.T @ target_rot) - 1) / 2, -1.0, 1.0)))
+    angle = np.degrees(rotation_angle(fk_rot, target_rot))
     assert angle < 0.5
     assert frames.unsolved == 0 and frames.max_residual_m < 1e-3
     unreachable = np.array([*(pos + [1.5, 0.0, 0.0]), *rotation_to_6d(target_rot), 0.25])
