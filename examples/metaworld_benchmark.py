@@ -110,16 +110,25 @@ DIFFUSION_CHANGES = (
 )
 
 
-def _git_commit() -> str:
+def _git_commit(checkout: Path | None = None) -> str:
+    """The short commit of ``checkout`` (this file's), "+dirty" when a file other than ``results/`` differs:
+    the benchmark writes its own table there while it runs, which says nothing about the code measured."""
+    here = checkout or Path(__file__).resolve().parent
     try:
-        here = Path(__file__).resolve().parent
         head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True
         )
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True)
-        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", ":(top)", ":(top,exclude)results"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+        )
     except OSError:
         return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 @contextlib.contextmanager

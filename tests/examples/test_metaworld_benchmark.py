@@ -196,3 +196,31 @@ def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
     assert mean.startswith("| mean (2 tasks) | | | 50.0 | 16.5 |")
     assert "**65.0** / 65.0% (2 tasks; DP3 50.0 on them)" in mean
     assert "**10.0** / 8.0% (1 task; DP3 24.0 on them)" in mean
+
+
+def test_commit_mark_ignores_the_results_the_benchmark_writes(tmp_path):
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    git("config", "user.email", "t@example.com")
+    git("config", "user.name", "t")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table.md").write_text("old\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", ".")
+    git("commit", "-q", "-m", "init")
+    clean = bench._git_commit(tmp_path)
+    assert clean and not clean.endswith("+dirty") and clean != "unknown"
+    (tmp_path / "results" / "table.md").write_text("new\n")  # what a run writes
+    (tmp_path / "results" / "new.json").write_text("{}\n")
+    assert bench._git_commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("x = 2\n")  # the code measured changed
+    assert bench._git_commit(tmp_path) == clean + "+dirty"
+    git("checkout", "code.py")
+    (tmp_path / "examples").mkdir()
+    (tmp_path / "examples" / "new.py").write_text("y = 1\n")  # an untracked file counts too
+    assert bench._git_commit(tmp_path / "examples") == clean + "+dirty"
+    assert bench._git_commit(tmp_path.parent / "no-such-dir") == "unknown"
