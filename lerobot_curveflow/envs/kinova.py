@@ -41,11 +41,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from lerobot_curveflow.robots.kinova_gen3.schema import ENV_STATE_DIM
+
 logger = logging.getLogger(__name__)
 
 MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz
 CONTROLS = ("pose", "joint")
-ENV_STATE_DIM = 8
 
 
 class KinovaTwinEnv(gym.Env):
@@ -129,11 +130,8 @@ class KinovaTwinEnv(gym.Env):
 
     def privileged_state(self) -> np.ndarray:
         """(8,): object position (3,) and yaw (rad), target fixture position (3,) and yaw: the simulator's,
-        not the camera's."""
-        pos, rot = self.twin.object_pose()
-        target, target_yaw = self.twin.target_pose()
-        yaw = math.atan2(rot[1, 0], rot[0, 0])
-        return np.array([*pos, yaw, *target, target_yaw], dtype=np.float32)
+        not the camera's (``ENV_STATE_KEYS``; what the collector stores as ``observation.environment_state``)."""
+        return self.twin.privileged_state()
 
     def _info(self, *, success: bool) -> dict[str, Any]:
         return {

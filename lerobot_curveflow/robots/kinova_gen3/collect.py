@@ -13,12 +13,18 @@ this one uses):
   Pixels outside the crop box grown by 1 mm are stored as 0 (``--mask-depth``, on by default): the
   step's crop drops them anyway, so the points are the same as from the full image.
 - ``depth``: the same key as a LeRobot depth-image feature (float32 metres, ``info.is_depth_map``).
-LeRobot returns either in millimetres, like the robot's uint16 depth at deployment. Every layout stores
+- ``state_only``: no camera feature, and ``observation.environment_state`` (8,) float32 = the simulator's
+  object and target poses (``ENV_STATE_KEYS``): the dataset of state-based reference policies (LeRobot's
+  ``diffusion`` on the state and the privileged poses, which no real robot gives; the depth layouts leave
+  them out, so a checkpoint trained on those needs only what the robot gives). The same seeds give the
+  same episodes as a depth layout.
+LeRobot returns either depth layout in millimetres, like the robot's uint16 depth at deployment. Every
+layout stores
 - ``observation.state`` (17,) float32 = the robot's scalar features in order
   [ee.x/y/z (3), ee.r6_0..5 (6), gripper (1), joint_1..7 (7)] (``STATE_KEYS``; ``schema.py``),
 - ``action`` (10,) float32 = what the robot's safety layer actually sent (``ACTION_KEYS``: absolute tool
   pose target and gripper), the policy's action_layout ["position:3", "rotation6d:6", "scalar:1"],
-- optionally (``--rgb``) ``observation.images.<camera>`` (H, W, 3) uint8 (an image feature in both layouts),
+- optionally (``--rgb``) ``observation.images.<camera>`` (H, W, 3) uint8 (an image feature in every layout),
 - ``<root>/meta/curveflow_pointcloud.json``: the ``curveflow_depth_to_points`` step config (this camera's
   intrinsics and camera-to-base extrinsic, depth_scale = 0.001 m/mm, crop box, table removal) and the
   state and action layouts, from where the policy takes them.
@@ -52,7 +58,7 @@ from lerobot_curveflow.data.collect import (
 from .config_kinova_gen3 import KinovaGen3Config
 from .kinova_gen3 import KinovaGen3
 from .safety import rotation_from_6d, rotation_to_6d
-from .schema import ACTION_KEYS, ACTION_LAYOUT, STATE_KEYS, STATE_LAYOUT
+from .schema import ACTION_KEYS, ACTION_LAYOUT, ENV_STATE_KEYS, STATE_KEYS, STATE_LAYOUT
 from .tasks import DEFAULT_TASK, SPLITS, TASK_NAMES, get_task
 
 # Point-cloud crop for the sorting scene (base frame): the table area in reach, up to 0.6 m; the table
@@ -60,6 +66,7 @@ from .tasks import DEFAULT_TASK, SPLITS, TASK_NAMES, get_task
 CROP_MIN = (0.05, -0.6, -0.01)
 CROP_MAX = (0.95, 0.6, 0.6)
 PLANE_Z = 0.004
+LAYOUTS = (*DEPTH_LAYOUTS, "state_only")
 
 
 def dataset_features(*, config: KinovaGen3Config, rgb: bool, layout: str = DEFAULT_LAYOUT) -> dict:
@@ -67,10 +74,19 @@ def dataset_features(*, config: KinovaGen3Config, rgb: bool, layout: str = DEFAU
     features = {
         "observation.state": {"dtype": "float32", "shape": (len(STATE_KEYS),), "names": list(STATE_KEYS)},
         "action": {"dtype": "float32", "shape": (len(ACTION_KEYS),), "names": list(ACTION_KEYS)},
-        f"observation.images.{cam.name}_depth": depth_feature(
-            layout=layout, height=cam.height, width=cam.width
-        ),
     }
+    if layout in DEPTH_LAYOUTS:
+        features[f"observation.images.{cam.name}_depth"] = depth_feature(
+            layout=layout, height=cam.height, width=cam.width
+        )
+    elif layout == "state_only":
+        features["observation.environment_state"] = {
+            "dtype": "float32",
+            "shape": (len(ENV_STATE_KEYS),),
+            "names": list(ENV_STATE_KEYS),
+        }
+    else:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got '{layout}'")
     if rgb:
         features[f"observation.images.{cam.name}"] = {
             "dtype": "image",
@@ -89,7 +105,8 @@ def run_expert_episode(
     force_yaw_zero: bool = False,
     observe_camera: bool = True,
 ) -> bool:
-    """Reset the twin with ``seed`` and run its task's expert; ``on_frame(obs, sent)`` per step.
+    """Reset the twin with ``seed`` and run its task's expert; ``on_frame(obs, sent, env_state)`` per step
+    (the robot's observation, the action its safety layer sent, ``twin.privileged_state()`` when observed).
 
     True on success. ``max_steps`` None: the task's. ``observe_camera=False`` (no ``on_frame``) reads the
     arm state without rendering: the same episode, several times faster (success-rate measurements).
@@ -117,6 +134,7 @@ def run_expert_episode(
             ee_pos, ee_rot = state.position, state.rotation
         obj_pos, obj_rot = twin.object_pose()
         target_pos, target_yaw = twin.target_pose()
+        env_state = twin.privileged_state() if on_frame is not None else None  # as observed
         pos, rot, grip = expert(
             ee_position=ee_pos,
             ee_rotation=ee_rot,
@@ -128,7 +146,7 @@ def run_expert_episode(
         action = dict(zip(ACTION_KEYS, [*pos, *rotation_to_6d(rot), grip]))
         sent = robot.send_action(action)
         if on_frame is not None:
-            on_frame(obs, sent)
+            on_frame(obs, sent, env_state)
         if expert.done:
             break
     robot.advance_twin(10)  # let the object settle before judging
@@ -158,15 +176,15 @@ def collect(
 
     ``task`` / ``split``: the twin's task and object split (None: the config's; default ``sort``,
     ``train``); the frames' task string is the task's description. ``max_steps`` None: the task's.
-    ``layout``: ``depth_video`` (default) or ``depth`` (module docstring); ``mask_depth`` stores 0 for the
-    pixels outside the crop box (grown by 1 mm), which the step's crop drops anyway.
+    ``layout``: ``depth_video`` (default), ``depth`` or ``state_only`` (module docstring); ``mask_depth``
+    stores 0 for the pixels outside the crop box (grown by 1 mm), which the step's crop drops anyway.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
 
-    if layout not in DEPTH_LAYOUTS:
-        raise ValueError(f"layout must be one of {DEPTH_LAYOUTS}, got '{layout}'")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got '{layout}'")
     root = Path(root)
     if root.exists():
         if not overwrite:
@@ -210,18 +228,21 @@ def collect(
     max_failures = episodes if max_failures is None else max_failures
     kept, failed, s = [], [], seed
 
-    def on_frame(obs, sent):
-        depth = obs[f"{cam.name}_depth"].astype(np.float32) * cam.depth_scale  # (H, W, 1) metres
-        if mask_depth:
-            depth = mask_depth_outside(
-                depth[..., 0], camera=spec_m, crop_min=CROP_MIN, crop_max=CROP_MAX, plane_z=PLANE_Z
-            )[..., None]
+    def on_frame(obs, sent, env_state):
         frame = {
             "observation.state": np.array([obs[k] for k in STATE_KEYS], dtype=np.float32),
             "action": np.array([sent[k] for k in ACTION_KEYS], dtype=np.float32),
-            depth_key: depth,
             "task": twin_task.description,
         }
+        if layout == "state_only":
+            frame["observation.environment_state"] = env_state
+        else:
+            depth = obs[f"{cam.name}_depth"].astype(np.float32) * cam.depth_scale  # (H, W, 1) metres
+            if mask_depth:
+                depth = mask_depth_outside(
+                    depth[..., 0], camera=spec_m, crop_min=CROP_MIN, crop_max=CROP_MAX, plane_z=PLANE_Z
+                )[..., None]
+            frame[depth_key] = depth
         if rgb:
             frame[f"observation.images.{cam.name}"] = obs[cam.name]
         ds.add_frame(frame)
@@ -267,6 +288,7 @@ def collect(
             "action_keys": list(ACTION_KEYS),
             "state_layout": list(STATE_LAYOUT),
             "action_layout": list(ACTION_LAYOUT),
+            **({"environment_state_keys": list(ENV_STATE_KEYS)} if layout == "state_only" else {}),
         }
     )
     meta_path.write_text(json.dumps(payload, indent=2))
@@ -292,7 +314,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="per episode (default: the task's)")
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--rgb", action="store_true", help="also store the RGB image")
-    p.add_argument("--layout", default=DEFAULT_LAYOUT, choices=DEPTH_LAYOUTS)
+    p.add_argument(
+        "--layout",
+        default=DEFAULT_LAYOUT,
+        choices=LAYOUTS,
+        help="state_only: no camera (the dataset of state-based references such as LeRobot's diffusion)",
+    )
     p.add_argument("--depth-video-gop", type=int, default=DEPTH_VIDEO_GOP)
     p.add_argument(
         "--mask-depth",

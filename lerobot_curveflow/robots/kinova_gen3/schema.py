@@ -14,6 +14,10 @@ with no pose in its state:
 
 - ``observation.state`` (8,) = joint angles (7, rad), gripper opening (1);
 - ``action`` (8,) = joint-angle targets (7, rad), gripper command (1); both all scalars.
+
+``observation.environment_state`` (8,) = the simulator's object position (3, base frame) and yaw (rad), the
+target fixture's (bin, peg, slot, container) position (3) and yaw: privileged, known only in the twin, for
+state-based reference policies (the env's ``environment_state`` and the collector's datasets).
 """
 
 from __future__ import annotations
@@ -30,5 +34,10 @@ STATE_LAYOUT = ("position:3", "rotation6d:6", "scalar:1", "scalar:7")
 JOINT_STATE_KEYS = (*JOINT_KEYS, GRIPPER_KEY)
 JOINT_ACTION_KEYS = JOINT_STATE_KEYS
 
+ENV_STATE_KEYS = (
+    "object.x", "object.y", "object.z", "object.yaw", "target.x", "target.y", "target.z", "target.yaw",
+)  # fmt: skip
+
 STATE_DIM = len(STATE_KEYS)
 ACTION_DIM = len(ACTION_KEYS)
+ENV_STATE_DIM = len(ENV_STATE_KEYS)

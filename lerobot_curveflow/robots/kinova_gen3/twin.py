@@ -199,6 +199,14 @@ class KinovaTwin(SimulatedArmBackend):
         w, _, _, z = self.model.body_quat[body]
         return self.model.body_pos[body].copy(), float(2 * np.arctan2(z, w))
 
+    def privileged_state(self) -> np.ndarray:
+        """(8,) float32 (``schema.ENV_STATE_KEYS``): the object's position (3,) and yaw (rad), the target
+        fixture's position (3,) and yaw; the simulator's, not the camera's."""
+        pos, rot = self.part_pose()
+        target, target_yaw = self.target_pose()
+        yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        return np.array([*pos, yaw, *target, target_yaw], dtype=np.float32)
+
     def bin_position(self) -> np.ndarray:
         """The target fixture's position (3,)."""
         return self.target_pose()[0]

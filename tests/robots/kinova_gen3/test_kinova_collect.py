@@ -30,10 +30,10 @@ TINY = dict(
 
 @pytest.fixture(scope="module")
 def twin_datasets(tmp_path_factory):
-    """{layout: root}: one episode of seed 5 in each depth layout."""
+    """{layout: root}: one episode of seed 5 in each layout."""
     base = tmp_path_factory.mktemp("kinova")
     roots = {}
-    for layout in ("depth_video", "depth"):
+    for layout in ("depth_video", "depth", "state_only"):
         config = KinovaGen3Config(twin_realtime=False, calibration_dir=base / f"calib_{layout}")
         roots[layout] = base / layout
         collect(
@@ -90,6 +90,42 @@ def test_the_default_layout_is_the_masked_depth_video(twin_datasets):
     torch.testing.assert_close(
         video.hf_dataset["observation.state"][-1], image.hf_dataset["observation.state"][-1]
     )
+
+
+def test_state_only_layout_is_the_same_episode_with_the_privileged_poses(twin_datasets):
+    """The reference policies' dataset: no camera, the simulator's poses, the depth layout's states and
+    actions frame for frame; its first poses are what the eval env observes at reset on the same seed."""
+    from lerobot_curveflow.envs.kinova import KinovaTwinEnv
+    from lerobot_curveflow.robots.kinova_gen3.schema import ENV_STATE_KEYS
+
+    ds = LeRobotDataset(REPO, root=twin_datasets["state_only"])
+    video = LeRobotDataset(REPO, root=twin_datasets["depth_video"])
+    assert DEPTH not in ds.meta.features and ds.meta.video_keys == []
+    assert ds.meta.features["observation.environment_state"]["names"] == list(ENV_STATE_KEYS)
+    assert "observation.environment_state" not in video.meta.features  # the robot does not give it
+    assert len(ds) == len(video)
+
+    def column(d, key):
+        return torch.stack(list(d.hf_dataset[key]))
+
+    for key in ("observation.state", "action"):
+        torch.testing.assert_close(column(ds, key), column(video, key), rtol=0, atol=0)
+    env_state = column(ds, "observation.environment_state")
+    assert env_state.shape == (len(ds), 8) and torch.isfinite(env_state).all()
+    env = KinovaTwinEnv(task="sort")
+    try:
+        obs, _ = env.reset(seed=5)
+    finally:
+        env.close()
+    np.testing.assert_allclose(env_state[0].numpy(), obs["environment_state"], rtol=0, atol=1e-6)
+    # The part moves to the bin: its last position is near the target's, the target never moves.
+    assert float(torch.linalg.norm(env_state[-1, :2] - env_state[-1, 4:6])) < 0.1
+    assert float((env_state[:, 4:] - env_state[0, 4:]).abs().max()) == 0.0
+    assert float(torch.linalg.norm(env_state[0, :2] - env_state[-1, :2])) > 0.1
+    meta = json.loads((twin_datasets["state_only"] / "meta" / "curveflow_pointcloud.json").read_text())
+    assert meta["layout"] == "state_only" and meta["environment_state_keys"] == list(ENV_STATE_KEYS)
+    with pytest.raises(ValueError, match="state_only"):
+        collect(episodes=1, root=twin_datasets["state_only"].parent / "bad", layout="points", progress=False)
 
 
 def _preprocessor(root):
