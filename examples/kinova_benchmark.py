@@ -16,23 +16,28 @@ Per task:
    reader (``CURVEFLOW_FAST_READER=1``). Checkpoints at half and at the end.
 3. ``lerobot-eval --env.type=curveflow_kinova`` of the final checkpoint on ``--episodes`` held-out layouts
    (twin seeds 1000..), with the training objects (``--env.task_split=train``) and the unseen ones
-   (``unseen``). Doing nothing never succeeds: every task starts with its object outside the target.
+   (``unseen``). Doing nothing (the arm held still for an episode's 15 s on the same layouts) is the floor.
 
 Policies (``--policies``):
 - ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes; the VN frame network, a yaw
   about gravity estimated from the points, at the tool);
 - ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
   never turned): the ablation of the paper's claim that the frame makes random-yaw tasks learnable;
-- ``diffusion``: LeRobot's diffusion on the robot's state and the privileged poses (more than the camera
-  gives), with the changes to LeRobot's defaults of ``metaworld_benchmark.py`` (``DIFFUSION_CHANGES``) and
-  its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World sweep; LeRobot's default 1e-4).
+- ``diffusion``: LeRobot's diffusion on the robot's state and the privileged object and target poses
+  (more than the camera gives; LeRobot leaves ``observation.environment_state`` unnormalised: metres and
+  raw yaw angles), with the changes to LeRobot's defaults of ``metaworld_benchmark.py``
+  (``DIFFUSION_CHANGES``) and its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World
+  sweep; LeRobot's default 1e-4).
 
-A finished run is never redone (the table is resumed); results go to ``--results``.json / .md / .png.
+A finished run is never redone (the table is resumed); a run whose stored settings (minutes, demos,
+episodes, threads, flags, the YAML config's text) differ from the command's is an error, not a reuse.
+Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -51,6 +56,7 @@ from metaworld_benchmark import (  # noqa: E402
     _git_commit,
     _locked,
     _successes,
+    claim_run,
     get_step_identifier,
     step_seconds,
 )
@@ -67,7 +73,7 @@ POLICIES = {
 LABELS = {
     "cf_vn": "CurveFlow (VN frame)",
     "cf_norot": "CurveFlow, no rotation",
-    "diffusion": "LeRobot diffusion (state + object poses)",
+    "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 SPLITS = ("train", "unseen")
 EVAL_SEED = 1000
@@ -100,9 +106,18 @@ def data_root(output: Path, task: str, *, state_only: bool) -> Path:
     return output / "data" / (f"kinova_{task}_state" if state_only else f"kinova_{task}")
 
 
+def _episodes_in(root: Path) -> int:
+    return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
+
+
 def collect(*, task: str, root: Path, state_only: bool, episodes: int, log: Path) -> Path:
     """The task's demonstrations (twin seeds 0..), collected once and reused; returns the dataset root."""
     if (root / "meta" / "curveflow_pointcloud.json").exists():
+        if _episodes_in(root) != episodes:
+            raise SystemExit(
+                f"{root} holds {_episodes_in(root)} demonstrations, not --demos {episodes}: "
+                "delete it to collect again, or pass its number"
+            )
         return root
     cmd = [_bin("curveflow-kinova-collect"), f"--task={task}", f"--episodes={episodes}", f"--root={root}"]
     if state_only:
@@ -128,7 +143,37 @@ def train_command(*, flags: list[str], data: Path, out: Path, steps: int, pilot:
 
 def budget_steps(*, minutes: float, step_s: float) -> int:
     """The budget in steps, rounded down to hundreds (at least 200: checkpoints at half and the end)."""
-    return max(200, int(60.0 * minutes / step_s) // 100 * 100)
+    return max(200, int(60.0 * minutes / step_s + 1e-6) // 100 * 100)  # 1e-6: 900 / 0.6 is 1499.99...
+
+
+def settings(args, *, policy: str) -> dict:
+    """What a run's numbers depend on; a stored run with other settings is not reused."""
+    flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
+    config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
+    return {
+        "flags": flags,
+        "config_sha256": hashlib.sha256(Path(config).read_bytes()).hexdigest()[:16] if config else None,
+        "minutes": float(args.minutes),
+        "demos": int(args.demos),
+        "episodes": int(args.episodes),
+        "threads": int(args.threads),
+    }
+
+
+def zero_action_success(*, task: str, split: str, episodes: int) -> float:
+    """% of the held-out layouts solved with the arm held still for a whole episode (the floor)."""
+    from lerobot_curveflow.envs.kinova import MAX_EPISODE_STEPS, KinovaTwinEnv
+
+    env = KinovaTwinEnv(task=task, task_split=split)
+    try:
+        solved = 0
+        for seed in range(EVAL_SEED, EVAL_SEED + episodes):
+            env.reset(seed=seed)
+            env.robot.advance_twin(MAX_EPISODE_STEPS)
+            solved += bool(env.twin.is_success())
+    finally:
+        env.close()
+    return 100.0 * solved / episodes
 
 
 def eval_command(*, checkpoint: Path, task: str, split: str, episodes: int, out: Path) -> list[str]:
@@ -147,7 +192,6 @@ def eval_command(*, checkpoint: Path, task: str, split: str, episodes: int, out:
 
 
 def one_run(args, *, task: str, policy: str) -> dict:
-    commit = _git_commit()
     name = run_name(policy, diffusion_lr=args.diffusion_lr)
     run_dir = args.output / task / name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -160,24 +204,33 @@ def one_run(args, *, task: str, policy: str) -> dict:
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
     )
-    flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
+    wanted = settings(args, policy=policy)
+    flags = wanted["flags"]
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
     if done_path.exists():
         plan = json.loads(plan_path.read_text())
-        if plan["flags"] != flags or plan["minutes"] != args.minutes:
-            raise SystemExit(f"{run_dir} was trained with other settings ({plan}); delete it to train again")
+        if plan["settings"] != wanted:
+            raise SystemExit(
+                f"{run_dir} was trained with other settings ({plan['settings']}, this command: {wanted}); "
+                "delete it to train again"
+            )
         trained = json.loads(done_path.read_text())
     else:
+        for old in (run_dir / "train", *run_dir.glob("eval_*")):  # a retrain's evaluations are its own
+            if old.is_dir():
+                shutil.rmtree(old)
+            elif old.exists():
+                old.unlink()
         pilot = run_dir / "pilot"
         shutil.rmtree(pilot, ignore_errors=True)
         cmd = train_command(flags=flags, data=data, out=pilot, steps=PILOT_STEPS, pilot=True)
         _run(cmd, log=run_dir / "pilot.log", env=env)
+        shutil.rmtree(pilot, ignore_errors=True)
         step_s = step_seconds((run_dir / "pilot.log").read_text())
         steps = budget_steps(minutes=args.minutes, step_s=step_s)
-        plan = {"pilot_step_s": step_s, "steps": steps, "minutes": args.minutes, "flags": flags}
+        plan = {"pilot_step_s": step_s, "steps": steps, "commit": _git_commit(), "settings": wanted}
         plan_path.write_text(json.dumps(plan))
         print(f"[{task} {name}] {step_s:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
-        shutil.rmtree(run_dir / "train", ignore_errors=True)
         cmd = train_command(flags=flags, data=data, out=run_dir / "train", steps=steps, pilot=False)
         trained = {"train_wall_s": _run(cmd, log=run_dir / "train.log", env=env)}
         done_path.write_text(json.dumps(trained))
@@ -192,20 +245,21 @@ def one_run(args, *, task: str, policy: str) -> dict:
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
         succ = _successes(out)
         success[split] = {"success": 100.0 * sum(succ) / len(succ), "episodes": len(succ)}
+    changes = None
+    if policy == "diffusion":
+        changes = f"{DIFFUSION_CHANGES}; learning rate {args.diffusion_lr} instead of 1e-4"
     return {
         "task": task,
         "policy": policy,
         "name": name,
-        "demos": args.demos,
-        "minutes_budget": args.minutes,
+        **{k: plan["settings"][k] for k in ("demos", "threads", "flags", "config_sha256")},
+        "minutes_budget": plan["settings"]["minutes"],
         "steps": steps,
         "pilot_step_s": plan["pilot_step_s"],
         "train_wall_s": trained["train_wall_s"],
-        "flags": flags,
-        "changes_to_defaults": DIFFUSION_CHANGES if policy == "diffusion" else None,
-        "threads": args.threads,
+        "changes_to_defaults": changes,
         "success": success,
-        "commit": commit,
+        "commit": plan["commit"],  # the code the run trained with
         "date": datetime.now(UTC).strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
     }
@@ -214,19 +268,34 @@ def one_run(args, *, task: str, policy: str) -> dict:
 # ---------- the table ----------
 def load_table(results: Path) -> dict:
     path = results.with_suffix(".json")
-    return json.loads(path.read_text()) if path.exists() else {"runs": {}}
+    table = json.loads(path.read_text()) if path.exists() else {}
+    return {"runs": {}, "floors": {}, **table}
+
+
+def _write_json(results: Path, table: dict) -> None:
+    results.parent.mkdir(parents=True, exist_ok=True)
+    tmp = results.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(table, indent=2))
+    os.replace(tmp, results.with_suffix(".json"))  # a reader never sees half a file
 
 
 def save_run(results: Path, key: str, run: dict) -> dict:
+    """Add one run to the table under the file lock (other commands may write other runs) and redraw it."""
     with _locked(results):
         table = load_table(results)
         table["runs"][key] = run
-        tmp = results.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(table, indent=2))
-        os.replace(tmp, results.with_suffix(".json"))
+        _write_json(results, table)
         write_markdown(table, results.with_suffix(".md"))
         plot(table, results.with_suffix(".png"))
     return table
+
+
+def save_floor(results: Path, task: str, floor: dict) -> None:
+    """The task's doing-nothing success ({split: %}), measured once per table."""
+    with _locked(results):
+        table = load_table(results)
+        table["floors"][task] = floor
+        _write_json(results, table)
 
 
 def _columns(table: dict) -> tuple[list[str], list[str]]:
@@ -243,23 +312,29 @@ def _label(run: dict) -> str:
     return f"{label}, lr {run['name'].split('_lr')[1]}" if "_lr" in run["name"] else label
 
 
+def _labels(table: dict, names: list[str]) -> dict[str, str]:
+    return {n: _label(next(r for r in table["runs"].values() if r["name"] == n)) for n in names}
+
+
 def write_markdown(table: dict, path: Path) -> None:
     tasks, names = _columns(table)
     runs = {(r["task"], r["name"]): r for r in table["runs"].values()}
-    labels = {n: _label(next(r for r in table["runs"].values() if r["name"] == n)) for n in names}
+    labels = _labels(table, names)
     lines = [
         "# The Kinova twin: success on held-out layouts",
         "",
         "Written by `examples/kinova_benchmark.py` (do not edit by hand). Each cell: success with the "
-        "training objects / with unseen objects, 20 held-out layouts each (twin seeds 1000..), and the "
-        "run's steps and training minutes. 50 demonstrations per task, the same for every policy; doing "
-        "nothing: 0% on every task.",
+        "training objects / with unseen objects on held-out layouts (twin seeds 1000..), then the "
+        "run's evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
+        "task trains on the same demonstrations (seeds 0..). Doing nothing: the arm held still for an "
+        "episode on the same layouts.",
         "",
-        "| task | " + " | ".join(labels[n] for n in names) + " |",
-        "|---|" + "---|" * len(names),
+        "| task | doing nothing | " + " | ".join(labels[n] for n in names) + " |",
+        "|---|---|" + "---|" * len(names),
     ]
     for task in tasks:
-        cells = []
+        floor = table["floors"].get(task)
+        cells = [f"{floor['train']:.0f} / {floor['unseen']:.0f}%" if floor else "-"]
         for n in names:
             r = runs.get((task, n))
             if r is None:
@@ -268,10 +343,11 @@ def write_markdown(table: dict, path: Path) -> None:
             s = r["success"]
             cells.append(
                 f"**{s['train']['success']:.0f}** / **{s['unseen']['success']:.0f}%** "
-                f"({r['steps']} steps, {r['train_wall_s'] / 60:.0f} min)"
+                f"({s['train']['episodes']} + {s['unseen']['episodes']} ep., {r['demos']} demos, "
+                f"{r['steps']} steps, {r['train_wall_s'] / 60:.0f} min)"
             )
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    lines += ["", "Runs (commit, date, machine, seconds per step in the pilot):", ""]
+    lines += ["", "Runs (the commit each trained with, date, machine, seconds per step in the pilot):", ""]
     for r in table["runs"].values():
         lines.append(
             f"- {r['task']}, {labels[r['name']]}: {r['commit']}, {r['date']}, {r['machine']}, "
@@ -294,37 +370,49 @@ def plot(table: dict, path: Path) -> None:
 
     tasks, names = _columns(table)
     runs = {(r["task"], r["name"]): r for r in table["runs"].values()}
+    labels = _labels(table, names)
     fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(tasks) + 3), 4.2))
     bars = [(n, split) for n in names for split in SPLITS]
     width = 0.8 / len(bars)
     x = np.arange(len(tasks))
     colours = {"cf_vn": "tab:blue", "cf_norot": "tab:cyan", "diffusion": "tab:orange"}
     for i, (n, split) in enumerate(bars):
-        vals = [runs[(t, n)]["success"][split]["success"] if (t, n) in runs else 0.0 for t in tasks]
-        policy = n.split("_lr")[0]
-        label = _label(next(r for r in table["runs"].values() if r["name"] == n)) + f" ({split} objects)"
+        # a run not made yet is a gap, not a 0% bar
+        vals = [runs[(t, n)]["success"][split]["success"] if (t, n) in runs else np.nan for t in tasks]
         ax.bar(
             x + (i - (len(bars) - 1) / 2) * width,
             vals,
             width,
-            label=label,
-            color=colours.get(policy, "tab:gray"),
+            label=f"{labels[n]} ({split} objects)",
+            color=colours.get(n.split("_lr")[0], "tab:gray"),
             alpha=1.0 if split == "train" else 0.55,
             hatch=None if split == "train" else "//",
         )
     ax.set_xticks(x, tasks)
-    ax.set_ylabel("success (%), 20 held-out layouts")
+    ax.set_ylabel("success (%), held-out layouts")
     ax.set_ylim(0, 105)
-    ax.set_title("Kinova twin, 50 demos per task (2-core CPU)", fontsize=10)
+    machines = sorted({r["machine"] for r in table["runs"].values()})
+    ax.set_title(f"Kinova twin, the same demonstrations for every policy ({'; '.join(machines)})", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
+def _learning_rate(text: str) -> str:
+    try:
+        if float(text) > 0:
+            return text
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"a positive learning rate, got '{text}'")
+
+
 def main(argv: list[str] | None = None) -> None:
+    from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS as OBJECT_SPLITS
     from lerobot_curveflow.robots.kinova_gen3.tasks import TASK_NAMES
 
+    assert set(SPLITS) <= set(OBJECT_SPLITS)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=TASK_NAMES)
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
@@ -333,22 +421,42 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=20, help="evaluation layouts per object split")
     p.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each process")
     p.add_argument(
-        "--diffusion-lr", default="3e-4", help="diffusion's learning rate (LeRobot's default: 1e-4)"
+        "--diffusion-lr", type=_learning_rate, default="3e-4", help="diffusion's (LeRobot's default: 1e-4)"
     )
     p.add_argument("--output", type=Path, default=Path("outputs/kinova"))
     p.add_argument("--results", type=Path, default=Path("results/kinova"))
     args = p.parse_args(argv)
-    float(args.diffusion_lr)  # a clear error for a bad number
+    if not Path(CONFIG).exists():
+        p.error(f"{CONFIG} not found: run this from the repository root")
     for task in args.tasks:
+        if task not in load_table(args.results)["floors"]:
+            floor = {s: zero_action_success(task=task, split=s, episodes=args.episodes) for s in SPLITS}
+            save_floor(args.results, task, floor)
         for policy in args.policies:
-            key = f"{task}|{run_name(policy, diffusion_lr=args.diffusion_lr)}"
-            if key in load_table(args.results)["runs"]:
+            name = run_name(policy, diffusion_lr=args.diffusion_lr)
+            key = f"{task}|{name}"
+            stored = load_table(args.results)["runs"].get(key)
+            if stored is not None:
+                wanted = settings(args, policy=policy)
+                have = {k: stored.get(k) for k in ("flags", "config_sha256", "demos", "threads")}
+                have["minutes"] = stored.get("minutes_budget")
+                have["episodes"] = stored["success"]["train"]["episodes"]
+                if have != wanted:
+                    raise SystemExit(
+                        f"[{key}] is in {args.results}.json with other settings ({have}, this command: "
+                        f"{wanted}): delete it there, or give another --results"
+                    )
                 print(f"[{key}] in the table already: skipped", flush=True)
+                continue
+            claim = args.output / task / name / "claimed_by_pid"
+            if not claim_run(args.results, key, claim):
+                print(f"[{key}] running elsewhere: skipped", flush=True)
                 continue
             start = time.perf_counter()
             run = one_run(args, task=task, policy=policy)
             run["wall_s"] = round(time.perf_counter() - start, 1)
             save_run(args.results, key, run)
+            claim.unlink(missing_ok=True)
             s = run["success"]
             print(
                 f"RESULT {key}: {s['train']['success']:.0f}% (training objects), "

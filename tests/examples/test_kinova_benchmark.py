@@ -1,5 +1,6 @@
 """The Kinova benchmark command's bookkeeping: each run's flags, its step budget, resuming and the table."""
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -50,17 +51,32 @@ def test_the_budget_becomes_steps_in_hundreds():
     assert bench.budget_steps(minutes=1, step_s=5.0) == 200  # checkpoints at half and at the end
 
 
-def _run(task, name, policy, train, unseen):
+def _args(tmp_path):
+    """The command's defaults (``main``'s), writing under ``tmp_path``."""
+    return argparse.Namespace(
+        minutes=15.0,
+        demos=50,
+        episodes=20,
+        threads=1,
+        diffusion_lr="3e-4",
+        output=tmp_path / "out",
+        results=tmp_path / "kinova",
+    )
+
+
+def _run(task, name, policy, train, unseen, *, tmp_path=None):
+    args = _args(tmp_path or Path("."))
+    wanted = bench.settings(args, policy=policy)
     return {
         "task": task,
         "policy": policy,
         "name": name,
+        **{k: wanted[k] for k in ("demos", "threads", "flags", "config_sha256")},
+        "minutes_budget": wanted["minutes"],
         "steps": 1600,
         "pilot_step_s": 0.56,
         "train_wall_s": 1500.0,
-        "flags": ["--x"],
         "changes_to_defaults": "horizon 16" if policy == "diffusion" else None,
-        "threads": 1,
         "success": {
             "train": {"success": train, "episodes": 20},
             "unseen": {"success": unseen, "episodes": 20},
@@ -77,33 +93,103 @@ def test_table_and_plot(tmp_path):
             "battery_slot|diffusion_lr3e-4": _run("battery_slot", "diffusion_lr3e-4", "diffusion", 5.0, 0.0),
             "battery_slot|cf_vn": _run("battery_slot", "cf_vn", "cf_vn", 85.0, 60.0),
             "ring_peg|cf_norot": _run("ring_peg", "cf_norot", "cf_norot", 40.0, 35.0),
-        }
+        },
+        "floors": {"battery_slot": {"train": 0.0, "unseen": 5.0}},
     }
     md = tmp_path / "kinova.md"
     bench.write_markdown(table, md)
     text = md.read_text()
     header = next(line for line in text.splitlines() if line.startswith("| task"))
-    assert header.index("VN frame") < header.index("no rotation") < header.index("diffusion")
-    assert "lr 3e-4" in header
+    assert header.index("doing nothing") < header.index("VN frame") < header.index("no rotation")
+    assert header.index("no rotation") < header.index("diffusion") and "lr 3e-4" in header
     battery = next(line for line in text.splitlines() if line.startswith("| battery_slot"))
-    assert "**85** / **60%** (1600 steps, 25 min)" in battery and battery.count(" - ") == 1
+    assert "| 0 / 5% |" in battery
+    assert "**85** / **60%** (20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
+    assert battery.count(" - ") == 1  # no-rotation not run on this task
+    ring = next(line for line in text.splitlines() if line.startswith("| ring_peg"))
+    assert ring.startswith("| ring_peg | - |")  # no floor measured
     assert "changes to LeRobot's defaults: horizon 16" in text
     bench.plot(table, tmp_path / "kinova.png")
     assert (tmp_path / "kinova.png").stat().st_size > 1000
 
 
-def test_a_run_in_the_table_is_not_redone(tmp_path, monkeypatch):
+def test_a_run_in_the_table_is_not_redone_and_other_settings_are_an_error(tmp_path, monkeypatch):
     results = tmp_path / "kinova"
     bench.save_run(results, "battery_slot|cf_vn", _run("battery_slot", "cf_vn", "cf_vn", 85.0, 60.0))
-    done = []
+    done, floors = [], []
 
     def fake_run(args, *, task, policy):
         done.append((task, policy))
         return _run(task, bench.run_name(policy, diffusion_lr=args.diffusion_lr), policy, 10.0, 5.0)
 
+    def fake_floor(*, task, split, episodes):
+        floors.append((task, split, episodes))
+        return 0.0
+
     monkeypatch.setattr(bench, "one_run", fake_run)
-    bench.main(["--tasks", "battery_slot", "--policies", "cf_vn", "cf_norot", "--results", str(results)])
+    monkeypatch.setattr(bench, "zero_action_success", fake_floor)
+    argv = ["--tasks", "battery_slot", "--results", str(results), "--output", str(tmp_path / "out")]
+    bench.main([*argv, "--policies", "cf_vn", "cf_norot"])
     assert done == [("battery_slot", "cf_norot")]
-    runs = json.loads(results.with_suffix(".json").read_text())["runs"]
-    assert set(runs) == {"battery_slot|cf_vn", "battery_slot|cf_norot"}
-    assert runs["battery_slot|cf_vn"]["success"]["train"]["success"] == 85.0
+    assert floors == [("battery_slot", "train", 20), ("battery_slot", "unseen", 20)]
+    table = json.loads(results.with_suffix(".json").read_text())
+    assert set(table["runs"]) == {"battery_slot|cf_vn", "battery_slot|cf_norot"}
+    assert table["runs"]["battery_slot|cf_vn"]["success"]["train"]["success"] == 85.0
+    assert table["floors"] == {"battery_slot": {"train": 0.0, "unseen": 0.0}}
+    bench.main([*argv, "--policies", "cf_vn"])  # nothing new: the floor is not measured again
+    assert len(floors) == 2 and len(done) == 1
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.main([*argv, "--policies", "cf_vn", "--minutes", "5"])
+
+
+def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp_path, monkeypatch):
+    """The commands one run issues (with ``_run`` faked): the pilot's step time sets the steps, the final
+    checkpoint is evaluated on both splits; a second call reuses all of it, other settings are an error."""
+    calls = []
+
+    def fake_run(cmd, *, log, env=None):
+        calls.append(cmd)
+        flag = {c.split("=", 1)[0]: c.split("=", 1)[1] for c in cmd[1:] if "=" in c}
+        if cmd[0].endswith("lerobot-train") and flag["--steps"] == "30":
+            log.write_text("step:5 updt_s:9.0 data_s:1.0\nstep:10 updt_s:0.55 data_s:0.05\n")
+        elif cmd[0].endswith("lerobot-train"):
+            steps = int(flag["--steps"])
+            (Path(flag["--output_dir"]) / "checkpoints" / f"{steps:06d}" / "pretrained_model").mkdir(
+                parents=True
+            )
+            log.write_text("done\n")
+        else:
+            assert Path(flag["--policy.path"]).is_dir()  # the final checkpoint
+            out = Path(flag["--output_dir"])
+            out.mkdir(parents=True)
+            n = int(flag["--eval.n_episodes"])
+            wins = n if flag["--env.task_split"] == "train" else n // 4
+            metrics = {"successes": [True] * wins + [False] * (n - wins)}
+            (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+            log.write_text("done\n")
+        return 12.5
+
+    data = tmp_path / "data"
+    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "collect", lambda **kw: data)
+    args = _args(tmp_path)
+    run = bench.one_run(args, task="battery_slot", policy="cf_norot")
+    assert [c[0].rsplit("/", 1)[-1] for c in calls] == ["lerobot-train"] * 2 + ["lerobot-eval"] * 2
+    assert run["steps"] == 1500 and run["pilot_step_s"] == pytest.approx(0.6)  # 15 min at 0.6 s/step
+    assert "--steps=1500" in calls[1] and "--policy.use_canonical=false" in calls[1]
+    assert f"--dataset.root={data}" in calls[1]
+    assert run["success"] == {
+        "train": {"success": 100.0, "episodes": 20},
+        "unseen": {"success": 25.0, "episodes": 20},
+    }
+    assert run["train_wall_s"] == 12.5 and run["minutes_budget"] == 15.0 and run["demos"] == 50
+    assert not (args.output / "battery_slot" / "cf_norot" / "pilot").exists()
+    again = bench.one_run(args, task="battery_slot", policy="cf_norot")
+    assert len(calls) == 4 and again["success"] == run["success"]
+    args.minutes = 5.0
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(args, task="battery_slot", policy="cf_norot")
+
+
+def test_doing_nothing_solves_no_layout():
+    assert bench.zero_action_success(task="battery_slot", split="train", episodes=2) == 0.0

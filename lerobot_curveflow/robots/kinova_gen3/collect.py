@@ -13,13 +13,13 @@ this one uses):
   Pixels outside the crop box grown by 1 mm are stored as 0 (``--mask-depth``, on by default): the
   step's crop drops them anyway, so the points are the same as from the full image.
 - ``depth``: the same key as a LeRobot depth-image feature (float32 metres, ``info.is_depth_map``).
-- ``state_only``: no camera feature, and ``observation.environment_state`` (8,) float32 = the simulator's
+- ``state_only``: no depth feature, and ``observation.environment_state`` (8,) float32 = the simulator's
   object and target poses (``ENV_STATE_KEYS``): the dataset of state-based reference policies (LeRobot's
   ``diffusion`` on the state and the privileged poses, which no real robot gives; the depth layouts leave
   them out, so a checkpoint trained on those needs only what the robot gives). The same seeds give the
   same episodes as a depth layout.
-LeRobot returns either depth layout in millimetres, like the robot's uint16 depth at deployment. Every
-layout stores
+LeRobot returns either depth layout in millimetres, like the robot's uint16 depth at deployment.
+Every layout stores
 - ``observation.state`` (17,) float32 = the robot's scalar features in order
   [ee.x/y/z (3), ee.r6_0..5 (6), gripper (1), joint_1..7 (7)] (``STATE_KEYS``; ``schema.py``),
 - ``action`` (10,) float32 = what the robot's safety layer actually sent (``ACTION_KEYS``: absolute tool

@@ -1,8 +1,9 @@
 """The twin collector writes a LeRobotDataset whose frames match the robot's features and the depth step.
 
-Both depth layouts are collected from the same seed: the default masked 12-bit depth video, read back by
-the policy's preprocessor, gives the same points as the depth-image layout; and a policy trained on the
-twin dataset without layouts gets the dataset's (Kinova's), a wrong one is an error naming both.
+Every layout is collected from the same seed: the default masked 12-bit depth video, read back by the
+policy's preprocessor, gives the same points as the depth-image layout; the state-only layout is the same
+episode with the simulator's poses instead of a camera; and a policy trained on the twin dataset without
+layouts gets the dataset's (Kinova's), a wrong one is an error naming both.
 """
 
 import inspect
@@ -102,7 +103,11 @@ def test_state_only_layout_is_the_same_episode_with_the_privileged_poses(twin_da
     video = LeRobotDataset(REPO, root=twin_datasets["depth_video"])
     assert DEPTH not in ds.meta.features and ds.meta.video_keys == []
     assert ds.meta.features["observation.environment_state"]["names"] == list(ENV_STATE_KEYS)
-    assert "observation.environment_state" not in video.meta.features  # the robot does not give it
+    for layout in ("depth_video", "depth"):  # the robot does not give it
+        assert (
+            "observation.environment_state"
+            not in LeRobotDataset(REPO, root=twin_datasets[layout]).meta.features
+        )
     assert len(ds) == len(video)
 
     def column(d, key):
