@@ -39,7 +39,7 @@ def test_grasp_yaw_folds_cube_symmetry(yaw_deg):
 
 def test_expert_puts_the_part_in_the_bin(robot):
     frames = []
-    ok = run_expert_episode(robot, seed=11, max_steps=300, on_frame=lambda o, s: frames.append(s))
+    ok = run_expert_episode(robot, seed=11, max_steps=300, on_frame=lambda o, s, e: frames.append(s))
     assert ok
     assert robot.backend.is_success()
     assert 50 < len(frames) < 300
