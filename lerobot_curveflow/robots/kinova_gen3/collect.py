@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> None:
         "--layout",
         default=DEFAULT_LAYOUT,
         choices=LAYOUTS,
-        help="state_only: no camera (the dataset of state-based references such as LeRobot's diffusion)",
+        help="state_only: no depth, the simulator's poses instead (for state-based references such as diffusion)",
     )
     p.add_argument("--depth-video-gop", type=int, default=DEPTH_VIDEO_GOP)
     p.add_argument(
