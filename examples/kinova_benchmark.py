@@ -59,7 +59,10 @@ from metaworld_benchmark import (  # noqa: E402
     claim_run,
     get_step_identifier,
     step_seconds,
+    write_json,
 )
+
+from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS  # noqa: E402 (train, unseen objects)
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -75,7 +78,6 @@ LABELS = {
     "cf_norot": "CurveFlow, no rotation",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
-SPLITS = ("train", "unseen")
 EVAL_SEED = 1000
 TRAIN_FLAGS = [
     "--batch_size=32",
@@ -113,9 +115,9 @@ def _episodes_in(root: Path) -> int:
 def collect(*, task: str, root: Path, state_only: bool, episodes: int, log: Path) -> Path:
     """The task's demonstrations (twin seeds 0..), collected once and reused; returns the dataset root."""
     if (root / "meta" / "curveflow_pointcloud.json").exists():
-        if _episodes_in(root) != episodes:
+        if (held := _episodes_in(root)) != episodes:
             raise SystemExit(
-                f"{root} holds {_episodes_in(root)} demonstrations, not --demos {episodes}: "
+                f"{root} holds {held} demonstrations, not --demos {episodes}: "
                 "delete it to collect again, or pass its number"
             )
         return root
@@ -258,6 +260,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         "pilot_step_s": plan["pilot_step_s"],
         "train_wall_s": trained["train_wall_s"],
         "changes_to_defaults": changes,
+        "settings": plan["settings"],  # what a rerun of the command must match
         "success": success,
         "commit": plan["commit"],  # the code the run trained with
         "date": datetime.now(UTC).strftime("%Y-%m-%d"),
@@ -272,19 +275,12 @@ def load_table(results: Path) -> dict:
     return {"runs": {}, "floors": {}, **table}
 
 
-def _write_json(results: Path, table: dict) -> None:
-    results.parent.mkdir(parents=True, exist_ok=True)
-    tmp = results.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(table, indent=2))
-    os.replace(tmp, results.with_suffix(".json"))  # a reader never sees half a file
-
-
 def save_run(results: Path, key: str, run: dict) -> dict:
     """Add one run to the table under the file lock (other commands may write other runs) and redraw it."""
     with _locked(results):
         table = load_table(results)
         table["runs"][key] = run
-        _write_json(results, table)
+        write_json(results, table)
         write_markdown(table, results.with_suffix(".md"))
         plot(table, results.with_suffix(".png"))
     return table
@@ -295,7 +291,7 @@ def save_floor(results: Path, task: str, floor: dict) -> None:
     with _locked(results):
         table = load_table(results)
         table["floors"][task] = floor
-        _write_json(results, table)
+        write_json(results, table)
 
 
 def _columns(table: dict) -> tuple[list[str], list[str]]:
@@ -409,10 +405,8 @@ def _learning_rate(text: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from lerobot_curveflow.robots.kinova_gen3.tasks import SPLITS as OBJECT_SPLITS
     from lerobot_curveflow.robots.kinova_gen3.tasks import TASK_NAMES
 
-    assert set(SPLITS) <= set(OBJECT_SPLITS)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=TASK_NAMES)
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
@@ -437,10 +431,7 @@ def main(argv: list[str] | None = None) -> None:
             key = f"{task}|{name}"
             stored = load_table(args.results)["runs"].get(key)
             if stored is not None:
-                wanted = settings(args, policy=policy)
-                have = {k: stored.get(k) for k in ("flags", "config_sha256", "demos", "threads")}
-                have["minutes"] = stored.get("minutes_budget")
-                have["episodes"] = stored["success"]["train"]["episodes"]
+                wanted, have = settings(args, policy=policy), stored.get("settings")
                 if have != wanted:
                     raise SystemExit(
                         f"[{key}] is in {args.results}.json with other settings ({have}, this command: "

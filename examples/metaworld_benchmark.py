@@ -147,14 +147,20 @@ def load_table(results: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {"runs": {}}
 
 
+def write_json(results: Path, table: dict) -> None:
+    """``results``.json, replaced whole: a reader never sees half a file."""
+    results.parent.mkdir(parents=True, exist_ok=True)
+    tmp = results.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(table, indent=2))
+    os.replace(tmp, results.with_suffix(".json"))
+
+
 def save_run(results: Path, key: str, run: dict) -> dict:
     """Add one run to the table under the file lock (other commands may write other runs) and redraw it."""
     with _locked(results):
         table = load_table(results)
         table["runs"][key] = run
-        tmp = results.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(table, indent=2))
-        os.replace(tmp, results.with_suffix(".json"))  # a reader never sees half a file
+        write_json(results, table)
         write_markdown(table, results.with_suffix(".md"))
         plot(table, results.with_suffix(".png"))
     return table

@@ -77,6 +77,7 @@ def _run(task, name, policy, train, unseen, *, tmp_path=None):
         "pilot_step_s": 0.56,
         "train_wall_s": 1500.0,
         "changes_to_defaults": "horizon 16" if policy == "diffusion" else None,
+        "settings": wanted,
         "success": {
             "train": {"success": train, "episodes": 20},
             "unseen": {"success": unseen, "episodes": 20},
