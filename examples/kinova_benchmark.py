@@ -16,7 +16,10 @@ Per task:
    reader (``CURVEFLOW_FAST_READER=1``). Checkpoints at half and at the end.
 3. ``lerobot-eval --env.type=curveflow_kinova`` of the final checkpoint on ``--episodes`` held-out layouts
    (twin seeds 1000..), with the training objects (``--env.task_split=train``) and the unseen ones
-   (``unseen``). Doing nothing (the arm held still for an episode's 15 s on the same layouts) is the floor.
+   (``unseen``), every policy's gripper commands rounded to ``--gripper-levels`` (the experts' openings
+   0, 0.5 and 1; ``none``: as predicted). Success, and the mean progress stage (0-3: lifted, over the
+   target, success; ``envs/kinova.py``). Doing nothing (the arm held still for an episode's 15 s on the
+   same layouts) is the floor.
 
 Policies (``--policies``):
 - ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes; the VN frame network, a yaw
@@ -30,7 +33,9 @@ Policies (``--policies``):
   sweep; LeRobot's default 1e-4).
 
 A finished run is never redone (the table is resumed); a run whose stored settings (minutes, demos,
-episodes, threads, flags, the YAML config's text) differ from the command's is an error, not a reuse.
+episodes, gripper levels, threads, flags, the YAML config's text) differ from the command's is an error,
+not a reuse. A trained run whose evaluations had other settings (episodes, gripper levels) keeps its
+training and is evaluated again.
 Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
 """
 
@@ -148,8 +153,12 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
     return max(200, int(60.0 * minutes / step_s + 1e-6) // 100 * 100)  # 1e-6: 900 / 0.6 is 1499.99...
 
 
+TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "demos", "threads")  # what the training depends on
+
+
 def settings(args, *, policy: str) -> dict:
-    """What a run's numbers depend on; a stored run with other settings is not reused."""
+    """What a run's numbers depend on; a stored run with other settings is not reused (a trained run with
+    other evaluation settings, ``eval_settings``, is evaluated again)."""
     flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
     config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
     return {
@@ -157,9 +166,13 @@ def settings(args, *, policy: str) -> dict:
         "config_sha256": hashlib.sha256(Path(config).read_bytes()).hexdigest()[:16] if config else None,
         "minutes": float(args.minutes),
         "demos": int(args.demos),
-        "episodes": int(args.episodes),
         "threads": int(args.threads),
+        **eval_settings(args),
     }
+
+
+def eval_settings(args) -> dict:
+    return {"episodes": int(args.episodes), "gripper_levels": args.gripper_levels}
 
 
 def zero_action_success(*, task: str, split: str, episodes: int) -> float:
@@ -178,7 +191,12 @@ def zero_action_success(*, task: str, split: str, episodes: int) -> float:
     return 100.0 * solved / episodes
 
 
-def eval_command(*, checkpoint: Path, task: str, split: str, episodes: int, out: Path) -> list[str]:
+def eval_command(
+    *, checkpoint: Path, task: str, split: str, episodes: int, out: Path, gripper_levels: list[float] | None
+) -> list[str]:
+    levels = (
+        [] if gripper_levels is None else [f"--env.gripper_levels=[{','.join(map(str, gripper_levels))}]"]
+    )
     return [
         _bin("lerobot-eval"),
         f"--policy.path={checkpoint}",
@@ -190,6 +208,7 @@ def eval_command(*, checkpoint: Path, task: str, split: str, episodes: int, out:
         f"--seed={EVAL_SEED}",
         "--policy.device=cpu",
         f"--output_dir={out}",
+        *levels,
     ]
 
 
@@ -211,7 +230,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
     if done_path.exists():
         plan = json.loads(plan_path.read_text())
-        if plan["settings"] != wanted:
+        if {k: plan["settings"].get(k) for k in TRAIN_SETTINGS} != {k: wanted[k] for k in TRAIN_SETTINGS}:
             raise SystemExit(
                 f"{run_dir} was trained with other settings ({plan['settings']}, this command: {wanted}); "
                 "delete it to train again"
@@ -230,7 +249,12 @@ def one_run(args, *, task: str, policy: str) -> dict:
         shutil.rmtree(pilot, ignore_errors=True)
         step_s = step_seconds((run_dir / "pilot.log").read_text())
         steps = budget_steps(minutes=args.minutes, step_s=step_s)
-        plan = {"pilot_step_s": step_s, "steps": steps, "commit": _git_commit(), "settings": wanted}
+        plan = {
+            "pilot_step_s": step_s,
+            "steps": steps,
+            "commit": _git_commit(),
+            "settings": {k: wanted[k] for k in TRAIN_SETTINGS},
+        }
         plan_path.write_text(json.dumps(plan))
         print(f"[{task} {name}] {step_s:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         cmd = train_command(flags=flags, data=data, out=run_dir / "train", steps=steps, pilot=False)
@@ -239,14 +263,32 @@ def one_run(args, *, task: str, policy: str) -> dict:
     steps = plan["steps"]
     checkpoint = run_dir / "train" / "checkpoints" / get_step_identifier(steps, steps) / "pretrained_model"
     success = {}
+    evaluated = eval_settings(args)
     for split in SPLITS:
         out = run_dir / f"eval_{split}"
-        if not (out / "eval_info.json").exists():
+        stored = out / "eval_settings.json"
+        if (
+            not (out / "eval_info.json").exists()
+            or not stored.exists()
+            or json.loads(stored.read_text()) != evaluated
+        ):
             shutil.rmtree(out, ignore_errors=True)
-            cmd = eval_command(checkpoint=checkpoint, task=task, split=split, episodes=args.episodes, out=out)
+            cmd = eval_command(
+                checkpoint=checkpoint,
+                task=task,
+                split=split,
+                episodes=args.episodes,
+                out=out,
+                gripper_levels=args.gripper_levels,
+            )
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
-        succ = _successes(out)
-        success[split] = {"success": 100.0 * sum(succ) / len(succ), "episodes": len(succ)}
+            stored.write_text(json.dumps(evaluated))
+        succ, stages = _successes(out), progress_stages(out)
+        success[split] = {
+            "success": 100.0 * sum(succ) / len(succ),
+            "episodes": len(succ),
+            "progress": sum(stages) / len(stages),
+        }
     changes = None
     if policy == "diffusion":
         changes = f"{DIFFUSION_CHANGES}; learning rate {args.diffusion_lr} instead of 1e-4"
@@ -260,12 +302,20 @@ def one_run(args, *, task: str, policy: str) -> dict:
         "pilot_step_s": plan["pilot_step_s"],
         "train_wall_s": trained["train_wall_s"],
         "changes_to_defaults": changes,
-        "settings": plan["settings"],  # what a rerun of the command must match
+        "settings": wanted,  # what a rerun of the command must match
         "success": success,
         "commit": plan["commit"],  # the code the run trained with
         "date": datetime.now(UTC).strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
     }
+
+
+def progress_stages(eval_dir: Path) -> list[float]:
+    """Each episode's progress stage (0-3), from the env's reward (stage / 3; its maximum is the last)."""
+    from lerobot_curveflow.envs.kinova import STAGES
+
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    return [STAGES * r for task in info["per_task"] for r in task["metrics"]["max_rewards"]]
 
 
 # ---------- the table ----------
@@ -321,9 +371,11 @@ def write_markdown(table: dict, path: Path) -> None:
         "",
         "Written by `examples/kinova_benchmark.py` (do not edit by hand). Each cell: success with the "
         "training objects / with unseen objects on held-out layouts (twin seeds 1000..), then the "
-        "run's evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
-        "task trains on the same demonstrations (seeds 0..). Doing nothing: the arm held still for an "
-        "episode on the same layouts.",
+        "run's mean progress stage per split (0-3: the object lifted, carried over the target, success), "
+        "evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
+        "task trains on the same demonstrations (seeds 0..) and is evaluated with its gripper commands "
+        "rounded to the same openings (the run's `gripper_levels`). Doing nothing: the arm held still for "
+        "an episode on the same layouts.",
         "",
         "| task | doing nothing | " + " | ".join(labels[n] for n in names) + " |",
         "|---|---|" + "---|" * len(names),
@@ -337,9 +389,14 @@ def write_markdown(table: dict, path: Path) -> None:
                 cells.append("-")
                 continue
             s = r["success"]
+            progress = (
+                f"progress {s['train']['progress']:.1f} / {s['unseen']['progress']:.1f} of 3, "
+                if "progress" in s["train"]
+                else ""
+            )
             cells.append(
                 f"**{s['train']['success']:.0f}** / **{s['unseen']['success']:.0f}%** "
-                f"({s['train']['episodes']} + {s['unseen']['episodes']} ep., {r['demos']} demos, "
+                f"({progress}{s['train']['episodes']} + {s['unseen']['episodes']} ep., {r['demos']} demos, "
                 f"{r['steps']} steps, {r['train_wall_s'] / 60:.0f} min)"
             )
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
@@ -347,7 +404,8 @@ def write_markdown(table: dict, path: Path) -> None:
     for r in table["runs"].values():
         lines.append(
             f"- {r['task']}, {labels[r['name']]}: {r['commit']}, {r['date']}, {r['machine']}, "
-            f"{r['pilot_step_s']:.3f} s/step, {r['threads']} thread(s); flags `{' '.join(r['flags'])}`"
+            f"{r['pilot_step_s']:.3f} s/step, {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
+            f"gripper levels {r['settings'].get('gripper_levels')}"
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
                 if r["changes_to_defaults"]
@@ -395,6 +453,15 @@ def plot(table: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _levels(text: str) -> list[float] | None:
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return sorted({float(v) for v in text.split(",")})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected openings like 0,0.5,1 or none, got {text!r}") from None
+
+
 def _learning_rate(text: str) -> str:
     try:
         if float(text) > 0:
@@ -416,6 +483,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each process")
     p.add_argument(
         "--diffusion-lr", type=_learning_rate, default="3e-4", help="diffusion's (LeRobot's default: 1e-4)"
+    )
+    p.add_argument(
+        "--gripper-levels",
+        type=_levels,
+        default=[0.0, 0.5, 1.0],
+        help="openings every policy's gripper commands are rounded to in evaluation, e.g. 0,0.5,1 (the "
+        "experts'; the default) or none",
     )
     p.add_argument("--output", type=Path, default=Path("outputs/kinova"))
     p.add_argument("--results", type=Path, default=Path("results/kinova"))

@@ -172,6 +172,8 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     its seeds.
 
     ``--env.control=joint``: joint-angle state (8,) and actions (8,) instead of the tool pose (envs/kinova.py).
+    ``--env.gripper_levels=[0.0,0.5,1.0]``: each gripper command rounded to the nearest of these openings
+    before it is sent (the robot's ``gripper_levels``; the twin's experts command exactly these).
     ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
     collector's dataset gives them; ``observation.environment_state`` (8,) is privileged (object and target
     positions and yaws), for state-based reference policies only.
@@ -183,6 +185,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     fps: int = 20
     episode_length: int = 300
     settle_periods: int = 10
+    gripper_levels: list[float] | None = None  # the robot's: gripper commands rounded to these openings
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -232,6 +235,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
             "task_split": self.task_split,
             "control": self.control,
             "settle_periods": self.settle_periods,
+            "gripper_levels": self.gripper_levels,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
         }

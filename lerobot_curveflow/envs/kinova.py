@@ -25,6 +25,11 @@ or ``unseen``). Success: the task's simulator test (``info["is_success"]``), whi
 ``reset(seed=s)`` lays the scene out as the collector's seed ``s`` does, so evaluation seeds that were not
 collected are held-out layouts.
 
+Reward: the episode's progress so far, ``stage / 3`` (``info["stage"]``, never decreasing within an episode):
+1 the object lifted ``LIFT_M`` above where it stood, 2 it also came within ``OVER_TARGET_M`` (horizontally)
+of the target fixture's centre while lifted, 3 success. ``lerobot-eval``'s ``avg_max_reward`` is then the mean
+progress, which tells a policy that grasps and carries apart from one that never grasps when both succeed 0%.
+
 Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
 which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
 view, on which the policy holds (``info["camera_failures"]``; both count the episode so far).
@@ -46,6 +51,9 @@ from lerobot_curveflow.robots.kinova_gen3.schema import ENV_STATE_DIM
 logger = logging.getLogger(__name__)
 
 MAX_EPISODE_STEPS = 300  # 15 s at 20 Hz
+LIFT_M = 0.02  # progress stage 1: the object this far above its start height
+OVER_TARGET_M = 0.01  # stage 2: lifted, its centre this close to the target's (horizontal distance)
+STAGES = 3
 CONTROLS = ("pose", "joint")
 
 
@@ -63,6 +71,7 @@ class KinovaTwinEnv(gym.Env):
         settle_periods: int = 10,
         robot_config: Any = None,
         control: str = "pose",
+        gripper_levels: list[float] | None = None,
     ):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
         from lerobot_curveflow.robots.kinova_gen3.schema import (
@@ -82,12 +91,15 @@ class KinovaTwinEnv(gym.Env):
         self.task_description = get_task(task).description  # the collector's dataset task string
         self.render_mode = render_mode
         self.settle_periods = int(settle_periods)
+        if robot_config is not None and gripper_levels is not None:
+            raise ValueError("give gripper_levels on robot_config, not beside it")
         config = robot_config or KinovaGen3Config(
             twin_realtime=False,
             calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
             write_camera_file=False,
             task=task,
             task_split=task_split,
+            gripper_levels=gripper_levels,
         )
         if config.task != task:
             raise ValueError(f"robot_config.task={config.task!r} differs from task={task!r}")
@@ -116,6 +128,8 @@ class KinovaTwinEnv(gym.Env):
         self._episode_rejected = 0
         self._camera_failures_at_reset = 0
         self._last_depth: np.ndarray | None = None
+        self._start_z = 0.0
+        self._stage = 0
 
     # --- observation ---
     def _observe(self) -> dict[str, np.ndarray]:
@@ -133,9 +147,18 @@ class KinovaTwinEnv(gym.Env):
         not the camera's (``ENV_STATE_KEYS``; what the collector stores as ``observation.environment_state``)."""
         return self.twin.privileged_state()
 
+    def _update_stage(self, *, success: bool) -> int:
+        """The episode's progress stage so far (module docstring), from the simulator's object pose."""
+        state = self.privileged_state()
+        lifted = state[2] - self._start_z >= LIFT_M
+        over = lifted and float(np.hypot(*(state[:2] - state[4:6]))) <= OVER_TARGET_M
+        self._stage = max(self._stage, STAGES if success else 2 if over else 1 if lifted else 0)
+        return self._stage
+
     def _info(self, *, success: bool) -> dict[str, Any]:
         return {
             "is_success": bool(success),
+            "stage": self._stage,
             "rejected_actions": self._episode_rejected,
             "camera_failures": self.robot.camera_failures - self._camera_failures_at_reset,
         }
@@ -146,6 +169,8 @@ class KinovaTwinEnv(gym.Env):
         self.robot.reset_twin(seed=seed)
         self._episode_rejected = 0
         self._camera_failures_at_reset = self.robot.camera_failures
+        self._start_z = float(self.privileged_state()[2])
+        self._stage = 0
         return self._observe(), self._info(success=False)
 
     def step(self, action):
@@ -172,7 +197,8 @@ class KinovaTwinEnv(gym.Env):
             self.robot.advance_twin(self.settle_periods)
             success = self.twin.is_success()
         obs = self._observe()
-        return obs, float(success), bool(success), False, self._info(success=success)
+        stage = self._update_stage(success=success)
+        return obs, stage / STAGES, bool(success), False, self._info(success=success)
 
     def _pose_action(self, action: np.ndarray) -> dict[str, float]:
         """The robot's pose action for the env's action (10,) or, in joint control, (8,): the pose that

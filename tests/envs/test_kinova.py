@@ -72,6 +72,41 @@ def test_the_expert_solves_a_layout_through_the_env(env):
     assert terminated and not truncated and info["is_success"] and reward == 1.0
 
 
+def test_reward_is_the_progress_stage_and_never_goes_back():
+    from lerobot_curveflow.robots.kinova_gen3.expert import TaskExpert
+
+    e = CurveFlowKinovaEnvConfig(task="battery_slot", episode_length=400).make_env()
+    try:
+        obs, info = e.reset(seed=3)
+        assert info["stage"] == 0
+        env, twin = e.unwrapped, e.unwrapped.twin
+        expert = TaskExpert(task="battery_slot", period_s=env.robot.config.period_s)
+        stages, rewards = [], []
+        for _ in range(400):
+            s = obs["agent_pos"].astype(np.float64)
+            (obj_pos, obj_rot), (target_pos, target_yaw) = twin.object_pose(), twin.target_pose()
+            pos, rot, grip = expert(
+                ee_position=s[:3],
+                ee_rotation=rotation_from_6d(s[3:9]),
+                object_position=obj_pos,
+                object_rotation=obj_rot,
+                target_position=target_pos,
+                target_yaw=target_yaw,
+            )
+            obs, reward, terminated, _, info = e.step(np.array([*pos, *rotation_to_6d(rot), grip]))
+            stages.append(info["stage"])
+            rewards.append(reward)
+            if terminated:
+                break
+        assert info["is_success"] and rewards[-1] == 1.0
+        assert stages == sorted(stages) and {1, 2} <= set(stages)  # lifted, then carried over the slot
+        np.testing.assert_allclose(rewards, np.array(stages) / 3)
+        obs, info = e.reset(seed=4)
+        assert info["stage"] == 0 and e.step(_hold(obs))[1] == 0.0  # a new episode starts again at 0
+    finally:
+        e.close()
+
+
 def test_bad_actions_hold_the_arm_and_are_counted(env):
     obs, _ = env.reset(seed=2)
     hold = _hold(obs)
@@ -103,6 +138,24 @@ def test_env_refuses_a_real_time_twin():
 
     with pytest.raises(ValueError, match="twin_realtime=False"):
         KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=True))
+
+
+def test_gripper_levels_reach_the_robot():
+    e = CurveFlowKinovaEnvConfig(gripper_levels=[0.0, 0.5, 1.0]).make_env()
+    try:
+        obs, _ = e.reset(seed=0)
+        action = _hold(obs)
+        action[-1] = 0.93
+        e.step(action)
+        assert e.unwrapped.robot.config.gripper_levels == [0.0, 0.5, 1.0]
+        obs, *_ = e.step(action)
+        assert obs["agent_pos"][len(ACTION_KEYS) - 1] == pytest.approx(1.0, abs=1e-3)  # rounded up, not 0.93
+    finally:
+        e.close()
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+
+    with pytest.raises(ValueError, match="robot_config"):
+        KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=False), gripper_levels=[0.0, 1.0])
 
 
 @pytest.mark.parametrize("task", ["battery_slot", "tool_container"])

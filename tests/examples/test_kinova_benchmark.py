@@ -40,9 +40,25 @@ def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_
     pilot = bench.train_command(flags=flags, data=data, out=tmp_path / "pilot", steps=30, pilot=True)
     assert "--steps=30" in pilot and "--save_freq=30" in pilot and "--log_freq=5" in pilot
     ev = bench.eval_command(
-        checkpoint=tmp_path / "ck", task="ring_peg", split="unseen", episodes=20, out=tmp_path
+        checkpoint=tmp_path / "ck",
+        task="ring_peg",
+        split="unseen",
+        episodes=20,
+        out=tmp_path,
+        gripper_levels=None,
     )
     assert "--env.task_split=unseen" in ev and "--seed=1000" in ev and "--env.type=curveflow_kinova" in ev
+    assert not any("gripper" in c for c in ev)
+    ev = bench.eval_command(
+        checkpoint=tmp_path / "ck",
+        task="ring_peg",
+        split="unseen",
+        episodes=20,
+        out=tmp_path,
+        gripper_levels=[0.0, 1.0],
+    )
+    assert ev[-1] == "--env.gripper_levels=[0.0,1.0]"
+    assert bench._levels("1,0.5,0") == [0.0, 0.5, 1.0] and bench._levels("none") is None
 
 
 def test_the_budget_becomes_steps_in_hundreds():
@@ -57,6 +73,7 @@ def _args(tmp_path):
         minutes=15.0,
         demos=50,
         episodes=20,
+        gripper_levels=[0.0, 0.5, 1.0],
         threads=1,
         diffusion_lr="3e-4",
         output=tmp_path / "out",
@@ -79,8 +96,8 @@ def _run(task, name, policy, train, unseen, *, tmp_path=None):
         "changes_to_defaults": "horizon 16" if policy == "diffusion" else None,
         "settings": wanted,
         "success": {
-            "train": {"success": train, "episodes": 20},
-            "unseen": {"success": unseen, "episodes": 20},
+            "train": {"success": train, "episodes": 20, "progress": 2.25},
+            "unseen": {"success": unseen, "episodes": 20, "progress": 1.5},
         },
         "commit": "abc1234",
         "date": "2026-12-21",
@@ -105,7 +122,7 @@ def test_table_and_plot(tmp_path):
     assert header.index("no rotation") < header.index("diffusion") and "lr 3e-4" in header
     battery = next(line for line in text.splitlines() if line.startswith("| battery_slot"))
     assert "| 0 / 5% |" in battery
-    assert "**85** / **60%** (20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
+    assert "**85** / **60%** (progress 2.2 / 1.5 of 3, 20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
     assert battery.count(" - ") == 1  # no-rotation not run on this task
     ring = next(line for line in text.splitlines() if line.startswith("| ring_peg"))
     assert ring.startswith("| ring_peg | - |")  # no floor measured
@@ -165,7 +182,8 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
             out.mkdir(parents=True)
             n = int(flag["--eval.n_episodes"])
             wins = n if flag["--env.task_split"] == "train" else n // 4
-            metrics = {"successes": [True] * wins + [False] * (n - wins)}
+            rewards = [1.0] * wins + [1 / 3] * (n - wins)  # the rest lifted the object
+            metrics = {"successes": [True] * wins + [False] * (n - wins), "max_rewards": rewards}
             (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
             log.write_text("done\n")
         return 12.5
@@ -180,13 +198,18 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
     assert "--steps=1500" in calls[1] and "--policy.use_canonical=false" in calls[1]
     assert f"--dataset.root={data}" in calls[1]
     assert run["success"] == {
-        "train": {"success": 100.0, "episodes": 20},
-        "unseen": {"success": 25.0, "episodes": 20},
+        "train": {"success": 100.0, "episodes": 20, "progress": pytest.approx(3.0)},
+        "unseen": {"success": 25.0, "episodes": 20, "progress": pytest.approx(0.25 * 3 + 0.75)},
     }
+    assert all(c[-1] == "--env.gripper_levels=[0.0,0.5,1.0]" for c in calls[2:])
     assert run["train_wall_s"] == 12.5 and run["minutes_budget"] == 15.0 and run["demos"] == 50
     assert not (args.output / "battery_slot" / "cf_norot" / "pilot").exists()
     again = bench.one_run(args, task="battery_slot", policy="cf_norot")
     assert len(calls) == 4 and again["success"] == run["success"]
+    args.gripper_levels = None  # other evaluation settings: evaluated again, not trained again
+    again = bench.one_run(args, task="battery_slot", policy="cf_norot")
+    assert [c[0].rsplit("/", 1)[-1] for c in calls[4:]] == ["lerobot-eval"] * 2
+    assert not any("gripper" in c for c in calls[-1]) and again["settings"]["gripper_levels"] is None
     args.minutes = 5.0
     with pytest.raises(SystemExit, match="other settings"):
         bench.one_run(args, task="battery_slot", policy="cf_norot")

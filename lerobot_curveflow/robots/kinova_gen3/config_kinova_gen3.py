@@ -190,6 +190,12 @@ class KinovaGen3Config(RobotConfig):
     max_ee_angular_speed_deg_s: float = 90.0
     gripper_min: float = 0.0
     gripper_max: float = 1.0
+    # Openings the gripper command is rounded to (the nearest) before it is sent, e.g. [0.0, 0.5, 1.0], the
+    # values the twin's scripted experts command; None: sent as given (after the range clamp). A policy's
+    # continuous gripper output that drifts a little off the demonstrations' exact values comes back as a
+    # measured opening the demonstrations never showed, and the next chunk drifts further (measured in the
+    # twin: fingers closed before the descent); rounding keeps the fingers at the values they were taught.
+    gripper_levels: list[float] | None = None
     # No command for this many periods -> the arm stops. Counted from the end of the last send_action, so
     # the whole control step counts (camera read, preprocessing, policy, send).
     watchdog_periods: int = 5
@@ -264,6 +270,16 @@ class KinovaGen3Config(RobotConfig):
             self.camera.fill_twin_defaults()
         self.camera.check_complete()
         self.safety_limits()  # validates the box, steps and gripper range
+        if self.gripper_levels is not None:
+            levels = [float(v) for v in self.gripper_levels]
+            if not levels or not all(math.isfinite(v) for v in levels):
+                raise ValueError(f"gripper_levels must be finite openings, got {self.gripper_levels}")
+            if not all(self.gripper_min <= v <= self.gripper_max for v in levels):
+                raise ValueError(
+                    f"gripper_levels {levels} must lie in [gripper_min, gripper_max] = "
+                    f"[{self.gripper_min}, {self.gripper_max}]"
+                )
+            self.gripper_levels = sorted(set(levels))
 
     @property
     def period_s(self) -> float:

@@ -88,6 +88,13 @@ class SafetyEventLog(deque):
         return msg in self.snapshot()
 
 
+def round_gripper(value: float, levels: list[float] | None) -> float:
+    """``value`` rounded to the nearest of ``levels`` (the lower one on a tie); unchanged when None."""
+    if levels is None:
+        return value
+    return float(min(levels, key=lambda level: (abs(level - value), level)))
+
+
 def make_backend(config: KinovaGen3Config) -> ArmBackend:
     """The backend named by ``config.backend`` (imports MuJoCo or kortex_api only here)."""
     if config.backend == "twin":
@@ -418,7 +425,8 @@ class KinovaGen3(Robot):
         return pos, rot, values[GRIPPER_KEY]
 
     def send_action(self, action: dict[str, Any]) -> dict[str, float]:
-        """Validate, make safe and send a tool pose target; returns the values actually sent.
+        """Validate, make safe and send a tool pose target; returns the values actually sent (the gripper
+        rounded to ``config.gripper_levels`` when set).
 
         A NaN/inf value, a missing key or a degenerate rotation raises :class:`UnsafeActionError`
         naming the key, after stopping the arm where it is (it holds its pose).
@@ -427,6 +435,7 @@ class KinovaGen3(Robot):
             backend = self._ensure_ok()
             try:
                 pos, rot, grip = self._parse_action(action)
+                grip = round_gripper(grip, self.config.gripper_levels)
             except UnsafeActionError:
                 backend.stop()
                 self._record_event("rejected action: arm holds")

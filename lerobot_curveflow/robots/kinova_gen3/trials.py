@@ -100,6 +100,7 @@ def run_trials(
     settle_periods: int = 10,
     device: str = "cpu",
     num_inference_steps: int | None = None,
+    gripper_levels: list[float] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run ``trials`` trials on seeds ``seed..``; returns the per-trial results and the stage latencies."""
@@ -138,6 +139,7 @@ def run_trials(
         write_camera_file=False,
         task=task,
         task_split=task_split,
+        gripper_levels=gripper_levels,
     )
     robot = KinovaGen3(config)
     features = combine_feature_dicts(
@@ -239,6 +241,7 @@ def run_trials(
         "steps_over_period": overruns,
         "steps": steps_total,
         "num_inference_steps": policy.config.num_inference_steps,
+        "gripper_levels": config.gripper_levels,
     }
 
 
@@ -275,6 +278,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-realtime", action="store_true", help="step the synchronous twin instead")
     p.add_argument("--device", default="cpu")
     p.add_argument("--num-inference-steps", type=int, help="the sampler's steps (default: the checkpoint's)")
+    p.add_argument(
+        "--gripper-levels",
+        type=float,
+        nargs="+",
+        help="round each gripper command to the nearest of these openings (the robot's gripper_levels)",
+    )
     p.add_argument("--output", type=Path, help="write the report as JSON here")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
@@ -289,6 +298,7 @@ def main(argv: list[str] | None = None) -> None:
         task_split=a.split,
         device=a.device,
         num_inference_steps=a.num_inference_steps,
+        gripper_levels=a.gripper_levels,
     )
     print(format_report(report))
     if a.output:

@@ -151,6 +151,29 @@ def test_gripper_range(robot):
     assert robot.get_observation()["gripper.pos"] < 0.05  # closed on nothing
 
 
+def test_gripper_levels_round_the_command_to_the_nearest(make_twin_robot):
+    robot = make_twin_robot(gripper_levels=[1.0, 0.0, 0.5])
+    assert robot.config.gripper_levels == [0.0, 0.5, 1.0]
+    obs = robot.get_observation()
+    for asked, sent_value in [(0.97, 1.0), (0.74, 0.5), (0.26, 0.5), (0.24, 0.0), (0.25, 0.0), (-0.3, 0.0)]:
+        sent = robot.send_action(pose_action(obs, gripper=asked))
+        assert sent["gripper.pos"] == sent_value, asked
+    for _ in range(10):
+        robot.send_action(pose_action(obs, gripper=0.97))
+    assert robot.get_observation()["gripper.pos"] == pytest.approx(1.0, abs=1e-3)  # the fingers went to 1.0
+
+
+def test_gripper_levels_none_sends_the_command_as_given(robot):
+    obs = robot.get_observation()
+    assert robot.send_action(pose_action(obs, gripper=0.97))["gripper.pos"] == pytest.approx(0.97)
+
+
+@pytest.mark.parametrize("levels", [[], [0.0, float("nan")], [0.0, 1.2]])
+def test_gripper_levels_must_be_openings_in_range(tmp_path, levels):
+    with pytest.raises(ValueError, match="gripper_levels"):
+        KinovaGen3Config(calibration_dir=tmp_path, gripper_levels=levels)
+
+
 @pytest.mark.parametrize(("key", "value"), [("ee.y.pos", float("nan")), ("gripper.pos", float("inf"))])
 def test_non_finite_action_rejected_and_arm_holds(robot, key, value):
     obs = robot.get_observation()

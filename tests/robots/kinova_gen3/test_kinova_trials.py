@@ -50,9 +50,13 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
 
 def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
     out = tmp_path / "trials.json"
-    main(["--policy-path", str(checkpoint), "--trials", "1", "--max-seconds", "0.5", "--output", str(out)])
+    main(
+        ["--policy-path", str(checkpoint), "--trials", "1", "--max-seconds", "0.5", "--output", str(out)]
+        + ["--gripper-levels", "1", "0"]
+    )
     report = json.loads(out.read_text())
     assert report["realtime"] and len(report["trials"]) == 1
+    assert report["gripper_levels"] == [0.0, 1.0]
     assert 1 <= report["trials"][0]["steps"] <= 11  # 0.5 s of 50 ms periods
     assert "| chunk |" in capsys.readouterr().out
 
