@@ -16,9 +16,10 @@ Per task:
    reader (``CURVEFLOW_FAST_READER=1``). Checkpoints at half and at the end.
 3. ``lerobot-eval --env.type=curveflow_kinova`` of the final checkpoint on ``--episodes`` held-out layouts
    (twin seeds 1000..), with the training objects (``--env.task_split=train``) and the unseen ones
-   (``unseen``), every policy's gripper commands rounded to ``--gripper-levels`` (the experts' openings
-   0, 0.5 and 1; ``none``: as predicted). Success, and the mean progress stage (0-3: lifted, over the
-   target, success; ``envs/kinova.py``). Doing nothing (the arm held still for an episode's 15 s on the
+   (``unseen``), every policy's gripper commands rounded to ``--gripper-levels`` (default: the distinct
+   openings the task's demonstrations commanded, e.g. 0, 0.5 and 1 on ``battery_slot``; ``none``: as
+   predicted). Success, and the mean progress stage (0-3: held and lifted, over the target, success;
+   ``envs/kinova.py``). Doing nothing (the arm held still for an episode's 15 s on the
    same layouts) is the floor.
 
 Policies (``--policies``):
@@ -156,9 +157,9 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
 TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "demos", "threads")  # what the training depends on
 
 
-def settings(args, *, policy: str) -> dict:
-    """What a run's numbers depend on; a stored run with other settings is not reused (a trained run with
-    other evaluation settings, ``eval_settings``, is evaluated again)."""
+def settings(args, *, policy: str, levels: list[float] | None) -> dict:
+    """What a run's numbers depend on; a stored run with other training settings is not reused (a trained
+    run with other evaluation settings, ``eval_settings``, is evaluated again)."""
     flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
     config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
     return {
@@ -167,12 +168,46 @@ def settings(args, *, policy: str) -> dict:
         "minutes": float(args.minutes),
         "demos": int(args.demos),
         "threads": int(args.threads),
-        **eval_settings(args),
+        **eval_settings(args, levels=levels),
     }
 
 
-def eval_settings(args) -> dict:
-    return {"episodes": int(args.episodes), "gripper_levels": args.gripper_levels}
+def eval_settings(args, *, levels: list[float] | None) -> dict:
+    from lerobot_curveflow.envs.kinova import LIFT_M, OVER_TARGET_M
+
+    return {
+        "episodes": int(args.episodes),
+        "gripper_levels": levels,
+        "progress_stages": {"lift_m": LIFT_M, "over_target_m": OVER_TARGET_M, "held": True},
+    }
+
+
+MAX_LEVELS = 6  # more distinct gripper commands in the demos than this: a continuous gripper, not rounded
+
+
+def demo_gripper_levels(root: Path) -> list[float] | None:
+    """The distinct gripper openings the demonstrations at ``root`` commanded (to 1e-4), or None when
+    there are more than ``MAX_LEVELS`` of them."""
+    import numpy as np
+    import pandas as pd
+
+    from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, GRIPPER_KEY
+
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise SystemExit(f"{root}: no demonstrations (data/*.parquet) to read the gripper's openings from")
+    actions = np.concatenate([np.stack(pd.read_parquet(f, columns=["action"])["action"]) for f in files])
+    values = sorted({round(float(v), 4) for v in actions[:, ACTION_KEYS.index(GRIPPER_KEY)]})
+    return values if len(values) <= MAX_LEVELS else None
+
+
+def resolve_levels(args, *, task: str) -> list[float] | None | str:
+    """``--gripper-levels`` for ``task``: the given openings, None, or (``demos``) the demonstrations'
+    (``"demos"`` itself while they are not collected yet)."""
+    if args.gripper_levels != "demos":
+        return args.gripper_levels
+    root = data_root(args.output, task, state_only=False)
+    return demo_gripper_levels(root) if (root / "meta" / "info.json").exists() else "demos"
 
 
 def zero_action_success(*, task: str, split: str, episodes: int) -> float:
@@ -225,7 +260,10 @@ def one_run(args, *, task: str, policy: str) -> dict:
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
     )
-    wanted = settings(args, policy=policy)
+    levels = resolve_levels(args, task=task)
+    if levels == "demos":  # the state-only copy was collected first: the depth copy holds the same actions
+        levels = demo_gripper_levels(data)
+    wanted = settings(args, policy=policy, levels=levels)
     flags = wanted["flags"]
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
     if done_path.exists():
@@ -263,7 +301,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
     steps = plan["steps"]
     checkpoint = run_dir / "train" / "checkpoints" / get_step_identifier(steps, steps) / "pretrained_model"
     success = {}
-    evaluated = eval_settings(args)
+    evaluated = eval_settings(args, levels=levels)
     for split in SPLITS:
         out = run_dir / f"eval_{split}"
         stored = out / "eval_settings.json"
@@ -279,7 +317,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
                 split=split,
                 episodes=args.episodes,
                 out=out,
-                gripper_levels=args.gripper_levels,
+                gripper_levels=levels,
             )
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
             stored.write_text(json.dumps(evaluated))
@@ -374,8 +412,8 @@ def write_markdown(table: dict, path: Path) -> None:
         "run's mean progress stage per split (0-3: the object lifted, carried over the target, success), "
         "evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
         "task trains on the same demonstrations (seeds 0..) and is evaluated with its gripper commands "
-        "rounded to the same openings (the run's `gripper_levels`). Doing nothing: the arm held still for "
-        "an episode on the same layouts.",
+        "rounded to the run's gripper levels (below; by default the openings its demonstrations "
+        "commanded). Doing nothing: the arm held still for an episode on the same layouts.",
         "",
         "| task | doing nothing | " + " | ".join(labels[n] for n in names) + " |",
         "|---|---|" + "---|" * len(names),
@@ -405,7 +443,7 @@ def write_markdown(table: dict, path: Path) -> None:
         lines.append(
             f"- {r['task']}, {labels[r['name']]}: {r['commit']}, {r['date']}, {r['machine']}, "
             f"{r['pilot_step_s']:.3f} s/step, {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
-            f"gripper levels {r['settings'].get('gripper_levels')}"
+            f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
                 if r["changes_to_defaults"]
@@ -453,13 +491,22 @@ def plot(table: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _levels(text: str) -> list[float] | None:
-    if text.strip().lower() == "none":
-        return None
+def _levels_text(levels: list[float] | None) -> str:
+    return "none (as predicted)" if levels is None else ", ".join(f"{v:g}" for v in levels)
+
+
+def _levels(text: str) -> list[float] | None | str:
+    if text.strip().lower() in ("none", "demos"):
+        return None if text.strip().lower() == "none" else "demos"
     try:
-        return sorted({float(v) for v in text.split(",")})
+        levels = sorted({float(v) for v in text.split(",")})
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected openings like 0,0.5,1 or none, got {text!r}") from None
+        levels = []
+    if not levels or not all(0.0 <= v <= 1.0 for v in levels):
+        raise argparse.ArgumentTypeError(
+            f"expected openings in [0, 1] like 0,0.5,1, demos or none, got {text!r}"
+        )
+    return levels
 
 
 def _learning_rate(text: str) -> str:
@@ -487,9 +534,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--gripper-levels",
         type=_levels,
-        default=[0.0, 0.5, 1.0],
-        help="openings every policy's gripper commands are rounded to in evaluation, e.g. 0,0.5,1 (the "
-        "experts'; the default) or none",
+        default="demos",
+        help="openings every policy's gripper commands are rounded to in evaluation: demos (the default: "
+        "the distinct openings the task's demonstrations commanded), a list such as 0,0.5,1, or none",
     )
     p.add_argument("--output", type=Path, default=Path("outputs/kinova"))
     p.add_argument("--results", type=Path, default=Path("results/kinova"))
@@ -505,16 +552,19 @@ def main(argv: list[str] | None = None) -> None:
             key = f"{task}|{name}"
             stored = load_table(args.results)["runs"].get(key)
             if stored is not None:
-                wanted, have = settings(args, policy=policy), stored.get("settings")
-                if have != wanted:
+                wanted = settings(args, policy=policy, levels=resolve_levels(args, task=task))
+                have = stored.get("settings", {})
+                if any(have.get(k) != wanted[k] for k in TRAIN_SETTINGS):
                     raise SystemExit(
-                        f"[{key}] is in {args.results}.json with other settings ({have}, this command: "
-                        f"{wanted}): delete it there, or give another --results"
+                        f"[{key}] is in {args.results}.json with other training settings ({have}, this "
+                        f"command: {wanted}): delete it there, or give another --results"
                     )
-                print(f"[{key}] in the table already: skipped", flush=True)
-                continue
+                if have == wanted:
+                    print(f"[{key}] in the table already: skipped", flush=True)
+                    continue
+                print(f"[{key}] in the table with other evaluation settings: evaluated again", flush=True)
             claim = args.output / task / name / "claimed_by_pid"
-            if not claim_run(args.results, key, claim):
+            if not claim_run(args.results, key, claim, replace=stored is not None):
                 print(f"[{key}] running elsewhere: skipped", flush=True)
                 continue
             start = time.perf_counter()

@@ -166,11 +166,12 @@ def save_run(results: Path, key: str, run: dict) -> dict:
     return table
 
 
-def claim_run(results: Path, key: str, claim: Path) -> bool:
-    """Under the table's lock: False when the run is in the table or another live command has claimed it;
-    else claim it (a file with this process's id, removed when the run is saved)."""
+def claim_run(results: Path, key: str, claim: Path, *, replace: bool = False) -> bool:
+    """Under the table's lock: False when the run is in the table (unless ``replace``: a row to redo) or
+    another live command has claimed it; else claim it (a file with this process's id, removed when the run
+    is saved)."""
     with _locked(results):
-        if key in load_table(results)["runs"]:
+        if not replace and key in load_table(results)["runs"]:
             return False
         if claim.exists():
             try:

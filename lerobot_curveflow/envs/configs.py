@@ -173,7 +173,7 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
 
     ``--env.control=joint``: joint-angle state (8,) and actions (8,) instead of the tool pose (envs/kinova.py).
     ``--env.gripper_levels=[0.0,0.5,1.0]``: each gripper command rounded to the nearest of these openings
-    before it is sent (the robot's ``gripper_levels``; the twin's experts command exactly these).
+    before it is sent (the robot's ``gripper_levels``: the openings the demonstrations commanded).
     ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
     collector's dataset gives them; ``observation.environment_state`` (8,) is privileged (object and target
     positions and yaws), for state-based reference policies only.
@@ -213,6 +213,9 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
         action_keys = JOINT_ACTION_KEYS if joint else ACTION_KEYS
         if self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1, got {self.episode_length}")
+        levels = self.gripper_levels
+        if levels is not None and (not levels or not all(0.0 <= float(v) <= 1.0 for v in levels)):
+            raise ValueError(f"--env.gripper_levels must be openings in [0, 1], got {levels}")
         cam = KinovaGen3Config().camera
         depth = f"images.{cam.name}_depth"
         self.features = {

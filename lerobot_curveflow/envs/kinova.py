@@ -26,9 +26,11 @@ or ``unseen``). Success: the task's simulator test (``info["is_success"]``), whi
 collected are held-out layouts.
 
 Reward: the episode's progress so far, ``stage / 3`` (``info["stage"]``, never decreasing within an episode):
-1 the object lifted ``LIFT_M`` above where it stood, 2 it also came within ``OVER_TARGET_M`` (horizontally)
-of the target fixture's centre while lifted, 3 success. ``lerobot-eval``'s ``avg_max_reward`` is then the mean
-progress, which tells a policy that grasps and carries apart from one that never grasps when both succeed 0%.
+1 the object held by the fingers and ``LIFT_M`` above where it stood, 2 also within ``OVER_TARGET_M``
+(horizontally) of the target fixture's centre, where the experts carry it, 3 success. ``lerobot-eval``'s
+``avg_max_reward`` is then the mean progress, which tells a policy that grasps and carries apart from one that
+never grasps when both succeed 0% (its ``avg_sum_reward``, the stage summed over steps, means nothing).
+The stages are progress, not partial success: the thresholds are the same for every task.
 
 Bad input never ends an evaluation: an action with NaN/inf or a degenerate rotation is refused by the robot,
 which holds the arm (counted in ``info["rejected_actions"]``); a failed camera read gives a frame without a
@@ -150,7 +152,7 @@ class KinovaTwinEnv(gym.Env):
     def _update_stage(self, *, success: bool) -> int:
         """The episode's progress stage so far (module docstring), from the simulator's object pose."""
         state = self.privileged_state()
-        lifted = state[2] - self._start_z >= LIFT_M
+        lifted = state[2] - self._start_z >= LIFT_M and self.twin.object_held()
         over = lifted and float(np.hypot(*(state[:2] - state[4:6]))) <= OVER_TARGET_M
         self._stage = max(self._stage, STAGES if success else 2 if over else 1 if lifted else 0)
         return self._stage

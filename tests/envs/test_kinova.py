@@ -81,7 +81,8 @@ def test_reward_is_the_progress_stage_and_never_goes_back():
         assert info["stage"] == 0
         env, twin = e.unwrapped, e.unwrapped.twin
         expert = TaskExpert(task="battery_slot", period_s=env.robot.config.period_s)
-        stages, rewards = [], []
+        stages, rewards, lowered = [], [], []
+        start_z = float(env.privileged_state()[2])
         for _ in range(400):
             s = obs["agent_pos"].astype(np.float64)
             (obj_pos, obj_rot), (target_pos, target_yaw) = twin.object_pose(), twin.target_pose()
@@ -96,10 +97,13 @@ def test_reward_is_the_progress_stage_and_never_goes_back():
             obs, reward, terminated, _, info = e.step(np.array([*pos, *rotation_to_6d(rot), grip]))
             stages.append(info["stage"])
             rewards.append(reward)
+            if stages[-1] == 2 and env.privileged_state()[2] < start_z + 0.02:
+                lowered.append(info["stage"])  # lowered into the slot: no longer 2 cm up
             if terminated:
                 break
         assert info["is_success"] and rewards[-1] == 1.0
-        assert stages == sorted(stages) and {1, 2} <= set(stages)  # lifted, then carried over the slot
+        assert stages.index(1) < stages.index(2) < stages.index(3)  # held and lifted, over the slot, in
+        assert lowered and set(lowered) == {2}  # no longer lifted: the stage reached stays
         np.testing.assert_allclose(rewards, np.array(stages) / 3)
         obs, info = e.reset(seed=4)
         assert info["stage"] == 0 and e.step(_hold(obs))[1] == 0.0  # a new episode starts again at 0

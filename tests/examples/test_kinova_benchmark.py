@@ -59,6 +59,38 @@ def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_
     )
     assert ev[-1] == "--env.gripper_levels=[0.0,1.0]"
     assert bench._levels("1,0.5,0") == [0.0, 0.5, 1.0] and bench._levels("none") is None
+    assert bench._levels("demos") == "demos"
+    for bad in ("nan", "0,1.5", "-1", "open"):
+        with pytest.raises(argparse.ArgumentTypeError, match="openings"):
+            bench._levels(bad)
+
+
+def _demos(root, grippers):
+    """A dataset folder whose parquet holds actions with these gripper values (the collector's layout)."""
+    import numpy as np
+    import pandas as pd
+
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta").mkdir()
+    (root / "meta" / "info.json").write_text("{}")
+    actions = np.zeros((len(grippers), 10))
+    actions[:, 9] = grippers
+    pd.DataFrame({"action": list(actions)}).to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
+    return root
+
+
+def test_the_gripper_levels_are_the_openings_the_demos_commanded(tmp_path):
+    root = _demos(tmp_path / "a", [1.0, 1.0, 0.36500001, 0.0, 0.6, 0.6])
+    assert bench.demo_gripper_levels(root) == [0.0, 0.365, 0.6, 1.0]
+    continuous = _demos(tmp_path / "b", [i / 10 for i in range(10)])
+    assert bench.demo_gripper_levels(continuous) is None  # a continuous gripper is not rounded
+    args = _args(tmp_path)
+    args.gripper_levels = "demos"
+    assert bench.resolve_levels(args, task="ring_peg") == "demos"  # not collected yet
+    _demos(bench.data_root(args.output, "ring_peg", state_only=False), [1.0, 0.0])
+    assert bench.resolve_levels(args, task="ring_peg") == [0.0, 1.0]
+    args.gripper_levels = None
+    assert bench.resolve_levels(args, task="ring_peg") is None
 
 
 def test_the_budget_becomes_steps_in_hundreds():
@@ -81,9 +113,9 @@ def _args(tmp_path):
     )
 
 
-def _run(task, name, policy, train, unseen, *, tmp_path=None):
+def _run(task, name, policy, train, unseen, *, tmp_path=None, levels=(0.0, 0.5, 1.0)):
     args = _args(tmp_path or Path("."))
-    wanted = bench.settings(args, policy=policy)
+    wanted = bench.settings(args, policy=policy, levels=list(levels))
     return {
         "task": task,
         "policy": policy,
@@ -134,6 +166,9 @@ def test_table_and_plot(tmp_path):
 def test_a_run_in_the_table_is_not_redone_and_other_settings_are_an_error(tmp_path, monkeypatch):
     results = tmp_path / "kinova"
     bench.save_run(results, "battery_slot|cf_vn", _run("battery_slot", "cf_vn", "cf_vn", 85.0, 60.0))
+    old = _run("battery_slot", "cf_norot", "cf_norot", 0.0, 0.0)
+    old["settings"].pop("gripper_levels")  # a row evaluated before gripper levels existed
+    bench.save_run(results, "battery_slot|cf_norot", old)
     done, floors = [], []
 
     def fake_run(args, *, task, policy):
@@ -147,8 +182,9 @@ def test_a_run_in_the_table_is_not_redone_and_other_settings_are_an_error(tmp_pa
     monkeypatch.setattr(bench, "one_run", fake_run)
     monkeypatch.setattr(bench, "zero_action_success", fake_floor)
     argv = ["--tasks", "battery_slot", "--results", str(results), "--output", str(tmp_path / "out")]
+    argv += ["--gripper-levels", "0,0.5,1"]
     bench.main([*argv, "--policies", "cf_vn", "cf_norot"])
-    assert done == [("battery_slot", "cf_norot")]
+    assert done == [("battery_slot", "cf_norot")]  # the old row: evaluated again; the matching one kept
     assert floors == [("battery_slot", "train", 20), ("battery_slot", "unseen", 20)]
     table = json.loads(results.with_suffix(".json").read_text())
     assert set(table["runs"]) == {"battery_slot|cf_vn", "battery_slot|cf_norot"}
@@ -156,7 +192,7 @@ def test_a_run_in_the_table_is_not_redone_and_other_settings_are_an_error(tmp_pa
     assert table["floors"] == {"battery_slot": {"train": 0.0, "unseen": 0.0}}
     bench.main([*argv, "--policies", "cf_vn"])  # nothing new: the floor is not measured again
     assert len(floors) == 2 and len(done) == 1
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(SystemExit, match="other training settings"):
         bench.main([*argv, "--policies", "cf_vn", "--minutes", "5"])
 
 
@@ -188,10 +224,14 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
             log.write_text("done\n")
         return 12.5
 
-    data = tmp_path / "data"
+    data = _demos(tmp_path / "data", [1.0, 0.0, 0.5])
     monkeypatch.setattr(bench, "_run", fake_run)
     monkeypatch.setattr(bench, "collect", lambda **kw: data)
     args = _args(tmp_path)
+    args.gripper_levels = "demos"
+    run_dir = args.output / "battery_slot" / "cf_norot"  # a run trained and evaluated by an older command:
+    (run_dir / "eval_train").mkdir(parents=True)  # its evaluation has no eval_settings.json
+    (run_dir / "eval_train" / "eval_info.json").write_text("{}")
     run = bench.one_run(args, task="battery_slot", policy="cf_norot")
     assert [c[0].rsplit("/", 1)[-1] for c in calls] == ["lerobot-train"] * 2 + ["lerobot-eval"] * 2
     assert run["steps"] == 1500 and run["pilot_step_s"] == pytest.approx(0.6)  # 15 min at 0.6 s/step
@@ -204,8 +244,13 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
     assert all(c[-1] == "--env.gripper_levels=[0.0,0.5,1.0]" for c in calls[2:])
     assert run["train_wall_s"] == 12.5 and run["minutes_budget"] == 15.0 and run["demos"] == 50
     assert not (args.output / "battery_slot" / "cf_norot" / "pilot").exists()
+    assert run["settings"]["gripper_levels"] == [0.0, 0.5, 1.0]  # the demos' openings
     again = bench.one_run(args, task="battery_slot", policy="cf_norot")
     assert len(calls) == 4 and again["success"] == run["success"]
+    plan = json.loads((run_dir / "plan.json").read_text())
+    plan["settings"]["episodes"] = 20  # an older plan also kept the evaluation's episodes: still reused
+    (run_dir / "plan.json").write_text(json.dumps(plan))
+    assert bench.one_run(args, task="battery_slot", policy="cf_norot")["steps"] == 1500 and len(calls) == 4
     args.gripper_levels = None  # other evaluation settings: evaluated again, not trained again
     again = bench.one_run(args, task="battery_slot", policy="cf_norot")
     assert [c[0].rsplit("/", 1)[-1] for c in calls[4:]] == ["lerobot-eval"] * 2

@@ -190,11 +190,12 @@ class KinovaGen3Config(RobotConfig):
     max_ee_angular_speed_deg_s: float = 90.0
     gripper_min: float = 0.0
     gripper_max: float = 1.0
-    # Openings the gripper command is rounded to (the nearest) before it is sent, e.g. [0.0, 0.5, 1.0], the
-    # values the twin's scripted experts command; None: sent as given (after the range clamp). A policy's
-    # continuous gripper output that drifts a little off the demonstrations' exact values comes back as a
-    # measured opening the demonstrations never showed, and the next chunk drifts further (measured in the
-    # twin: fingers closed before the descent); rounding keeps the fingers at the values they were taught.
+    # Openings the gripper command is rounded to (the nearest) before it is sent: the values the
+    # demonstrations commanded, e.g. [0.0, 0.5, 1.0] for battery_slot's expert (other tasks' experts open
+    # to other values); None: sent as given (after the range clamp). A policy's gripper output a little off
+    # the demonstrations' values (0.98 for 1.0) comes back as a measured opening no demonstration showed,
+    # and the next chunk closes further (measured in the twin on battery_slot: fingers shut before the
+    # descent); rounding keeps the fingers at the openings the demonstrations showed.
     gripper_levels: list[float] | None = None
     # No command for this many periods -> the arm stops. Counted from the end of the last send_action, so
     # the whole control step counts (camera read, preprocessing, policy, send).

@@ -89,7 +89,8 @@ class SafetyEventLog(deque):
 
 
 def round_gripper(value: float, levels: list[float] | None) -> float:
-    """``value`` rounded to the nearest of ``levels`` (the lower one on a tie); unchanged when None."""
+    """``value`` rounded to the nearest of ``levels``; unchanged when None. A tie goes to the lower (more
+    closed) level: a command half-way between two openings keeps a grasp rather than loosening it."""
     if levels is None:
         return value
     return float(min(levels, key=lambda level: (abs(level - value), level)))
@@ -435,7 +436,6 @@ class KinovaGen3(Robot):
             backend = self._ensure_ok()
             try:
                 pos, rot, grip = self._parse_action(action)
-                grip = round_gripper(grip, self.config.gripper_levels)
             except UnsafeActionError:
                 backend.stop()
                 self._record_event("rejected action: arm holds")
@@ -452,6 +452,8 @@ class KinovaGen3(Robot):
                     current_rotation=state.rotation,
                     limits=self.limits,
                 )
+                # rounded after the range clamp (which reports a command out of range); levels lie inside
+                safe.gripper = round_gripper(safe.gripper, self.config.gripper_levels)
                 backend.command_pose(
                     position=safe.position,
                     rotation=safe.rotation,

@@ -250,7 +250,7 @@ def format_report(report: dict[str, Any]) -> str:
         f"{report['task']} ({report['task_split']} objects): "
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
-        f" at {report['fps']} Hz, NFE {report['num_inference_steps']})",
+        f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, gripper levels {report['gripper_levels']})",
         f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
         "| stage | median ms | p95 ms | max ms | n |",
         "|---|---|---|---|---|",
