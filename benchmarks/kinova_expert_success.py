@@ -5,7 +5,10 @@
 
 Seeds 0..N-1, the same episodes the collector records (``run_expert_episode``, through the robot's safety
 layer) without rendering the camera. ``--yaw-zero`` also runs the expert with its tool yaw forced to 0 on
-the tasks where orientation matters. Prints one line per run and the failed seeds.
+the tasks where orientation matters. ``--target-error MM DEG`` also runs the expert seeing the target
+fixture off by a fixed error per episode, normal with standard deviation MM millimetres per horizontal axis
+and DEG degrees in yaw (seeded by the episode): how precisely a policy must locate the target for the
+expert's own motions to succeed. Prints one line per run and the failed seeds.
 """
 
 from __future__ import annotations
@@ -18,11 +21,22 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def measure(*, task: str, split: str, seeds: range, force_yaw_zero: bool) -> dict:
-    """{task, split, yaw_zero, successes, episodes, rate, failed_seeds, seconds}."""
+def target_error(seed: int, *, mm: float, deg: float) -> tuple[float, float, float]:
+    """The fixed error (dx, dy in metres, dyaw in rad) of episode ``seed`` at these standard deviations."""
+    rng = np.random.default_rng([seed, 20261221])
+    dx, dy = rng.normal(0.0, mm / 1000.0, 2)
+    return float(dx), float(dy), float(np.radians(rng.normal(0.0, deg)))
+
+
+def measure(
+    *, task: str, split: str, seeds: range, force_yaw_zero: bool, error: tuple[float, float] = (0.0, 0.0)
+) -> dict:
+    """{task, split, yaw_zero, target_error_mm_deg, successes, episodes, rate, failed_seeds, seconds}."""
     from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
     from lerobot_curveflow.robots.kinova_gen3.collect import run_expert_episode
 
@@ -35,7 +49,10 @@ def measure(*, task: str, split: str, seeds: range, force_yaw_zero: bool) -> dic
     failed = []
     try:
         for s in seeds:
-            if not run_expert_episode(robot, seed=s, observe_camera=False, force_yaw_zero=force_yaw_zero):
+            off = target_error(s, mm=error[0], deg=error[1])
+            if not run_expert_episode(
+                robot, seed=s, observe_camera=False, force_yaw_zero=force_yaw_zero, target_error=off
+            ):
                 failed.append(s)
     finally:
         robot.disconnect()
@@ -44,6 +61,7 @@ def measure(*, task: str, split: str, seeds: range, force_yaw_zero: bool) -> dic
         "task": task,
         "split": split,
         "yaw_zero": force_yaw_zero,
+        "target_error_mm_deg": list(error),
         "twin_tracking": config.twin_tracking,
         "successes": n - len(failed),
         "episodes": n,
@@ -64,17 +82,35 @@ def main() -> None:
     p.add_argument(
         "--yaw-zero", action="store_true", help="also with the yaw forced to 0 (orientation tasks)"
     )
+    p.add_argument(
+        "--target-error",
+        nargs=2,
+        type=float,
+        action="append",
+        default=[],
+        metavar=("MM", "DEG"),
+        help="also with the target seen off by N(0, MM mm) per axis and N(0, DEG deg) in yaw (repeatable)",
+    )
     p.add_argument("--json", default=None, help="append the results (one JSON object per line)")
     a = p.parse_args()
     logging.disable(logging.WARNING)  # the watchdog's stop after each episode
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     for task in a.task:
-        runs = [False] + ([True] if a.yaw_zero and get_task(task).orientation_matters else [])
+        runs = [(False, (0.0, 0.0))]
+        runs += [(True, (0.0, 0.0))] if a.yaw_zero and get_task(task).orientation_matters else []
+        runs += [(False, tuple(e)) for e in a.target_error]
         for split in a.split:
-            for yaw_zero in runs:
-                r = measure(task=task, split=split, seeds=seeds, force_yaw_zero=yaw_zero)
+            for yaw_zero, error in runs:
+                r = measure(task=task, split=split, seeds=seeds, force_yaw_zero=yaw_zero, error=error)
+                kind = (
+                    "yaw 0"
+                    if yaw_zero
+                    else f"off {error[0]:g} mm {error[1]:g} deg"
+                    if any(error)
+                    else "expert"
+                )
                 print(
-                    f"{task:15s} {split:7s} {'yaw 0' if yaw_zero else 'expert':7s} "
+                    f"{task:15s} {split:7s} {kind:7s} "
                     f"{r['successes']:4d}/{r['episodes']} = {100 * r['rate']:5.1f}%  ({r['seconds']} s)  "
                     f"failed: {r['failed_seeds'][:20]}",
                     flush=True,

@@ -104,9 +104,12 @@ def run_expert_episode(
     on_frame=None,
     force_yaw_zero: bool = False,
     observe_camera: bool = True,
+    target_error: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> bool:
     """Reset the twin with ``seed`` and run its task's expert; ``on_frame(obs, sent, env_state)`` per step
     (the robot's observation, the action its safety layer sent, ``twin.privileged_state()`` when observed).
+    ``target_error`` (dx, dy in metres, dyaw in rad): the expert sees the target fixture that far off, as a
+    policy that estimates it would (``benchmarks/kinova_expert_success.py --target-error``).
 
     True on success. ``max_steps`` None: the task's. ``observe_camera=False`` (no ``on_frame``) reads the
     arm state without rendering: the same episode, several times faster (success-rate measurements).
@@ -134,6 +137,8 @@ def run_expert_episode(
             ee_pos, ee_rot = state.position, state.rotation
         obj_pos, obj_rot = twin.object_pose()
         target_pos, target_yaw = twin.target_pose()
+        target_pos = target_pos + np.array([target_error[0], target_error[1], 0.0])
+        target_yaw = target_yaw + target_error[2]
         env_state = twin.privileged_state() if on_frame is not None else None  # as observed
         pos, rot, grip = expert(
             ee_position=ee_pos,

@@ -168,6 +168,33 @@ def test_yaw_forced_to_zero_fails_the_orientation_tasks(make_twin_robot, name):
         assert run_expert_episode(robot, seed=seed, observe_camera=False)
 
 
+def test_the_expert_seeing_the_slot_off_fails_the_battery(make_twin_robot):
+    """The battery's 1.25 mm a side: the expert aimed 5 mm or 8 deg off misses the slot it otherwise fills."""
+    robot = make_twin_robot(task="battery_slot")
+    assert run_expert_episode(robot, seed=1, observe_camera=False, target_error=(0.0, 0.0, 0.0))
+    assert not run_expert_episode(robot, seed=1, observe_camera=False, target_error=(0.005, 0.0, 0.0))
+    assert not run_expert_episode(
+        robot, seed=1, observe_camera=False, target_error=(0.0, 0.0, math.radians(8))
+    )
+
+
+def test_the_target_error_is_fixed_per_episode_and_scales():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[3] / "benchmarks" / "kinova_expert_success.py"
+    spec = importlib.util.spec_from_file_location("kinova_expert_success", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    a, b = bench.target_error(3, mm=2.0, deg=4.0), bench.target_error(3, mm=2.0, deg=4.0)
+    assert a == b and a != bench.target_error(4, mm=2.0, deg=4.0)
+    assert bench.target_error(3, mm=0.0, deg=0.0) == (0.0, 0.0, 0.0)
+    double = bench.target_error(3, mm=4.0, deg=8.0)
+    assert double == pytest.approx(tuple(2 * v for v in a))
+    errors = np.array([bench.target_error(s, mm=2.0, deg=0.0)[:2] for s in range(400)])
+    assert errors.std() == pytest.approx(0.002, rel=0.1)
+
+
 def test_yaw_does_not_matter_for_the_ring(make_twin_robot):
     robot = make_twin_robot(task="ring_peg")
     assert run_expert_episode(robot, seed=3, observe_camera=False, force_yaw_zero=True)
