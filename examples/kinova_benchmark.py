@@ -33,10 +33,10 @@ Policies (``--policies``):
   (``DIFFUSION_CHANGES``) and its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World
   sweep; LeRobot's default 1e-4).
 
-A finished run is never redone (the table is resumed); a run whose stored settings (minutes, demos,
-episodes, gripper levels, threads, flags, the YAML config's text) differ from the command's is an error,
-not a reuse. A trained run whose evaluations had other settings (episodes, gripper levels) keeps its
-training and is evaluated again.
+A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
+threads, flags, the YAML config's text) differ from the command's is an error, not a reuse; a trained run
+whose evaluations had other settings (episodes, gripper levels, progress stages) keeps its training and is
+evaluated again.
 Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
 """
 
@@ -409,7 +409,7 @@ def write_markdown(table: dict, path: Path) -> None:
         "",
         "Written by `examples/kinova_benchmark.py` (do not edit by hand). Each cell: success with the "
         "training objects / with unseen objects on held-out layouts (twin seeds 1000..), then the "
-        "run's mean progress stage per split (0-3: the object lifted, carried over the target, success), "
+        "run's mean progress stage per split (0-3: the object held and lifted, carried over the target, success), "
         "evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
         "task trains on the same demonstrations (seeds 0..) and is evaluated with its gripper commands "
         "rounded to the run's gripper levels (below; by default the openings its demonstrations "
