@@ -109,6 +109,8 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
     9-D end-effector and finger positions; ``observation.environment_state`` (17,) is privileged (object
     poses and goal), for state-based reference policies only. ``render_rgb``: lerobot-eval's videos from
     the RGB camera (~600 ms a frame here) instead of the depth frame the observation already rendered.
+    ``--env.noise_std`` / ``--env.drop_fraction`` perturb one frame in every ``perturb_every`` (Gaussian noise
+    in metres / a fraction of the points dropped; ``envs/depth_view.py``), the paper's Table III test.
     """
 
     task: str | None = "reach"
@@ -119,6 +121,10 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
     terminate_on_success: bool = True
     render_rgb: bool = False
     render_mode: str = "rgb_array"
+    noise_std: float = 0.0
+    drop_fraction: float = 0.0
+    perturb_every: int = 2
+    perturb_phase: int = 1
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=lambda: dict(FEATURES_MAP))
 
@@ -148,6 +154,10 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
             "render_rgb": self.render_rgb,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
+            "noise_std": self.noise_std,
+            "drop_fraction": self.drop_fraction,
+            "perturb_every": self.perturb_every,
+            "perturb_phase": self.perturb_phase,
         }
 
     def make_env(self) -> gym.Env:

@@ -12,6 +12,12 @@ box, or a failed render: one retry with a new renderer first) repeats the episod
 on the first frame, a cloud of N copies of a fallback point the subclass gives (the gripper); NaN/inf depth
 pixels count as holes. ``_view_info()`` gives ``empty_view`` (this frame) and ``empty_view_frames`` (this
 episode so far) for ``info``; ``frame_faults`` counts over the env's life and ``close()`` logs them.
+
+Perturbed frames (the paper's Table III; ``_init_perturbation``): one frame out of every ``perturb_every``
+(the step index modulo ``perturb_every`` equal to ``perturb_phase``) gets Gaussian noise of ``noise_std``
+metres on every point and/or loses ``drop_fraction`` of its points, refilled by repeating kept ones (the
+cloud keeps its size N). With a window of 2 frames and ``perturb_every=2``, every window the policy sees
+holds exactly one perturbed frame.
 """
 
 from __future__ import annotations
@@ -78,6 +84,36 @@ class DepthCloudEnv(gym.Env):
         )
 
     # ---------- camera ----------
+    def _init_perturbation(
+        self, *, noise_std: float, drop_fraction: float, perturb_every: int, perturb_phase: int
+    ) -> None:
+        if not 0.0 <= drop_fraction < 1.0 or not noise_std >= 0.0:
+            raise ValueError(
+                f"drop_fraction must be in [0, 1) and noise_std >= 0, got {drop_fraction} and {noise_std}"
+            )
+        if perturb_every < 1:
+            raise ValueError(f"perturb_every must be >= 1, got {perturb_every}")
+        self.noise_std = float(noise_std)
+        self.drop_fraction = float(drop_fraction)
+        self.perturb_every = int(perturb_every)
+        self.perturb_phase = int(perturb_phase)
+
+    def _perturbed_frame(self) -> bool:
+        """Whether this step's frame is one of the perturbed ones (module docstring)."""
+        return self._step_count % self.perturb_every == self.perturb_phase % self.perturb_every
+
+    def _perturb(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) -> (N, 3): noise and/or dropped points on a perturbed frame, else the points unchanged."""
+        if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or not self._perturbed_frame():
+            return points
+        rng = self.np_random
+        if self.drop_fraction > 0.0:
+            keep = rng.permutation(len(points))[: max(1, round(len(points) * (1.0 - self.drop_fraction)))]
+            points = points[np.sort(keep)][np.arange(len(points)) % len(keep)]
+        if self.noise_std > 0.0:
+            points = points + rng.normal(0.0, self.noise_std, size=points.shape)
+        return points
+
     def camera_spec(self, *, depth_scale: float = 1.0, key: str | None = None) -> CameraSpec:
         """Intrinsics + OpenCV-convention camera-to-world extrinsic of the depth camera at image_size."""
         fx, fy, cx, cy = mujoco_intrinsics(

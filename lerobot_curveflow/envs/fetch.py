@@ -116,16 +116,16 @@ class FetchPointCloudEnv(DepthCloudEnv):
             raise ValueError(f"sector must be one of {sorted(SECTORS)}, got '{sector}'")
         if bad_frames not in BAD_FRAMES:  # before the inner env is built, so that nothing leaks
             raise ValueError(f"bad_frames must be one of {BAD_FRAMES}, got '{bad_frames}'")
-        if not 0.0 <= drop_fraction < 1.0 or noise_std < 0:
-            raise ValueError("drop_fraction must be in [0, 1) and noise_std >= 0")
+        self._init_perturbation(
+            noise_std=noise_std,
+            drop_fraction=drop_fraction,
+            perturb_every=max(int(perturb_every), 1),
+            perturb_phase=perturb_phase,
+        )
         self.task = task
         self.camera_orbit_deg = float(camera_orbit_deg)
         self.sector = sector
-        self.noise_std = float(noise_std)
-        self.drop_fraction = float(drop_fraction)
         self.blackout = bool(blackout)
-        self.perturb_every = max(int(perturb_every), 1)
-        self.perturb_phase = int(perturb_phase)
         self.render_mode = render_mode
         self.render_size = render_size
         self.task_description = TASK_STRINGS[task] if task in TASKS else ""
@@ -241,20 +241,6 @@ class FetchPointCloudEnv(DepthCloudEnv):
         if self.has_object:
             out["environment_state"] = np.concatenate([o[3:6], o[11:14]]).astype(np.float64)
         return out
-
-    def _perturbed_frame(self) -> bool:
-        return self._step_count % self.perturb_every == self.perturb_phase % self.perturb_every
-
-    def _perturb(self, points: np.ndarray) -> np.ndarray:
-        if (self.noise_std == 0.0 and self.drop_fraction == 0.0) or not self._perturbed_frame():
-            return points
-        rng = self.np_random
-        if self.drop_fraction > 0.0:
-            keep = rng.permutation(len(points))[: max(1, round(len(points) * (1.0 - self.drop_fraction)))]
-            points = points[np.sort(keep)][np.arange(len(points)) % len(keep)]
-        if self.noise_std > 0.0:
-            points = points + rng.normal(0.0, self.noise_std, size=points.shape)
-        return points
 
     def privileged_obs(self) -> dict[str, np.ndarray]:
         """The underlying Fetch observation dict (object pose etc.), for scripted experts only."""

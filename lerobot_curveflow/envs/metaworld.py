@@ -130,9 +130,19 @@ class MetaWorldPointCloudEnv(DepthCloudEnv):
         render_mode: str | None = "rgb_array",
         render_rgb: bool = False,
         render_size: int = 128,
+        noise_std: float = 0.0,
+        drop_fraction: float = 0.0,
+        perturb_every: int = 2,
+        perturb_phase: int = 1,
     ):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        self._init_perturbation(  # before the inner env is built, so that a bad value leaks nothing
+            noise_std=noise_std,
+            drop_fraction=drop_fraction,
+            perturb_every=perturb_every,
+            perturb_phase=perturb_phase,
+        )
         self.task = canonical_task(task)
         self.level = task_level(self.task)
         self.task_description = task_description(self.task)
@@ -187,7 +197,7 @@ class MetaWorldPointCloudEnv(DepthCloudEnv):
     def _observe(self, raw: np.ndarray) -> dict[str, np.ndarray]:
         self._raw_obs = np.asarray(raw, dtype=np.float64)
         state = self.agent_pos()
-        points = self._points_from_view(fallback_xyz=state[0:3], step_index=self._step_count)
+        points = self._perturb(self._points_from_view(fallback_xyz=state[0:3], step_index=self._step_count))
         env_state = np.concatenate([self._raw_obs[4:18], self._raw_obs[-3:]]).astype(np.float64)
         return {"agent_pos": state, "points": points.astype(np.float32), "environment_state": env_state}
 

@@ -181,6 +181,32 @@ def test_env_config_for_lerobot_eval():
         vec.close()
 
 
+def test_one_frame_in_two_is_noised_or_loses_points():
+    """The paper's Table III test: every window of two frames holds one perturbed frame."""
+    clean = MetaWorldPointCloudEnv(task="reach", num_points=128, render_mode=None)
+    noisy = CurveFlowMetaWorldEnvConfig(task="reach", num_points=128, noise_std=0.01).make_env().unwrapped
+    dropped = MetaWorldPointCloudEnv(task="reach", num_points=128, render_mode=None, drop_fraction=0.5)
+    try:
+        a, b, c = clean.reset(seed=5)[0], noisy.reset(seed=5)[0], dropped.reset(seed=5)[0]
+        np.testing.assert_array_equal(a["points"], b["points"])  # step 0: clean
+        np.testing.assert_array_equal(a["points"], c["points"])
+        for t in range(1, 5):
+            a, b, c = (e.step(np.zeros(ACTION_DIM))[0] for e in (clean, noisy, dropped))
+            np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])  # the state is never perturbed
+            if t % 2 == 0:
+                np.testing.assert_array_equal(a["points"], b["points"])
+                np.testing.assert_array_equal(a["points"], c["points"])
+                continue
+            assert 0.005 < float(np.std(b["points"] - a["points"])) < 0.015  # 1 cm noise
+            assert c["points"].shape == (128, 3) and len(np.unique(c["points"], axis=0)) <= 64
+            assert set(map(tuple, c["points"])) <= set(map(tuple, a["points"]))  # kept points, not new ones
+    finally:
+        for e in (clean, noisy, dropped):
+            e.close()
+    with pytest.raises(ValueError, match="drop_fraction"):
+        MetaWorldPointCloudEnv(task="reach", drop_fraction=1.0)
+
+
 def test_doing_nothing_solves_no_reach_layout():
     assert zero_action_success(task="reach", seeds=[1000, 1001], max_episode_steps=20) == 0.0
 
