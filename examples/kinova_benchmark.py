@@ -260,9 +260,9 @@ def one_run(args, *, task: str, policy: str) -> dict:
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
     )
-    levels = resolve_levels(args, task=task)
-    if levels == "demos":  # the state-only copy was collected first: the depth copy holds the same actions
-        levels = demo_gripper_levels(data)
+    # the run's own copy of the demos, complete once collect() returns (the other copy may still be written
+    # by a second command); both copies hold the same actions
+    levels = demo_gripper_levels(data) if args.gripper_levels == "demos" else args.gripper_levels
     wanted = settings(args, policy=policy, levels=levels)
     flags = wanted["flags"]
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
