@@ -98,7 +98,7 @@ def main() -> None:
     for task in a.task:
         runs = [(False, (0.0, 0.0))]
         runs += [(True, (0.0, 0.0))] if a.yaw_zero and get_task(task).orientation_matters else []
-        runs += [(False, tuple(e)) for e in a.target_error]
+        runs += [(False, tuple(e)) for e in a.target_error if any(e)]
         for split in a.split:
             for yaw_zero, error in runs:
                 r = measure(task=task, split=split, seeds=seeds, force_yaw_zero=yaw_zero, error=error)
@@ -110,7 +110,7 @@ def main() -> None:
                     else "expert"
                 )
                 print(
-                    f"{task:15s} {split:7s} {kind:7s} "
+                    f"{task:15s} {split:7s} {kind:18s} "
                     f"{r['successes']:4d}/{r['episodes']} = {100 * r['rate']:5.1f}%  ({r['seconds']} s)  "
                     f"failed: {r['failed_seeds'][:20]}",
                     flush=True,

@@ -201,13 +201,14 @@ def demo_gripper_levels(root: Path) -> list[float] | None:
     return values if len(values) <= MAX_LEVELS else None
 
 
-def resolve_levels(args, *, task: str) -> list[float] | None | str:
-    """``--gripper-levels`` for ``task``: the given openings, None, or (``demos``) the demonstrations'
-    (``"demos"`` itself while they are not collected yet)."""
+def run_levels(args, *, data: Path) -> list[float] | None:
+    """``--gripper-levels`` for a run on the demos at ``data`` (its own copy, collected): the given openings,
+    None, or (``demos``) the ones those demonstrations commanded (both copies hold the same actions)."""
     if args.gripper_levels != "demos":
         return args.gripper_levels
-    root = data_root(args.output, task, state_only=False)
-    return demo_gripper_levels(root) if (root / "meta" / "info.json").exists() else "demos"
+    if not (data / "meta" / "curveflow_pointcloud.json").exists():  # written once the collection is done
+        raise SystemExit(f"{data}: the demonstrations are not (fully) collected; collect them again")
+    return demo_gripper_levels(data)
 
 
 def zero_action_success(*, task: str, split: str, episodes: int) -> float:
@@ -260,9 +261,9 @@ def one_run(args, *, task: str, policy: str) -> dict:
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
     )
-    # the run's own copy of the demos, complete once collect() returns (the other copy may still be written
-    # by a second command); both copies hold the same actions
-    levels = demo_gripper_levels(data) if args.gripper_levels == "demos" else args.gripper_levels
+    # the run's own copy of the demos, complete once collect() returns (a second command may still be
+    # writing the other copy)
+    levels = run_levels(args, data=data)
     wanted = settings(args, policy=policy, levels=levels)
     flags = wanted["flags"]
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
@@ -552,7 +553,10 @@ def main(argv: list[str] | None = None) -> None:
             key = f"{task}|{name}"
             stored = load_table(args.results)["runs"].get(key)
             if stored is not None:
-                wanted = settings(args, policy=policy, levels=resolve_levels(args, task=task))
+                own = data_root(
+                    args.output, task, state_only=policy == "diffusion"
+                )  # collected: in the table
+                wanted = settings(args, policy=policy, levels=run_levels(args, data=own))
                 have = stored.get("settings", {})
                 if any(have.get(k) != wanted[k] for k in TRAIN_SETTINGS):
                     raise SystemExit(

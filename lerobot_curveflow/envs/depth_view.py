@@ -17,7 +17,8 @@ Perturbed frames (the paper's Table III; ``_init_perturbation``): one frame out 
 (the step index modulo ``perturb_every`` equal to ``perturb_phase``) gets Gaussian noise of ``noise_std``
 metres on every point and/or loses ``drop_fraction`` of its points, refilled by repeating kept ones (the
 cloud keeps its size N). With a window of 2 frames and ``perturb_every=2``, every window the policy sees
-holds exactly one perturbed frame.
+after the first (LeRobot pads the first with copies of the clean reset frame) holds exactly one perturbed
+frame. A repeated frame (bad frame) is perturbed like any other; the clean cloud is what is kept.
 """
 
 from __future__ import annotations
@@ -83,16 +84,19 @@ class DepthCloudEnv(gym.Env):
             num_points=self.num_points,
         )
 
-    # ---------- camera ----------
+    # ---------- perturbed frames ----------
     def _init_perturbation(
         self, *, noise_std: float, drop_fraction: float, perturb_every: int, perturb_phase: int
     ) -> None:
+        """Set the perturbation (module docstring); the subclass keeps ``_step_count``, the index of the
+        step whose frame is observed (0 at reset)."""
         if not 0.0 <= drop_fraction < 1.0 or not noise_std >= 0.0:
             raise ValueError(
                 f"drop_fraction must be in [0, 1) and noise_std >= 0, got {drop_fraction} and {noise_std}"
             )
-        if perturb_every < 1:
+        if int(perturb_every) < 1:
             raise ValueError(f"perturb_every must be >= 1, got {perturb_every}")
+        self._step_count = 0
         self.noise_std = float(noise_std)
         self.drop_fraction = float(drop_fraction)
         self.perturb_every = int(perturb_every)
@@ -114,6 +118,7 @@ class DepthCloudEnv(gym.Env):
             points = points + rng.normal(0.0, self.noise_std, size=points.shape)
         return points
 
+    # ---------- camera ----------
     def camera_spec(self, *, depth_scale: float = 1.0, key: str | None = None) -> CameraSpec:
         """Intrinsics + OpenCV-convention camera-to-world extrinsic of the depth camera at image_size."""
         fx, fy, cx, cy = mujoco_intrinsics(

@@ -16,7 +16,7 @@ Variants: `sector` ("all" | "train" | "test") places object and goal in disjoint
 about the table centre; `camera_orbit_deg` orbits the depth camera about the vertical axis through the
 table centre (clouds stay in the world frame, occlusion changes); `noise_std` / `drop_fraction` perturb
 one frame out of every `perturb_every` (with a window of 2 frames and perturb_every=2, every window the
-policy sees holds exactly one perturbed frame, as in the paper's Table III); `blackout` makes the camera
+policy sees after the first holds exactly one perturbed frame, as in the paper's Table III); `blackout` makes the camera
 see nothing (depth all 0) on those frames, a fault test for the bad-frame handling below.
 
 Bad frames never end an episode (``bad_frames="repeat"``, the default; the collector uses "error"): the
@@ -119,7 +119,7 @@ class FetchPointCloudEnv(DepthCloudEnv):
         self._init_perturbation(
             noise_std=noise_std,
             drop_fraction=drop_fraction,
-            perturb_every=max(int(perturb_every), 1),
+            perturb_every=perturb_every,
             perturb_phase=perturb_phase,
         )
         self.task = task

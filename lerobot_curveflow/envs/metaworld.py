@@ -22,7 +22,8 @@ demonstrations use seeds 0.. and evaluations 1000.. (lerobot-eval's default), so
 ``render()`` returns the last depth frame as a colour image (free: the observation already rendered it)
 unless ``render_rgb`` asks for the camera's RGB, which costs ~600 ms a frame on this CPU renderer (lerobot-eval
 renders up to 10 episodes into videos). Bad frames: ``envs/depth_view.py`` (the first frame's fallback
-point is the end-effector).
+point is the end-effector). ``noise_std`` / ``drop_fraction`` perturb one frame in every ``perturb_every``
+(``envs/depth_view.py``; the paper's Table III test); the clean frames are the collector's.
 """
 
 from __future__ import annotations

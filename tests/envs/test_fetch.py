@@ -265,6 +265,22 @@ def test_blackout_variant_blinds_one_frame_in_two():
         e.close()
 
 
+def test_a_repeated_frame_is_perturbed_and_the_kept_cloud_stays_clean():
+    e = FetchPointCloudEnv(task="push", num_points=64, blackout=True, noise_std=0.01)
+    try:
+        obs, _ = e.reset(seed=0)  # step 0: clean, kept as the last valid cloud
+        kept = e._last_cloud.copy()
+        np.testing.assert_array_equal(obs["points"], kept.astype(np.float32))
+        obs, _, _, _, info = e.step(np.zeros(4))  # step 1: blinded, so repeated, and noised
+        assert info["empty_view"] and not np.array_equal(obs["points"], kept.astype(np.float32))
+        assert float(np.abs(obs["points"] - kept).max()) < 0.1  # the repeated cloud, noised
+        np.testing.assert_array_equal(e._last_cloud, kept)  # the noise never reaches the kept cloud
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="perturb_every"):
+        FetchPointCloudEnv(task="push", perturb_every=0)
+
+
 def test_collection_mode_refuses_an_empty_crop_naming_the_camera():
     from lerobot_curveflow.pointcloud.sampling import EmptyPointCloudError
 

@@ -205,6 +205,27 @@ def test_one_frame_in_two_is_noised_or_loses_points():
             e.close()
     with pytest.raises(ValueError, match="drop_fraction"):
         MetaWorldPointCloudEnv(task="reach", drop_fraction=1.0)
+    with pytest.raises(ValueError, match="perturb_every"):
+        MetaWorldPointCloudEnv(task="reach", perturb_every=0)
+
+
+def test_perturb_every_and_phase_reach_the_env_from_the_config():
+    cfg = CurveFlowMetaWorldEnvConfig(
+        task="reach", num_points=64, noise_std=0.01, perturb_every=3, perturb_phase=0
+    )
+    noisy, clean = (
+        cfg.make_env().unwrapped,
+        MetaWorldPointCloudEnv(task="reach", num_points=64, render_mode=None),
+    )
+    try:
+        seen = [not np.array_equal(noisy.reset(seed=2)[0]["points"], clean.reset(seed=2)[0]["points"])]
+        for _ in range(5):
+            a, b = noisy.step(np.zeros(ACTION_DIM))[0], clean.step(np.zeros(ACTION_DIM))[0]
+            seen.append(not np.array_equal(a["points"], b["points"]))
+        assert seen == [True, False, False, True, False, False]  # steps 0 and 3
+    finally:
+        noisy.close()
+        clean.close()
 
 
 def test_doing_nothing_solves_no_reach_layout():

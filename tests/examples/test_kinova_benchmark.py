@@ -73,6 +73,7 @@ def _demos(root, grippers):
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta").mkdir()
     (root / "meta" / "info.json").write_text("{}")
+    (root / "meta" / "curveflow_pointcloud.json").write_text("{}")  # the collector's last file
     actions = np.zeros((len(grippers), 10))
     actions[:, 9] = grippers
     pd.DataFrame({"action": list(actions)}).to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
@@ -86,11 +87,13 @@ def test_the_gripper_levels_are_the_openings_the_demos_commanded(tmp_path):
     assert bench.demo_gripper_levels(continuous) is None  # a continuous gripper is not rounded
     args = _args(tmp_path)
     args.gripper_levels = "demos"
-    assert bench.resolve_levels(args, task="ring_peg") == "demos"  # not collected yet
-    _demos(bench.data_root(args.output, "ring_peg", state_only=False), [1.0, 0.0])
-    assert bench.resolve_levels(args, task="ring_peg") == [0.0, 1.0]
+    root = _demos(bench.data_root(args.output, "ring_peg", state_only=True), [1.0, 0.0])
+    assert bench.run_levels(args, data=root) == [0.0, 1.0]
+    (root / "meta" / "curveflow_pointcloud.json").unlink()  # a collection still running (or cut short)
+    with pytest.raises(SystemExit, match="not \\(fully\\) collected"):
+        bench.run_levels(args, data=root)
     args.gripper_levels = None
-    assert bench.resolve_levels(args, task="ring_peg") is None
+    assert bench.run_levels(args, data=root) is None
 
 
 def test_the_budget_becomes_steps_in_hundreds():
