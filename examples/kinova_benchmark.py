@@ -429,7 +429,7 @@ def write_markdown(table: dict, path: Path) -> None:
                 continue
             s = r["success"]
             progress = (
-                f"progress {s['train']['progress']:.1f} / {s['unseen']['progress']:.1f} of 3, "
+                f"progress {s['train']['progress']:.2f} / {s['unseen']['progress']:.2f} of 3, "
                 if "progress" in s["train"]
                 else ""
             )

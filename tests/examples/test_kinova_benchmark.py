@@ -157,7 +157,9 @@ def test_table_and_plot(tmp_path):
     assert header.index("no rotation") < header.index("diffusion") and "lr 3e-4" in header
     battery = next(line for line in text.splitlines() if line.startswith("| battery_slot"))
     assert "| 0 / 5% |" in battery
-    assert "**85** / **60%** (progress 2.2 / 1.5 of 3, 20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
+    assert (
+        "**85** / **60%** (progress 2.25 / 1.50 of 3, 20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
+    )
     assert battery.count(" - ") == 1  # no-rotation not run on this task
     ring = next(line for line in text.splitlines() if line.startswith("| ring_peg"))
     assert ring.startswith("| ring_peg | - |")  # no floor measured

@@ -194,7 +194,7 @@ class KinovaGen3Config(RobotConfig):
     # demonstrations commanded, e.g. [0.0, 0.5, 1.0] for battery_slot's expert (other tasks' experts open
     # to other values); None: sent as given (after the range clamp). A policy's gripper output a little off
     # the demonstrations' values (0.98 for 1.0) comes back as a measured opening no demonstration showed,
-    # and the next chunk closes further (measured in the twin on battery_slot: fingers shut before the
+    # and the next chunk can close further (seen in the twin on battery_slot: fingers shut before the
     # descent); rounding keeps the fingers at the openings the demonstrations showed.
     gripper_levels: list[float] | None = None
     # No command for this many periods -> the arm stops. Counted from the end of the last send_action, so
