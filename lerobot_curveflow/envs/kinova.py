@@ -149,9 +149,9 @@ class KinovaTwinEnv(gym.Env):
         not the camera's (``ENV_STATE_KEYS``; what the collector stores as ``observation.environment_state``)."""
         return self.twin.privileged_state()
 
-    def _update_stage(self, *, success: bool) -> int:
-        """The episode's progress stage so far (module docstring), from the simulator's object pose."""
-        state = self.privileged_state()
+    def _update_stage(self, state: np.ndarray, *, success: bool) -> int:
+        """The episode's progress stage so far (module docstring), from the observation's privileged state
+        (8,) and the fingers' contact."""
         lifted = state[2] - self._start_z >= LIFT_M and self.twin.object_held()
         over = lifted and float(np.hypot(*(state[:2] - state[4:6]))) <= OVER_TARGET_M
         self._stage = max(self._stage, STAGES if success else 2 if over else 1 if lifted else 0)
@@ -171,9 +171,10 @@ class KinovaTwinEnv(gym.Env):
         self.robot.reset_twin(seed=seed)
         self._episode_rejected = 0
         self._camera_failures_at_reset = self.robot.camera_failures
-        self._start_z = float(self.privileged_state()[2])
+        obs = self._observe()
+        self._start_z = float(obs["environment_state"][2])
         self._stage = 0
-        return self._observe(), self._info(success=False)
+        return obs, self._info(success=False)
 
     def step(self, action):
         from lerobot_curveflow.robots.kinova_gen3.safety import UnsafeActionError
@@ -199,7 +200,7 @@ class KinovaTwinEnv(gym.Env):
             self.robot.advance_twin(self.settle_periods)
             success = self.twin.is_success()
         obs = self._observe()
-        stage = self._update_stage(success=success)
+        stage = self._update_stage(obs["environment_state"], success=success)
         return obs, stage / STAGES, bool(success), False, self._info(success=success)
 
     def _pose_action(self, action: np.ndarray) -> dict[str, float]:

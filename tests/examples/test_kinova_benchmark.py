@@ -39,24 +39,11 @@ def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_
     assert "--steps=1600" in cmd and "--save_freq=800" in cmd and "--num_workers=0" in cmd
     pilot = bench.train_command(flags=flags, data=data, out=tmp_path / "pilot", steps=30, pilot=True)
     assert "--steps=30" in pilot and "--save_freq=30" in pilot and "--log_freq=5" in pilot
-    ev = bench.eval_command(
-        checkpoint=tmp_path / "ck",
-        task="ring_peg",
-        split="unseen",
-        episodes=20,
-        out=tmp_path,
-        gripper_levels=None,
-    )
+    where = dict(checkpoint=tmp_path / "ck", task="ring_peg", split="unseen", episodes=20, out=tmp_path)
+    ev = bench.eval_command(**where, gripper_levels=None)
     assert "--env.task_split=unseen" in ev and "--seed=1000" in ev and "--env.type=curveflow_kinova" in ev
     assert not any("gripper" in c for c in ev)
-    ev = bench.eval_command(
-        checkpoint=tmp_path / "ck",
-        task="ring_peg",
-        split="unseen",
-        episodes=20,
-        out=tmp_path,
-        gripper_levels=[0.0, 1.0],
-    )
+    ev = bench.eval_command(**where, gripper_levels=[0.0, 1.0])
     assert ev[-1] == "--env.gripper_levels=[0.0,1.0]"
     assert bench._levels("1,0.5,0") == [0.0, 0.5, 1.0] and bench._levels("none") is None
     assert bench._levels("demos") == "demos"
