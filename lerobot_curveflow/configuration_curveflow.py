@@ -2,7 +2,8 @@
 
 Every ablation of the paper is a field of this one config, so it is a flag of the same command:
 ``--policy.flow_schedule=linear`` (rectified flow instead of the curved path), ``--policy.curvature_weight=0``
-(curved path without the regulariser of eq. 23), ``--policy.use_temporal=false`` (per-frame encoder only),
+(curved path without the regulariser of eq. 23), ``--policy.use_temporal=false`` (the transformer's per-frame
+layers only; with the DP3-style encoder one frame is ``--policy.n_obs_steps=1 --policy.drop_n_last_frames=8``),
 ``--policy.use_canonical=false`` (no rotation: a translation to the frame's origin),
 ``--policy.canonical_group=se3`` / ``--policy.canonical_origin=centroid`` (the paper's frame),
 ``--policy.encoder_type=equivariant|dp3`` (the paper's transformer or a DP3-style per-point MLP + max-pool).
@@ -26,7 +27,12 @@ from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.flow.shortcut import MAX_LEVELS
 from lerobot_curveflow.flow.solver import EVALUATIONS_PER_STEP
 from lerobot_curveflow.geometry.canonical import CANONICAL_GROUPS
-from lerobot_curveflow.geometry.encoder import CANONICAL_ORIGINS, ENCODER_TYPES, FRAME_NETWORKS
+from lerobot_curveflow.geometry.encoder import (
+    CANONICAL_ORIGINS,
+    ENCODER_TYPES,
+    FRAME_NETWORKS,
+    TEMPORAL_NEEDS_TRANSFORMER,
+)
 from lerobot_curveflow.geometry.layout import HOLD_ACTIONS, resolve_hold_action
 from lerobot_curveflow.optim import FusedAdamWConfig
 from lerobot_curveflow.validation import is_int
@@ -100,6 +106,8 @@ class CurveFlowConfig(PreTrainedConfig):
         encoder_point_coords: the transformer's scalar channel also gets the canonical coordinates, so that
             where the block is relative to gripper and goal survives pooling.
         use_temporal: the transformer's temporal layers across the window (False: per-frame layers only).
+            Only ``encoder_type="equivariant"`` has them: the DP3-style encoder sees the window by concatenating
+            its frames' features, so False with it is an error (its one-frame counterpart is n_obs_steps=1).
         encoder_scalar_dim / encoder_vector_dim: scalar and vector (VN) channels of the transformer.
         encoder_num_layers / encoder_num_heads: its depth and attention heads.
         encoder_k_neighbors / encoder_k_temporal: kNN graph sizes within a frame and across frames (the
@@ -325,6 +333,8 @@ class CurveFlowConfig(PreTrainedConfig):
             raise ValueError(f"`schedule_init_std` must be >= 0, got {self.schedule_init_std}.")
         if self.n_obs_steps < 1:
             raise ValueError(f"`n_obs_steps` must be >= 1, got {self.n_obs_steps}.")
+        if not self.use_temporal and self.encoder_type != "equivariant":
+            raise ValueError(TEMPORAL_NEEDS_TRANSFORMER.format(encoder_type=self.encoder_type))
         if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 "`n_action_steps` must satisfy 1 <= n_action_steps <= horizon - n_obs_steps + 1; got "

@@ -14,8 +14,9 @@ inputs, whatever the backbone does with the canonical coordinates: that is what 
 Backbones, same interface: ``encoder_type="equivariant"`` (the paper's spatio-temporal transformer; with
 ``point_coords`` its scalar channel also receives the canonical coordinates, and it pools scalars by mean
 and max, so where things are survives pooling) and ``"dp3"`` (DP3-style per-point MLP + max-pool per frame).
-Ablations: ``use_temporal=False`` (per-frame layers only), ``use_canonical=False`` (identity rotation at the
-same origin: translation-equivariant only).
+Ablations: ``use_temporal=False`` (the transformer's per-frame layers only; the DP3-style backbone has no
+temporal layers, it concatenates the frames' features, so the flag is refused there), ``use_canonical=False``
+(identity rotation at the same origin: translation-equivariant only).
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ from lerobot_curveflow.geometry.transformer import SpatioTemporalEncoder
 from lerobot_curveflow.geometry.vn_layers import VNInvariant
 
 ENCODER_TYPES = ("equivariant", "dp3")
+TEMPORAL_NEEDS_TRANSFORMER = (
+    "use_temporal=False switches off the equivariant transformer's temporal layers, but encoder_type={encoder_type!r} "
+    "has none (it concatenates the window's frames): for one frame set n_obs_steps=1 and drop_n_last_frames=8, "
+    "or use encoder_type='equivariant'."
+)
 # The frame's origin: the state's first position slice, the latest cloud's centroid (eq. 12), or "base": the
 # points' own frame's origin (the robot base, or the camera without an extrinsic), fixed: what a joint-space
 # arm needs, whose actions do not move with the scene.
@@ -128,6 +134,8 @@ class CurveFlowEncoder(nn.Module):
             raise ValueError(f"encoder_type must be one of {ENCODER_TYPES}, got {encoder_type!r}")
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        if not use_temporal and encoder_type != "equivariant":
+            raise ValueError(TEMPORAL_NEEDS_TRANSFORMER.format(encoder_type=encoder_type))
         if not position_scale > 0:
             raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.n_obs_steps, self.state_dim = n_obs_steps, state_dim

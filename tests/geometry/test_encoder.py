@@ -190,6 +190,11 @@ def test_point_order_does_not_matter(kw):
     torch.testing.assert_close(enc(pts[:, :, perm], state).cond, enc(pts, state).cond)
 
 
+def test_temporal_off_is_refused_where_there_are_no_temporal_layers():
+    with pytest.raises(ValueError, match="n_obs_steps=1"):
+        _enc(FETCH, 8, encoder_type="dp3", use_temporal=False)
+
+
 def test_float32_and_backward():
     gen = torch.Generator().manual_seed(4)
     enc = _enc(FETCH, 8).float()

@@ -75,11 +75,17 @@ def test_defaults_follow_the_paper_where_it_is_specific():
         ),
         ({"shortcut_levels": 0, "head_objective": "shortcut"}, "`shortcut_levels` must be an int"),
         ({"num_inference_steps": 0}, "`num_inference_steps` must be an int >= 1"),
+        ({"use_temporal": False}, r"encoder_type='dp3'.*n_obs_steps=1"),  # a no-op there, so refused
     ],
 )
 def test_bad_values_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         CurveFlowConfig(device="cpu", **kwargs)
+
+
+def test_temporal_layers_switch_off_on_the_transformer_only():
+    cfg = CurveFlowConfig(device="cpu", encoder_type="equivariant", use_temporal=False)
+    assert not cfg.use_temporal
 
 
 def test_shortcut_levels_out_of_range_only_matter_to_the_shortcut_head():
