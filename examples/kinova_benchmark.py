@@ -301,7 +301,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         done_path.write_text(json.dumps(trained))
     steps = plan["steps"]
     checkpoint = run_dir / "train" / "checkpoints" / get_step_identifier(steps, steps) / "pretrained_model"
-    success = {}
+    success, eval_commits = {}, {}
     evaluated = eval_settings(args, levels=levels)
     for split in SPLITS:
         out = run_dir / f"eval_{split}"
@@ -322,6 +322,9 @@ def one_run(args, *, task: str, policy: str) -> dict:
             )
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
             stored.write_text(json.dumps(evaluated))
+            (out / "eval_commit").write_text(_git_commit())
+        commit_file = out / "eval_commit"
+        eval_commits[split] = commit_file.read_text().strip() if commit_file.exists() else None
         succ, stages = _successes(out), progress_stages(out)
         success[split] = {
             "success": 100.0 * sum(succ) / len(succ),
@@ -344,6 +347,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         "settings": wanted,  # what a rerun of the command must match
         "success": success,
         "commit": plan["commit"],  # the code the run trained with
+        "eval_commits": eval_commits,  # the code each split was evaluated with (None: not recorded)
         "date": datetime.now(UTC).strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
     }
@@ -401,6 +405,12 @@ def _labels(table: dict, names: list[str]) -> dict[str, str]:
     return {n: _label(next(r for r in table["runs"].values() if r["name"] == n)) for n in names}
 
 
+def _bold_best(value: float, best: float, *, unit: str = "") -> str:
+    """A success cell, in bold when it is its row's best and something succeeded."""
+    text = f"{value:.0f}{unit}"
+    return f"**{text}**" if best > 0 and value == best else text
+
+
 def write_markdown(table: dict, path: Path) -> None:
     tasks, names = _columns(table)
     runs = {(r["task"], r["name"]): r for r in table["runs"].values()}
@@ -422,6 +432,9 @@ def write_markdown(table: dict, path: Path) -> None:
     for task in tasks:
         floor = table["floors"].get(task)
         cells = [f"{floor['train']:.0f} / {floor['unseen']:.0f}%" if floor else "-"]
+        row = [runs[(task, n)]["success"] for n in names if (task, n) in runs]
+        best = {split: max(s[split]["success"] for s in row) for split in SPLITS}
+
         for n in names:
             r = runs.get((task, n))
             if r is None:
@@ -434,15 +447,24 @@ def write_markdown(table: dict, path: Path) -> None:
                 else ""
             )
             cells.append(
-                f"**{s['train']['success']:.0f}** / **{s['unseen']['success']:.0f}%** "
+                f"{_bold_best(s['train']['success'], best['train'])} / "
+                f"{_bold_best(s['unseen']['success'], best['unseen'], unit='%')} "
                 f"({progress}{s['train']['episodes']} + {s['unseen']['episodes']} ep., {r['demos']} demos, "
                 f"{r['steps']} steps, {r['train_wall_s'] / 60:.0f} min)"
             )
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    lines += ["", "Runs (the commit each trained with, date, machine, seconds per step in the pilot):", ""]
+    lines += [
+        "",
+        "Runs (the commit each trained with, the one its evaluation ran, date, machine, seconds per step in the "
+        "pilot):",
+        "",
+    ]
     for r in table["runs"].values():
+        evaluated = sorted(set(r.get("eval_commits", {}).values()) - {None})
         lines.append(
-            f"- {r['task']}, {labels[r['name']]}: {r['commit']}, {r['date']}, {r['machine']}, "
+            f"- {r['task']}, {labels[r['name']]}: {r['commit']}, "
+            f"{'evaluated at ' + ', '.join(evaluated) if evaluated else 'the evaluation commit not recorded'}, "
+            f"{r['date']}, {r['machine']}, "
             f"{r['pilot_step_s']:.3f} s/step, {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
             f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
             + (

@@ -419,11 +419,14 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
 
 
 # ---------- the table ----------
+FRAME_LABELS = {"gripper": "gripper frame", "vn": "VN frame", "none": "no rotation"}
+
+
 def _label(policy: str, variant: str) -> str:
     """A column's name: the policy, CurveFlow's frame, and a run's ``--tag`` (e.g. a sweep's learning rate)."""
     base, _, tag = variant.partition("+")
     if policy == "curveflow":
-        name = "CurveFlow" + (f" ({base} frame)" if base != "-" else "")
+        name = "CurveFlow" + (f" ({FRAME_LABELS.get(base, base + ' frame')})" if base != "-" else "")
     else:
         name = {"diffusion": "LeRobot diffusion (state + object poses)"}.get(policy, policy)
     return f"{name}, {tag}" if tag else name

@@ -133,9 +133,12 @@ def test_table_and_plot(tmp_path):
             "battery_slot|diffusion_lr3e-4": _run("battery_slot", "diffusion_lr3e-4", "diffusion", 5.0, 0.0),
             "battery_slot|cf_vn": _run("battery_slot", "cf_vn", "cf_vn", 85.0, 60.0),
             "ring_peg|cf_norot": _run("ring_peg", "cf_norot", "cf_norot", 40.0, 35.0),
+            "tool_container|cf_vn": _run("tool_container", "cf_vn", "cf_vn", 0.0, 0.0),
+            "tool_container|cf_norot": _run("tool_container", "cf_norot", "cf_norot", 0.0, 0.0),
         },
         "floors": {"battery_slot": {"train": 0.0, "unseen": 5.0}},
     }
+    table["runs"]["battery_slot|cf_vn"]["eval_commits"] = {"train": "def5678", "unseen": "def5678"}
     md = tmp_path / "kinova.md"
     bench.write_markdown(table, md)
     text = md.read_text()
@@ -147,8 +150,14 @@ def test_table_and_plot(tmp_path):
     assert (
         "**85** / **60%** (progress 2.25 / 1.50 of 3, 20 + 20 ep., 50 demos, 1600 steps, 25 min)" in battery
     )
-    assert battery.count(" - ") == 1  # no-rotation not run on this task
+    assert "| 5 / 0% (" in battery  # only the row's best per split is bold
     ring = next(line for line in text.splitlines() if line.startswith("| ring_peg"))
+    assert "| **40** / **35%** (" in ring
+    tool = next(line for line in text.splitlines() if line.startswith("| tool_container"))
+    assert tool.count("| 0 / 0% (") == 2  # nothing succeeded: nothing bold
+    assert "cf_vn" not in text and "evaluated at def5678, 2026-12-21" in text
+    assert "the evaluation commit not recorded" in text  # a run from before the evaluation's commit was kept
+    assert battery.count(" - ") == 1  # no-rotation not run on this task
     assert ring.startswith("| ring_peg | - |")  # no floor measured
     assert "changes to LeRobot's defaults: horizon 16" in text
     bench.plot(table, tmp_path / "kinova.png")
@@ -237,6 +246,7 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
     assert run["train_wall_s"] == 12.5 and run["minutes_budget"] == 15.0 and run["demos"] == 50
     assert not (args.output / "battery_slot" / "cf_norot" / "pilot").exists()
     assert run["settings"]["gripper_levels"] == [0.0, 0.5, 1.0]  # the demos' openings
+    assert run["eval_commits"] == {split: bench._git_commit() for split in ("train", "unseen")}
     again = bench.one_run(args, task="battery_slot", policy="cf_norot")
     assert len(calls) == 4 and again["success"] == run["success"]
     plan = json.loads((run_dir / "plan.json").read_text())

@@ -224,3 +224,10 @@ def test_commit_mark_ignores_the_results_the_benchmark_writes(tmp_path):
     (tmp_path / "examples" / "new.py").write_text("y = 1\n")  # an untracked file counts too
     assert bench._git_commit(tmp_path / "examples") == clean + "+dirty"
     assert bench._git_commit(tmp_path.parent / "no-such-dir") == "unknown"
+
+
+def test_column_labels_name_the_frame_and_the_tag():
+    assert bench._label("curveflow", "vn") == "CurveFlow (VN frame)"
+    assert bench._label("curveflow", "gripper+obs1") == "CurveFlow (gripper frame), obs1"
+    assert bench._label("curveflow", "none") == "CurveFlow (no rotation)"
+    assert bench._label("diffusion", "-+lr3e-4") == "LeRobot diffusion (state + object poses), lr3e-4"
