@@ -261,9 +261,11 @@ def evaluate(
     env: dict,
     log: Path,
     extra: tuple[str, ...] = (),
+    env_flags: tuple[str, ...] = (),
 ) -> list[bool]:
     """Per-episode successes of ``lerobot-eval`` on layouts EVAL_SEED.. (kept: a rerun reads them back);
-    ``extra``: more ``lerobot-eval`` flags (e.g. ``--policy.num_inference_steps=2``)."""
+    ``extra``: more ``lerobot-eval`` flags (e.g. ``--policy.num_inference_steps=2``), ``env_flags`` more
+    ``--env.*`` ones (after the env's type, e.g. ``--env.noise_std=0.01``)."""
     if (out / "eval_info.json").exists():
         return _successes(out)
     tmp = out.with_name(out.name + ".tmp")
@@ -274,6 +276,7 @@ def evaluate(
         *extra,
         "--env.type=curveflow_metaworld",
         f"--env.task={task}",
+        *env_flags,
         f"--eval.n_episodes={episodes}",
         "--eval.batch_size=1",
         f"--seed={EVAL_SEED}",
