@@ -320,9 +320,10 @@ def one_run(args, *, task: str, policy: str) -> dict:
                 out=out,
                 gripper_levels=levels,
             )
+            commit = _git_commit()  # the code the evaluation starts with
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
             stored.write_text(json.dumps(evaluated))
-            (out / "eval_commit").write_text(_git_commit())
+            (out / "eval_commit").write_text(commit)
         commit_file = out / "eval_commit"
         eval_commits[split] = commit_file.read_text().strip() if commit_file.exists() else None
         succ, stages = _successes(out), progress_stages(out)

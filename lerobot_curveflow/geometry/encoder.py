@@ -38,8 +38,10 @@ from lerobot_curveflow.geometry.vn_layers import VNInvariant
 ENCODER_TYPES = ("equivariant", "dp3")
 TEMPORAL_NEEDS_TRANSFORMER = (
     "use_temporal=False switches off the equivariant transformer's temporal layers, but encoder_type={encoder_type!r} "
-    "has none (it concatenates the window's frames): for one frame set n_obs_steps=1 and drop_n_last_frames=8, "
-    "or use encoder_type='equivariant'."
+    "has none (it concatenates the window's frames), so the flag would change nothing. Leave use_temporal true (a "
+    "saved checkpoint of this encoder with use_temporal false has the same weights: set it true to load it); for a "
+    "one-frame policy train with n_obs_steps=1 (and drop_n_last_frames one larger); for the temporal ablation use "
+    "encoder_type='equivariant'."
 )
 # The frame's origin: the state's first position slice, the latest cloud's centroid (eq. 12), or "base": the
 # points' own frame's origin (the robot base, or the camera without an extrinsic), fixed: what a joint-space
