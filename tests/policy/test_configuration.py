@@ -75,7 +75,10 @@ def test_defaults_follow_the_paper_where_it_is_specific():
         ),
         ({"shortcut_levels": 0, "head_objective": "shortcut"}, "`shortcut_levels` must be an int"),
         ({"num_inference_steps": 0}, "`num_inference_steps` must be an int >= 1"),
-        ({"use_temporal": False}, r"encoder_type='dp3'.*set it true to load it.*n_obs_steps=1"),  # a no-op there, so refused
+        (
+            {"use_temporal": False},
+            r"encoder_type='dp3'.*set it true to load it.*n_obs_steps=1",
+        ),  # a no-op there, so refused
     ],
 )
 def test_bad_values_are_named(kwargs, message):
