@@ -18,7 +18,8 @@ Perturbed frames (the paper's Table III; ``_init_perturbation``): one frame out 
 metres on every point and/or loses ``drop_fraction`` of its points, refilled by repeating kept ones (the
 cloud keeps its size N). With a window of 2 frames and ``perturb_every=2``, every window the policy sees
 after the first holds exactly one perturbed frame (LeRobot pads the first with copies of the reset frame,
-step 0: perturbed at phase 0, clean at phase 1). A repeated frame (bad frame) is perturbed like any other; the clean cloud is what is kept.
+step 0: perturbed at phase 0, clean at phase 1). A repeated frame (bad frame) is perturbed like any other;
+the clean cloud is what is kept.
 """
 
 from __future__ import annotations
