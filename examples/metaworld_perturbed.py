@@ -92,6 +92,7 @@ def evaluate_perturbed(
     if {k: stored.get(k) for k in wanted} == wanted and (out / "eval_info.json").exists():
         return _successes(out)[:episodes], stored["commit"]
     shutil.rmtree(out, ignore_errors=True)  # none, or other settings: evaluated again
+    print(f"[{checkpoint}] {' '.join(wanted['flags'])} on {episodes} episodes", flush=True)
     commit = _git_commit()
     successes = evaluate(
         checkpoint=checkpoint,
@@ -236,7 +237,6 @@ def evaluate_run(args, *, task: str, variant: str, seed: int, trained_commit: st
                 if not sees_phase(n_obs_steps=m, n_action_steps=a, phase=phase):
                     row["success"][column] = "clean"
                     continue
-                print(f"[{task} {variant} seed {seed}] {kind}, phase {phase}", flush=True)
                 row["success"][column], row["commits"][column] = evaluate_perturbed(
                     checkpoint=checkpoint,
                     task=task,
