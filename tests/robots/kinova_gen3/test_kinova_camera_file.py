@@ -89,7 +89,9 @@ def test_recorded_dataset_gets_the_robots_camera_and_layouts(robot, tmp_path):
 
 def test_layouts_that_do_not_fit_the_dataset_are_refused(robot, tmp_path):
     root = tmp_path / "recorded"
-    _record(robot, root, frames=2)
+    # Four frames, not two: LeRobot 0.6.1's depth video (x265, b-frames) fails to mux a 1-2 frame episode
+    # for some frame contents ("pts/dts pair unsupported"), which made this test fail at random.
+    _record(robot, root, frames=4)
     bad = json.loads(robot.camera_file.read_text())
     bad["layouts"]["action"] = ["position:3", "scalar:1"]
     path = tmp_path / "bad.json"
