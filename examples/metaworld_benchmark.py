@@ -470,6 +470,47 @@ def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) ->
     )
 
 
+def _paired_ablations(table: dict) -> list[str]:
+    """CurveFlow's tagged variants (``--tag``) next to the untagged run of the same frame on the same task and
+    the same training seeds: the lines of a markdown table (none when no tagged run has such a partner)."""
+    runs = {
+        (r["task"], r["variant"], r["train_seed"]): r
+        for r in table["runs"].values()
+        if r["policy"] == "curveflow"
+    }
+    rows = []
+    for task, variant in sorted({(t, v) for t, v, _ in runs if "+" in v}):
+        base, _, tag = variant.partition("+")
+        seeds = sorted(s for t, v, s in runs if (t, v) == (task, variant) and (task, base, s) in runs)
+        if not seeds:
+            continue
+        mine = [runs[(task, variant, s)] for s in seeds]
+        theirs = [runs[(task, base, s)] for s in seeds]
+
+        def pair(key: str, digits: int, mine=mine, theirs=theirs) -> str:
+            # rounded first, so that the difference shown is the difference of the numbers shown
+            a, b = (round(_mean([r[key] for r in rs]), digits) for rs in (mine, theirs))
+            return f"{a:.{digits}f} / {b:.{digits}f} ({a - b:+.{digits}f})"
+
+        rows.append(
+            f"| {task} | {tag} | {_label('curveflow', base)} | {', '.join(map(str, seeds))} | "
+            f"{pair('protocol', 1)} | {pair('final_success', 1)} | {pair('steps', 0)} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        "Ablations seed by seed: each tagged CurveFlow variant next to the untagged run of the same frame on the"
+        " same task and the same training seeds (means over those seeds; in brackets the ablation minus the"
+        " default). The columns above average each variant over all of its own seeds.",
+        "",
+        "| task | ablation (tag) | next to | training seeds | protocol: ablation / default | final: ablation / default"
+        " | steps: ablation / default |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+
+
 def write_markdown(table: dict, path: Path) -> None:
     from lerobot_curveflow.envs.metaworld import task_level
 
@@ -509,6 +550,7 @@ def write_markdown(table: dict, path: Path) -> None:
             f"{pub.get('Diffusion Policy', '-')} | " + " | ".join(cells) + " |"
         )
     lines.append(_mean_row(tasks, groups, methods))
+    lines += _paired_ablations(table)
     lines += ["", "Runs (one line each):", ""]
     for key, r in sorted(table["runs"].items()):
         evals = ", ".join(f"{e['step']}: {e['success_20']:.0f}%" for e in r["evaluations"])

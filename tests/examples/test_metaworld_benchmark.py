@@ -39,9 +39,10 @@ def test_step_seconds_skips_the_first_logged_window():
         bench.step_seconds("nothing logged")
 
 
-def _run(task, policy, variant, protocol, final):
+def _run(task, policy, variant, protocol, final, *, seed=0, steps=100):
     return {
         "task": task,
+        "train_seed": seed,
         "level": "easy",
         "policy": policy,
         "variant": variant,
@@ -49,7 +50,7 @@ def _run(task, policy, variant, protocol, final):
         "final_success": final,
         "final_episodes": 50,
         "zero_action": 2.0,
-        "steps": 100,
+        "steps": steps,
         "train_wall_s": 600.0,
         "pilot_step_s": 0.5,
         "threads": 1,
@@ -196,6 +197,41 @@ def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
     assert mean.startswith("| mean (2 tasks) | | | 50.0 | 16.5 |")
     assert "**65.0** / 65.0% (2 tasks; DP3 50.0 on them)" in mean
     assert "**10.0** / 8.0% (1 task; DP3 24.0 on them)" in mean
+
+
+def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
+    runs = {
+        "lever-pull|curveflow|gripper|seed0": _run("lever-pull", "curveflow", "gripper", 78.0, 90.0, seed=0),
+        "lever-pull|curveflow|gripper|seed1": _run("lever-pull", "curveflow", "gripper", 84.0, 94.0, seed=1),
+        "lever-pull|curveflow|gripper|seed2": _run(
+            "lever-pull", "curveflow", "gripper", 90.0, 96.0, seed=2, steps=300
+        ),
+        # seeds 1 and 2 only: the default's seed 0 must not enter its side of the pair
+        "lever-pull|curveflow|gripper+obs1|seed1": _run(
+            "lever-pull", "curveflow", "gripper+obs1", 83.0, 92.0, seed=1
+        ),
+        "lever-pull|curveflow|gripper+obs1|seed2": _run(
+            "lever-pull", "curveflow", "gripper+obs1", 80.0, 88.0, seed=2, steps=200
+        ),
+        # no untagged partner on this seed: no row
+        "push|curveflow|gripper+obs1|seed5": _run("push", "curveflow", "gripper+obs1", 50.0, 50.0, seed=5),
+        "push|curveflow|gripper|seed0": _run("push", "curveflow", "gripper", 99.0, 96.0, seed=0),
+        # the reference's sweep is not one of CurveFlow's ablations
+        "push|diffusion|-+lr3e-4|seed0": _run("push", "diffusion", "-+lr3e-4", 36.0, 44.0, seed=0),
+        "push|diffusion|-|seed0": _run("push", "diffusion", "-", 30.0, 40.0, seed=0),
+    }
+    bench.write_markdown({"runs": runs}, tmp_path / "t.md")
+    text = (tmp_path / "t.md").read_text()
+    header = next(line for line in text.splitlines() if "| training seeds |" in line)
+    assert header.startswith("| task | ablation (tag) | next to | training seeds |")
+    rows = text.split(header)[1].split("Runs (one line each)")[0].splitlines()[2:-1]
+    assert rows == [
+        "| lever-pull | obs1 | CurveFlow (gripper frame) | 1, 2 | 81.5 / 87.0 (-5.5) | 90.0 / 95.0 (-5.0) "
+        "| 150 / 200 (-50) |"
+    ]
+    # without any pair the section is left out
+    bench.write_markdown({"runs": {k: runs[k] for k in runs if "obs1" not in k}}, tmp_path / "u.md")
+    assert "Ablations seed by seed" not in (tmp_path / "u.md").read_text()
 
 
 def test_commit_mark_ignores_the_results_the_benchmark_writes(tmp_path):
