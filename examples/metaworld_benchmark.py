@@ -470,16 +470,21 @@ def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) ->
     )
 
 
-def _paired_ablations(table: dict) -> list[str]:
+def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
     """CurveFlow's tagged variants (``--tag``) next to the untagged run of the same frame on the same task and
-    the same training seeds: the lines of a markdown table (none when no tagged run has such a partner)."""
+    the same training seeds, in the order of ``tasks``: the lines of a markdown table (none when no tagged run
+    has such a partner)."""
     runs = {
-        (r["task"], r["variant"], r["train_seed"]): r
-        for r in table["runs"].values()
+        # a run's seed is in its key too ("...|seedN"), for records older than the "train_seed" field
+        (r["task"], r["variant"], r.get("train_seed", int(key.rpartition("|seed")[2]))): r
+        for key, r in table["runs"].items()
         if r["policy"] == "curveflow"
     }
     rows = []
-    for task, variant in sorted({(t, v) for t, v, _ in runs if "+" in v}):
+    order = {t: i for i, t in enumerate(tasks)}
+    for task, variant in sorted(
+        {(t, v) for t, v, _ in runs if "+" in v}, key=lambda tv: (order[tv[0]], tv[1])
+    ):
         base, _, tag = variant.partition("+")
         seeds = sorted(s for t, v, s in runs if (t, v) == (task, variant) and (task, base, s) in runs)
         if not seeds:
@@ -550,7 +555,7 @@ def write_markdown(table: dict, path: Path) -> None:
             f"{pub.get('Diffusion Policy', '-')} | " + " | ".join(cells) + " |"
         )
     lines.append(_mean_row(tasks, groups, methods))
-    lines += _paired_ablations(table)
+    lines += _paired_ablations(table, tasks)
     lines += ["", "Runs (one line each):", ""]
     for key, r in sorted(table["runs"].items()):
         evals = ", ".join(f"{e['step']}: {e['success_20']:.0f}%" for e in r["evaluations"])

@@ -213,8 +213,16 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
         "lever-pull|curveflow|gripper+obs1|seed2": _run(
             "lever-pull", "curveflow", "gripper+obs1", 80.0, 88.0, seed=2, steps=200
         ),
-        # no untagged partner on this seed: no row
+        # no untagged partner on this seed: left out of lever-pull's pair, and no push row
+        "lever-pull|curveflow|gripper+obs1|seed3": _run(
+            "lever-pull", "curveflow", "gripper+obs1", 0.0, 0.0, seed=3, steps=9000
+        ),
         "push|curveflow|gripper+obs1|seed5": _run("push", "curveflow", "gripper+obs1", 50.0, 50.0, seed=5),
+        # paired with its own frame's untagged run (vn), not with gripper; the difference shown is that of the
+        # rounded means (81.3 - 80.0), not the rounded difference (1.22 -> 1.2)
+        "reach|curveflow|vn|seed0": _run("reach", "curveflow", "vn", 80.04, 30.0, seed=0),
+        "reach|curveflow|gripper|seed0": _run("reach", "curveflow", "gripper", 10.0, 10.0, seed=0),
+        "reach|curveflow|vn+obs1|seed0": _run("reach", "curveflow", "vn+obs1", 81.26, 30.0, seed=0),
         "push|curveflow|gripper|seed0": _run("push", "curveflow", "gripper", 99.0, 96.0, seed=0),
         # the reference's sweep is not one of CurveFlow's ablations
         "push|diffusion|-+lr3e-4|seed0": _run("push", "diffusion", "-+lr3e-4", 36.0, 44.0, seed=0),
@@ -225,10 +233,15 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
     header = next(line for line in text.splitlines() if "| training seeds |" in line)
     assert header.startswith("| task | ablation (tag) | next to | training seeds |")
     rows = text.split(header)[1].split("Runs (one line each)")[0].splitlines()[2:-1]
-    assert rows == [
+    assert rows == [  # the main table's task order: reach before lever-pull
+        "| reach | obs1 | CurveFlow (VN frame) | 0 | 81.3 / 80.0 (+1.3) | 30.0 / 30.0 (+0.0) | 100 / 100 (+0) |",
         "| lever-pull | obs1 | CurveFlow (gripper frame) | 1, 2 | 81.5 / 87.0 (-5.5) | 90.0 / 95.0 (-5.0) "
-        "| 150 / 200 (-50) |"
+        "| 150 / 200 (-50) |",
     ]
+    # a record without "train_seed" takes its seed from its key
+    old = {k: {f: v for f, v in r.items() if f != "train_seed"} for k, r in runs.items()}
+    bench.write_markdown({"runs": old}, tmp_path / "old.md")
+    assert (tmp_path / "old.md").read_text() == text
     # without any pair the section is left out
     bench.write_markdown({"runs": {k: runs[k] for k in runs if "obs1" not in k}}, tmp_path / "u.md")
     assert "Ablations seed by seed" not in (tmp_path / "u.md").read_text()
