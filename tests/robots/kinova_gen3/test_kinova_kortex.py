@@ -553,6 +553,10 @@ def test_hung_sender_robot_stops_an_arm_that_ignores_duration(tmp_path, hang):
         assert wait_for(lambda: arm.stops), "nothing stopped the arm"
         assert arm.stops[0] == last + d
         assert_stopped_within_200_ms(arm, clock, last)
+        if hang == "servo_rpc":
+            # The hung RPC gives up on its next poll (the clock is past its timeout); wait for that before the
+            # gate opens below, or a poll that comes late finds the gate open and the call goes through.
+            assert wait_for(lambda: any("connection to the arm lost" in e for e in robot.safety_events))
     finally:
         camera.gate.set()
         arm.gate.set()
