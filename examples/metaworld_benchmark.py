@@ -333,6 +333,8 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
     train_dir = run_dir / "train"
     done_marker = run_dir / "train_done.json"
     settings = {"flags": flags, "minutes": args.minutes, "protocol_checkpoints": args.protocol_checkpoints}
+    if args.steps:
+        settings["steps"] = args.steps  # matched to another run's steps: no pilot, the budget is not used
     if done_marker.exists():
         trained = json.loads(done_marker.read_text())
         if trained.get("settings") != settings:
@@ -341,24 +343,29 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
                 "another --tag, or delete the folder to train it again"
             )
     else:
-        print(
-            f"[{task} {policy} {variant} seed {seed}] pilot: {PILOT_STEPS} steps to time a step", flush=True
-        )
-        train(
-            flags=flags,
-            data=data,
-            out=run_dir / "pilot",
-            steps=PILOT_STEPS,
-            save_every=PILOT_STEPS,
-            seed=seed,
-            env=env,
-            log=run_dir / "pilot.log",
-        )
-        sec = step_seconds((run_dir / "pilot.log").read_text())
-        shutil.rmtree(run_dir / "pilot", ignore_errors=True)
-        steps = max(args.protocol_checkpoints * 10, int(budget_s / sec))
+        if settings.get("steps"):
+            sec, steps = None, max(args.protocol_checkpoints, settings["steps"])
+            print(f"[{task} {policy} {variant} seed {seed}] {steps} steps (--steps, no pilot)", flush=True)
+        else:
+            print(
+                f"[{task} {policy} {variant} seed {seed}] pilot: {PILOT_STEPS} steps to time a step",
+                flush=True,
+            )
+            train(
+                flags=flags,
+                data=data,
+                out=run_dir / "pilot",
+                steps=PILOT_STEPS,
+                save_every=PILOT_STEPS,
+                seed=seed,
+                env=env,
+                log=run_dir / "pilot.log",
+            )
+            sec = step_seconds((run_dir / "pilot.log").read_text())
+            shutil.rmtree(run_dir / "pilot", ignore_errors=True)
+            steps = max(args.protocol_checkpoints * 10, int(budget_s / sec))
+            print(f"[{task} {policy}] {sec:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         steps -= steps % args.protocol_checkpoints
-        print(f"[{task} {policy}] {sec:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         wall = train(
             flags=flags,
             data=data,
@@ -560,8 +567,13 @@ def write_markdown(table: dict, path: Path) -> None:
     for key, r in sorted(table["runs"].items()):
         evals = ", ".join(f"{e['step']}: {e['success_20']:.0f}%" for e in r["evaluations"])
         lines.append(
-            f"- `{key}`: {r['steps']} steps in {r['train_wall_s'] / 60:.1f} min ({r['pilot_step_s']:.3f} s/step in "
-            f"the pilot), {r['threads']} thread(s); 20-episode evaluations {evals}; final {r['final_success']:.0f}% "
+            f"- `{key}`: {r['steps']} steps in {r['train_wall_s'] / 60:.1f} min ("
+            + (
+                f"{r['pilot_step_s']:.3f} s/step in the pilot"
+                if r.get("pilot_step_s") is not None
+                else "steps set with --steps, no pilot"
+            )
+            + f"), {r['threads']} thread(s); 20-episode evaluations {evals}; final {r['final_success']:.0f}% "
             f"on {r['final_episodes']}; commit {r['commit']}, {r['date']}, {r['machine']}"
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
@@ -647,6 +659,13 @@ def main(argv: list[str] | None = None) -> None:
         "--frame", nargs="+", default=["gripper"], choices=sorted(FRAMES), help="CurveFlow's frame(s)"
     )
     p.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per run")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="train exactly this many steps instead of the pilot's wall-clock budget (to match another run's "
+        "steps when the machine's load differs; the run records it)",
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds")
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes of the final checkpoint (>= 20)")

@@ -71,9 +71,12 @@ def test_table_markdown_and_plot(tmp_path):
         results, "reach|curveflow|gripper|seed1", _run("reach", "curveflow", "gripper", 60.0, 50.0)
     )
     table = bench.save_run(results, "reach|diffusion|-|seed0", _run("reach", "diffusion", "-", 10.0, 8.0))
+    matched = {**_run("reach", "curveflow", "none", 30.0, 20.0), "pilot_step_s": None}  # a --steps run
+    table = bench.save_run(results, "reach|curveflow|none|seed0", matched)
     assert set(table["runs"]) == {
         "reach|curveflow|gripper|seed0",
         "reach|curveflow|gripper|seed1",
+        "reach|curveflow|none|seed0",
         "reach|diffusion|-|seed0",
     }
     assert json.loads(results.with_suffix(".json").read_text()) == table
@@ -82,6 +85,9 @@ def test_table_markdown_and_plot(tmp_path):
     # Published DP3 24 and 2-D Diffusion Policy 18; CurveFlow the mean over its two seeds; diffusion alone.
     assert "| 24 | 18 |" in row and "**50** / 43% (10 min, n=2)" in row and "**10** / 8% (10 min)" in row
     assert "| 2% |" in row
+    runs = {line.split("`")[1]: line for line in md.splitlines() if line.startswith("- `")}
+    assert "(0.500 s/step in the pilot)" in runs["reach|curveflow|gripper|seed0"]
+    assert "(steps set with --steps, no pilot)" in runs["reach|curveflow|none|seed0"]
     mean = next(line for line in md.splitlines() if line.startswith("| mean ("))
     assert mean.startswith("| mean (1 task) | | | 24.0 | 18.0 |")
     assert "**50.0** / 43.0% (1 task; DP3 24.0 on them)" in mean and "**10.0** / 8.0% (1 task" in mean
@@ -129,6 +135,7 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
         extra=[],
         lr=None,
         minutes=1.0,
+        steps=None,
         protocol_checkpoints=3,
         eval_episodes=50,
     )
@@ -159,6 +166,19 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
         bench.one_run(
             args, task="reach", policy="curveflow", variant="gripper", frame="gripper", seed=0, floor=0.0
         )
+    # Steps matched to another run (--steps): no pilot, the steps rounded down to the checkpoints' multiple,
+    # recorded in the settings so that a later command with other steps is refused.
+    args.lr, args.steps = None, 700
+    calls.clear()
+    run = bench.one_run(
+        args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0
+    )
+    assert [c[1:3] for c in calls if c[0] == "train"] == [("train", 699)]
+    assert [c[1] for c in calls if c[0] == "eval"] == ["000233", "000466", "000699"]
+    assert run["steps"] == 699 and run["pilot_step_s"] is None
+    args.steps = 600
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
 
 
 def test_diffusion_runs_at_diffusion_policys_horizon():
