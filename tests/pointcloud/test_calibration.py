@@ -118,6 +118,74 @@ def test_camera_survives_lerobots_dataset_tools(recorded, tmp_path):
     assert merged.meta.total_episodes == 3 and kept.meta.total_episodes == 1
 
 
+def test_camera_survives_a_hub_round_trip(recorded, tmp_path, monkeypatch):
+    """LeRobot's own ``push_to_hub`` and download with only the network replaced: a folder stands in for the
+    Hub repo, and files go in and out through huggingface_hub's own pattern filter, as ``upload_folder`` and
+    ``snapshot_download`` apply it. The camera and its back-projection must come back unchanged."""
+    import shutil
+
+    import huggingface_hub
+    from huggingface_hub.utils import filter_repo_objects
+    from lerobot.datasets import dataset_metadata, lerobot_dataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    hub = tmp_path / "hub_repo"
+    sent = []
+
+    def copy(src, dst, allow, ignore):
+        files = sorted(p.relative_to(src).as_posix() for p in src.rglob("*") if p.is_file())
+        chosen = list(filter_repo_objects(files, allow_patterns=allow, ignore_patterns=ignore))
+        for rel in chosen:
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / rel, dst / rel)
+        return chosen
+
+    class HubApi:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def create_repo(self, **kwargs):
+            hub.mkdir(exist_ok=True)
+
+        def upload_folder(self, *, folder_path, allow_patterns=None, ignore_patterns=None, **kwargs):
+            sent.extend(copy(folder_path, hub, allow_patterns, ignore_patterns))
+
+        def create_branch(self, *args, **kwargs):
+            pass
+
+        def delete_tag(self, *args, **kwargs):
+            pass
+
+        def create_tag(self, *args, **kwargs):
+            pass
+
+    def snapshot_download(repo_id, *, local_dir, allow_patterns=None, ignore_patterns=None, **kwargs):
+        copy(hub, local_dir, allow_patterns, ignore_patterns)
+        return str(local_dir)
+
+    monkeypatch.setattr(lerobot_dataset, "HfApi", HubApi)
+    monkeypatch.setattr(huggingface_hub.DatasetCard, "push_to_hub", lambda self, **kwargs: None)
+    for module in (lerobot_dataset, dataset_metadata):
+        monkeypatch.setattr(module, "snapshot_download", snapshot_download)
+        monkeypatch.setattr(module, "get_safe_version", lambda repo_id, version, **kwargs: version)
+
+    LeRobotDataset("local/recorded", root=recorded).push_to_hub()
+    assert "meta/info.json" in sent and any(name.startswith("videos/") for name in sent)
+    pulled = LeRobotDataset("local/recorded", root=tmp_path / "pulled")  # nothing there: it downloads
+
+    assert dataset_calibrations(tmp_path / "pulled")[KEY] == dataset_calibrations(recorded)[KEY]
+    step = depth_to_points_step_from_dataset_meta(tmp_path / "pulled")
+    assert step.get_config() == depth_to_points_step_from_dataset_meta(recorded).get_config()
+    original = LeRobotDataset("local/recorded", root=recorded)
+    assert pulled.meta.total_frames == original.meta.total_frames
+    torch.testing.assert_close(
+        step.points_from_depth({KEY: pulled[3][KEY][None]}),
+        step.points_from_depth({KEY: original[3][KEY][None]}),
+        atol=0,
+        rtol=0,
+    )
+
+
 def test_per_frame_intrinsics_feature(tmp_path, make_recorded_dataset):
     root = tmp_path / "with_k"
     make_recorded_dataset(root, episodes=1, frames=3, intrinsics_feature=True)
