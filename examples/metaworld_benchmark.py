@@ -10,7 +10,8 @@ Per task, policy, frame variant and training seed (a "run"):
    same seeds and so the same trajectories, a state-only copy for state-based references).
 2. ``lerobot-train`` for a wall-clock budget: a short pilot run measures the seconds per step on this
    machine, and the run's step count is the budget divided by it (so the learning-rate schedule ends with
-   the budget). Both policies read their demos through the package's in-memory reader
+   the budget); ``--steps N`` instead trains N steps with no pilot, to give a run the steps another run had
+   when the machine's load differs (the run's line in the table says so). Both policies read their demos through the package's in-memory reader
    (``CURVEFLOW_FAST_READER=1``, which also serves state-only datasets).
 3. ``lerobot-eval`` of the checkpoints: ``--protocol-checkpoints`` regular checkpoints on 20 episodes each
    (layouts 1000-1019), DP3's number being the mean of the best 5 evaluations; the final checkpoint on
@@ -344,7 +345,7 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
             )
     else:
         if settings.get("steps"):
-            sec, steps = None, max(args.protocol_checkpoints, settings["steps"])
+            sec, steps = None, settings["steps"] - settings["steps"] % args.protocol_checkpoints
             print(f"[{task} {policy} {variant} seed {seed}] {steps} steps (--steps, no pilot)", flush=True)
         else:
             print(
@@ -663,8 +664,9 @@ def main(argv: list[str] | None = None) -> None:
         "--steps",
         type=int,
         default=None,
-        help="train exactly this many steps instead of the pilot's wall-clock budget (to match another run's "
-        "steps when the machine's load differs; the run records it)",
+        help="train this many steps (rounded down to a multiple of --protocol-checkpoints) instead of the "
+        "pilot's wall-clock budget, to match another run's steps when the machine's load differs (the run "
+        "records it; --minutes is then not used)",
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds")
     p.add_argument("--demos", type=int, default=10)
@@ -679,6 +681,8 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     if args.eval_episodes < PROTOCOL_EPISODES or args.protocol_checkpoints < 1:
         p.error(f"--eval-episodes must be >= {PROTOCOL_EPISODES} and --protocol-checkpoints >= 1")
+    if args.steps is not None and args.steps < args.protocol_checkpoints:
+        p.error(f"--steps must be >= --protocol-checkpoints ({args.protocol_checkpoints}), got {args.steps}")
     tasks = [canonical_task(t) for t in args.tasks]
     seeds = list(range(EVAL_SEED, EVAL_SEED + args.eval_episodes))
     for task in tasks:

@@ -176,6 +176,9 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
     assert [c[1:3] for c in calls if c[0] == "train"] == [("train", 699)]
     assert [c[1] for c in calls if c[0] == "eval"] == ["000233", "000466", "000699"]
     assert run["steps"] == 699 and run["pilot_step_s"] is None
+    calls.clear()  # the same --steps again: the finished training is reused, only evaluated
+    bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
+    assert [c[0] for c in calls] == ["eval", "eval", "eval"]
     args.steps = 600
     with pytest.raises(SystemExit, match="other settings"):
         bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
@@ -300,3 +303,10 @@ def test_column_labels_name_the_frame_and_the_tag():
     assert bench._label("curveflow", "gripper+obs1") == "CurveFlow (gripper frame), obs1"
     assert bench._label("curveflow", "none") == "CurveFlow (no rotation)"
     assert bench._label("diffusion", "-+lr3e-4") == "LeRobot diffusion (state + object poses), lr3e-4"
+
+
+@pytest.mark.parametrize("steps", ["0", "4"])
+def test_steps_below_the_checkpoints_are_refused(steps, capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["--steps", steps, "--protocol-checkpoints", "5"])
+    assert "--steps must be >= --protocol-checkpoints (5)" in capsys.readouterr().err
