@@ -130,7 +130,7 @@ def test_camera_survives_a_hub_round_trip(recorded, tmp_path, monkeypatch):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     hub = tmp_path / "hub_repo"
-    sent = []
+    sent, downloads = [], []
 
     def copy(src, dst, allow, ignore):
         files = sorted(p.relative_to(src).as_posix() for p in src.rglob("*") if p.is_file())
@@ -160,7 +160,7 @@ def test_camera_survives_a_hub_round_trip(recorded, tmp_path, monkeypatch):
             pass
 
     def snapshot_download(repo_id, *, local_dir, allow_patterns=None, ignore_patterns=None, **kwargs):
-        copy(hub, local_dir, allow_patterns, ignore_patterns)
+        downloads.append((allow_patterns, copy(hub, local_dir, allow_patterns, ignore_patterns)))
         return str(local_dir)
 
     monkeypatch.setattr(lerobot_dataset, "HfApi", HubApi)
@@ -172,6 +172,9 @@ def test_camera_survives_a_hub_round_trip(recorded, tmp_path, monkeypatch):
     LeRobotDataset("local/recorded", root=recorded).push_to_hub()
     assert "meta/info.json" in sent and any(name.startswith("videos/") for name in sent)
     pulled = LeRobotDataset("local/recorded", root=tmp_path / "pulled")  # nothing there: it downloads
+    # LeRobot's two downloads: the metadata first, then the rest (data and videos).
+    assert downloads[0][0] == "meta/" and "meta/info.json" in downloads[0][1]
+    assert len(downloads) == 2 and any(name.startswith("videos/") for name in downloads[1][1])
 
     assert dataset_calibrations(tmp_path / "pulled")[KEY] == dataset_calibrations(recorded)[KEY]
     step = depth_to_points_step_from_dataset_meta(tmp_path / "pulled")
