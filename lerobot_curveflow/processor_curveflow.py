@@ -291,6 +291,7 @@ def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
     """
     if not config.depth_features:
         return []
+    from lerobot_curveflow.pointcloud.calibration import robot_camera_hint
     from lerobot_curveflow.pointcloud.processor import (
         DATASET_POINTCLOUD_META,
         depth_to_points_step_from_dataset_meta,
@@ -310,7 +311,8 @@ def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
             + ": give the camera's intrinsics, its camera-to-base pose and the workspace once with "
             f"`curveflow-camera --root {root if meta is not None else '<dataset root>'} --fx .. --fy .. --cx .. "
             "--cy .. [--xyz x y z --quaternion-xyzw qx qy qz qw] [--crop-min ..  --crop-max ..]` (README, "
-            f"'Your own robot'); this package's collectors write them ('{DATASET_POINTCLOUD_META}')."
+            f"'Your own robot'); this package's collectors write them ('{DATASET_POINTCLOUD_META}')"
+            + (robot_camera_hint(root) if meta is not None else "")
         )
     missing = sorted(set(config.depth_features) - set(step.camera_keys))
     if missing:

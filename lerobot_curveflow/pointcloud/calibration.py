@@ -212,6 +212,34 @@ def _info_path(root: str | Path) -> Path:
     return path
 
 
+# This package's robots that write their camera on connect (robots/kinova_gen3: ``KinovaGen3.camera_file``),
+# into LeRobot's calibration folder of the robot, as ``<robot id>`` + this suffix.
+CAMERA_FILE_ROBOTS = ("kinova_gen3",)
+CAMERA_FILE_SUFFIX = ".curveflow_camera.json"
+
+
+def robot_camera_hint(root: str | Path) -> str:
+    """For a dataset recorded on one of this package's robots (``robot_type`` in ``meta/info.json``), the
+    ``curveflow-camera --calibration`` command with the camera file(s) the robot wrote in LeRobot's default
+    calibration folder; "" for any other dataset."""
+    try:
+        robot_type = json.loads(_info_path(root).read_text()).get("robot_type")
+    except (OSError, ValueError):
+        return ""
+    if robot_type not in CAMERA_FILE_ROBOTS:
+        return ""
+    from lerobot.utils import constants
+
+    folder = constants.HF_LEROBOT_CALIBRATION / constants.ROBOTS / robot_type
+    files = sorted(folder.glob(f"*{CAMERA_FILE_SUFFIX}"))
+    found = ", ".join(map(str, files)) if files else f"none in {folder}: was --robot.calibration_dir set?"
+    example = files[0] if len(files) == 1 else f"{folder}/<robot id>{CAMERA_FILE_SUFFIX}"
+    return (
+        f". It was recorded on the {robot_type}, which writes its camera file when it connects ({found}): "
+        f"`curveflow-camera --root {root} --calibration {example}`"
+    )
+
+
 def depth_keys(info: dict[str, Any]) -> list[str]:
     """The dataset's depth features (``info.is_depth_map``, as LeRobot flags one-channel cameras)."""
     return [

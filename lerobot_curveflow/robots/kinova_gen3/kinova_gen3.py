@@ -512,7 +512,9 @@ class KinovaGen3(Robot):
     def camera_file(self) -> Path:
         """Where ``connect()`` writes this robot's camera and layouts (``dataset_calibration``): next to the
         LeRobot calibration of ``--robot.id``, ``<calibration_dir>/<id>.curveflow_camera.json``."""
-        return self.calibration_dir / f"{self.id or self.name}.curveflow_camera.json"
+        from lerobot_curveflow.pointcloud.calibration import CAMERA_FILE_SUFFIX
+
+        return self.calibration_dir / f"{self.id or self.name}{CAMERA_FILE_SUFFIX}"
 
     def dataset_calibration(self) -> dict[str, Any]:
         """This robot's camera (intrinsics, camera-to-base pose, the workspace crop of its collector, the unit
