@@ -313,6 +313,7 @@ def _depth_steps(config: CurveFlowConfig) -> list[ProcessorStep]:
             "--cy .. [--xyz x y z --quaternion-xyzw qx qy qz qw] [--crop-min ..  --crop-max ..]` (README, "
             f"'Your own robot'); this package's collectors write them ('{DATASET_POINTCLOUD_META}')"
             + (robot_camera_hint(root) if meta is not None else "")
+            + "."
         )
     missing = sorted(set(config.depth_features) - set(step.camera_keys))
     if missing:

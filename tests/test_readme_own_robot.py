@@ -25,6 +25,7 @@ def _section_commands() -> dict[str, list[str]]:
                 words = shlex.split(line)
                 while words and "=" in words[0]:  # environment variables before the program
                     words.pop(0)
+                assert words[0] not in commands, f"two {words[0]} commands: this test reads one of each"
                 commands[words[0]] = words[1:]
     return commands
 
@@ -79,6 +80,9 @@ def test_rollout_command_parses_and_evaluates_in_episodes(monkeypatch):
     cfg = _parse(RolloutConfig, argv, monkeypatch)
     assert isinstance(cfg.strategy, EpisodicStrategyConfig) and cfg.policy.type == "curveflow"
     assert cfg.dataset.num_episodes == 10 and cfg.robot.cameras["front"].use_depth
+    # LeRobot 0.6.1 refuses a rollout dataset named otherwise, but only once the robot is connected
+    # (lerobot/rollout/context.py, build_rollout_context), which the parse does not reach.
+    assert cfg.dataset.repo_id.split("/", 1)[-1].startswith("rollout_")
 
 
 def test_a_broken_command_is_caught(monkeypatch):

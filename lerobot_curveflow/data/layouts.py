@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_curveflow.envs import fetch_schema
+from lerobot_curveflow.pointcloud.calibration import robot_camera_hint
 from lerobot_curveflow.pointcloud.processor import DATASET_POINTCLOUD_META
 
 LAYOUT_FIELDS = ("state_layout", "action_layout")
@@ -125,6 +126,7 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
                 f"{where}: pass --policy.{name}=[kind:size,...] with kinds position:3, vector:3, rotation6d:6, "
                 f"scalar:K (e.g. Fetch: {_flag(fetch_schema.STATE_LAYOUT)} and {_flag(fetch_schema.ACTION_LAYOUT)}), or, "
                 "for an arm with joint state and joint actions, --policy.joint_space=true."
+                + (robot_camera_hint(root) if root is not None else "")
             )
         if given is None:
             setattr(config, name, list(stored))

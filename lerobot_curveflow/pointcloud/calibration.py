@@ -221,10 +221,11 @@ CAMERA_FILE_SUFFIX = ".curveflow_camera.json"
 def robot_camera_hint(root: str | Path) -> str:
     """For a dataset recorded on one of this package's robots (``robot_type`` in ``meta/info.json``), the
     ``curveflow-camera --calibration`` command with the camera file(s) the robot wrote in LeRobot's default
-    calibration folder; "" for any other dataset."""
+    calibration folder; "" for any other dataset, or one whose info cannot be read (it only adds to an
+    error message, so it never raises)."""
     try:
         robot_type = json.loads(_info_path(root).read_text()).get("robot_type")
-    except (OSError, ValueError):
+    except Exception:  # noqa: BLE001  (a hint for an error being raised: never a new error)
         return ""
     if robot_type not in CAMERA_FILE_ROBOTS:
         return ""
@@ -232,11 +233,15 @@ def robot_camera_hint(root: str | Path) -> str:
 
     folder = constants.HF_LEROBOT_CALIBRATION / constants.ROBOTS / robot_type
     files = sorted(folder.glob(f"*{CAMERA_FILE_SUFFIX}"))
-    found = ", ".join(map(str, files)) if files else f"none in {folder}: was --robot.calibration_dir set?"
+    found = (
+        ", ".join(map(str, files))
+        if files
+        else f"none in {folder} here: it is on the machine that recorded, or under its --robot.calibration_dir"
+    )
     example = files[0] if len(files) == 1 else f"{folder}/<robot id>{CAMERA_FILE_SUFFIX}"
     return (
         f". It was recorded on the {robot_type}, which writes its camera file when it connects ({found}): "
-        f"`curveflow-camera --root {root} --calibration {example}`"
+        f"`curveflow-camera --root {root} --calibration {example}`, then train again"
     )
 
 

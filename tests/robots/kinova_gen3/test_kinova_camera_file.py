@@ -88,40 +88,49 @@ def test_recorded_dataset_gets_the_robots_camera_and_layouts(robot, tmp_path):
 
 
 def test_training_without_the_camera_names_the_robots_own_file(make_twin_robot, tmp_path, monkeypatch):
-    """A dataset recorded on this robot with no camera stored yet: the training error gives the
-    curveflow-camera command with the file the robot wrote in LeRobot's calibration folder."""
-    from lerobot.utils import constants
-
-    from lerobot_curveflow.pointcloud.calibration import robot_camera_hint
-
-    monkeypatch.setattr(constants, "HF_LEROBOT_CALIBRATION", tmp_path / "calibration")
-    robot = make_twin_robot(calibration_dir=tmp_path / "calibration" / "robots" / "kinova_gen3", id="arm")
-    root = tmp_path / "recorded"
-    _record(robot, root)
-    hint = robot_camera_hint(root)
-    assert f"`curveflow-camera --root {root} --calibration {robot.camera_file}`" in hint
-    # The policy's processor factory puts it in its error.
+    """A dataset recorded on this robot with no camera stored yet: lerobot-train's first error (the layouts,
+    with the README's command) and the camera error both give the curveflow-camera command with the file
+    the robot wrote in LeRobot's default calibration folder."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.robots import robot as lerobot_robot
+    from lerobot.utils import constants
 
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
+    from lerobot_curveflow.pointcloud.calibration import robot_camera_hint
 
+    calibration = tmp_path / "calibration"  # LeRobot's default folder, as the Robot base class computes it
+    monkeypatch.setattr(constants, "HF_LEROBOT_CALIBRATION", calibration)
+    monkeypatch.setattr(lerobot_robot, "HF_LEROBOT_CALIBRATION", calibration)
+    robot = make_twin_robot(calibration_dir=None, id="arm")
+    assert robot.camera_file == calibration / "robots" / "kinova_gen3" / "arm.curveflow_camera.json"
+    root = tmp_path / "recorded"
+    _record(robot, root)
+    command = f"`curveflow-camera --root {root} --calibration {robot.camera_file}`"
+    assert command in robot_camera_hint(root)
     meta = LeRobotDatasetMetadata("local/kinova_recorded", root=root)
+    # The README's lerobot-train command gives no layout: the first error is the layouts', with the hint.
+    with pytest.raises(ValueError, match="CurveFlow needs `state_layout`") as err:
+        make_policy(CurveFlowConfig(device="cpu"), ds_meta=meta)
+    assert command in str(err.value)
+    # With the layouts given, the camera error carries it.
     cfg = CurveFlowConfig(device="cpu", state_layout=list(STATE_LAYOUT), action_layout=list(ACTION_LAYOUT))
     with pytest.raises(ValueError, match="no camera parameters were found") as err:
         make_policy(cfg, ds_meta=meta)
         make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    assert f"--calibration {robot.camera_file}" in str(err.value)
-    # No file where LeRobot keeps it (another --robot.calibration_dir): the folder is named instead.
+    assert command in str(err.value)
+    # No file in that folder (training on another machine): the folder is named instead.
     robot.camera_file.unlink()
     assert "none in" in robot_camera_hint(root) and "<robot id>.curveflow_camera.json" in robot_camera_hint(
         root
     )
-    # Datasets of other robots get no hint.
+    # Datasets of other robots, and unreadable infos, get no hint.
     info_path = root / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     info_path.write_text(json.dumps({**info, "robot_type": "so101_follower"}))
     assert robot_camera_hint(root) == ""
+    info_path.write_text("[1, 2]")
+    assert robot_camera_hint(root) == "" and robot_camera_hint(object()) == ""
 
 
 def test_layouts_that_do_not_fit_the_dataset_are_refused(robot, tmp_path):
