@@ -11,8 +11,9 @@ Per task, policy, frame variant and training seed (a "run"):
 2. ``lerobot-train`` for a wall-clock budget: a short pilot run measures the seconds per step on this
    machine, and the run's step count is the budget divided by it (so the learning-rate schedule ends with
    the budget); ``--steps N`` instead trains N steps with no pilot, to give a run the steps another run had
-   when the machine's load differs (the run's line in the table says so). Both policies read their demos through the package's in-memory reader
-   (``CURVEFLOW_FAST_READER=1``, which also serves state-only datasets).
+   when the machine's load differs (the run's line in the table says so). Both policies read their demos
+   through the package's in-memory reader (``CURVEFLOW_FAST_READER=1``, which also serves state-only
+   datasets).
 3. ``lerobot-eval`` of the checkpoints: ``--protocol-checkpoints`` regular checkpoints on 20 episodes each
    (layouts 1000-1019), DP3's number being the mean of the best 5 evaluations; the final checkpoint on
    ``--eval-episodes`` (50) layouts 1000.., whose first 20 are its protocol evaluation. Doing nothing on the

@@ -125,8 +125,9 @@ def resolve_layouts(config: Any, dataset_meta: Any = None) -> tuple[list[str], l
                 f"CurveFlow needs `{name}` (how each slice of '{_FEATURE[name]}' moves under a rigid motion) and "
                 f"{where}: pass --policy.{name}=[kind:size,...] with kinds position:3, vector:3, rotation6d:6, "
                 f"scalar:K (e.g. Fetch: {_flag(fetch_schema.STATE_LAYOUT)} and {_flag(fetch_schema.ACTION_LAYOUT)}), or, "
-                "for an arm with joint state and joint actions, --policy.joint_space=true."
+                "for an arm with joint state and joint actions, --policy.joint_space=true"
                 + (robot_camera_hint(root) if root is not None else "")
+                + "."
             )
         if given is None:
             setattr(config, name, list(stored))
