@@ -346,8 +346,7 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
             )
     else:
         if settings.get("steps"):
-            sec, steps = None, settings["steps"] - settings["steps"] % args.protocol_checkpoints
-            print(f"[{task} {policy} {variant} seed {seed}] {steps} steps (--steps, no pilot)", flush=True)
+            sec, steps = None, settings["steps"]
         else:
             print(
                 f"[{task} {policy} {variant} seed {seed}] pilot: {PILOT_STEPS} steps to time a step",
@@ -366,8 +365,9 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
             sec = step_seconds((run_dir / "pilot.log").read_text())
             shutil.rmtree(run_dir / "pilot", ignore_errors=True)
             steps = max(args.protocol_checkpoints * 10, int(budget_s / sec))
-            print(f"[{task} {policy}] {sec:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         steps -= steps % args.protocol_checkpoints
+        how = "--steps, no pilot" if sec is None else f"{sec:.3f} s/step for {args.minutes} min"
+        print(f"[{task} {policy} {variant} seed {seed}] {steps} steps ({how})", flush=True)
         wall = train(
             flags=flags,
             data=data,
