@@ -334,12 +334,17 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
     budget_s = 60.0 * args.minutes
     train_dir = run_dir / "train"
     done_marker = run_dir / "train_done.json"
-    settings = {"flags": flags, "minutes": args.minutes, "protocol_checkpoints": args.protocol_checkpoints}
+    settings = {"flags": flags, "protocol_checkpoints": args.protocol_checkpoints}
     if args.steps:
-        settings["steps"] = args.steps  # matched to another run's steps: no pilot, the budget is not used
+        settings["steps"] = args.steps  # matched to another run's steps: no pilot, no budget
+    else:
+        settings["minutes"] = args.minutes
     if done_marker.exists():
         trained = json.loads(done_marker.read_text())
-        if trained.get("settings") != settings:
+        before = dict(trained.get("settings") or {})
+        if before.get("steps"):
+            before.pop("minutes", None)  # older --steps runs recorded the unused budget too
+        if before != settings:
             raise SystemExit(
                 f"{run_dir} was trained with other settings ({trained.get('settings')}); give this run "
                 "another --tag, or delete the folder to train it again"
@@ -414,7 +419,7 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
         "frame": frame,
         "train_seed": seed,
         "demos": args.demos,
-        "minutes_budget": args.minutes,
+        "minutes_budget": None if trained.get("pilot_step_s") is None else args.minutes,  # None: --steps
         **{k: v for k, v in trained.items() if k != "settings"},
         "flags": flags,
         "changes_to_defaults": DIFFUSION_CHANGES if policy == "diffusion" else None,

@@ -175,8 +175,17 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
     )
     assert [c[1:3] for c in calls if c[0] == "train"] == [("train", 699)]
     assert [c[1] for c in calls if c[0] == "eval"] == ["000233", "000466", "000699"]
-    assert run["steps"] == 699 and run["pilot_step_s"] is None
+    assert run["steps"] == 699 and run["pilot_step_s"] is None and run["minutes_budget"] is None
     calls.clear()  # the same --steps again: the finished training is reused, only evaluated
+    bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
+    assert [c[0] for c in calls] == ["eval", "eval", "eval"]
+    # a --steps folder finished by an older version, which also recorded the unused --minutes, is reused
+    marker = tmp_path / "reach" / "curveflow_none_seed0" / "train_done.json"
+    done = json.loads(marker.read_text())
+    assert "minutes" not in done["settings"]
+    done["settings"]["minutes"] = 3.0
+    marker.write_text(json.dumps(done))
+    calls.clear()
     bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
     assert [c[0] for c in calls] == ["eval", "eval", "eval"]
     args.steps = 600
