@@ -484,6 +484,13 @@ def _mean_row(tasks: list[str], groups: dict, methods: list[tuple[str, str]]) ->
     )
 
 
+def _pair(mine: list[dict], theirs: list[dict], key: str, digits: int) -> str:
+    """``mean(mine) / mean(theirs) (difference)`` of one record field; the means are rounded first, so that the
+    difference shown is the difference of the numbers shown."""
+    a, b = (round(_mean([r[key] for r in rs]), digits) for rs in (mine, theirs))
+    return f"{a:.{digits}f} / {b:.{digits}f} ({a - b:+.{digits}f})"
+
+
 def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
     """CurveFlow's tagged variants (``--tag``) next to the untagged run of the same frame on the same task and
     the same training seeds, in the order of ``tasks``: the lines of a markdown table (none when no tagged run
@@ -495,6 +502,7 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
         if r["policy"] == "curveflow"
     }
     rows = []
+    pairs: dict[str, list[tuple[str, dict, dict]]] = {}  # tag -> (task, ablation run, default run)
     order = {t: i for i, t in enumerate(tasks)}
     for task, variant in sorted(
         {(t, v) for t, v, _ in runs if "+" in v}, key=lambda tv: (order[tv[0]], tv[1])
@@ -505,23 +513,34 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
             continue
         mine = [runs[(task, variant, s)] for s in seeds]
         theirs = [runs[(task, base, s)] for s in seeds]
-
-        def pair(key: str, digits: int, mine=mine, theirs=theirs) -> str:
-            # rounded first, so that the difference shown is the difference of the numbers shown
-            a, b = (round(_mean([r[key] for r in rs]), digits) for rs in (mine, theirs))
-            return f"{a:.{digits}f} / {b:.{digits}f} ({a - b:+.{digits}f})"
-
+        pairs.setdefault(tag, []).extend((task, a, b) for a, b in zip(mine, theirs, strict=True))
         rows.append(
             f"| {task} | {tag} | {_label('curveflow', base)} | {', '.join(map(str, seeds))} | "
-            f"{pair('protocol', 1)} | {pair('final_success', 1)} | {pair('steps', 0)} |"
+            f"{_pair(mine, theirs, 'protocol', 1)} | {_pair(mine, theirs, 'final_success', 1)} | "
+            f"{_pair(mine, theirs, 'steps', 0)} |"
         )
     if not rows:
         return []
+    for tag, ps in sorted(pairs.items()):
+        # every (task, seed) pair weighs the same; "lower in k" counts the pairs where the ablation is below
+        mine, theirs = [a for _, a, _ in ps], [b for _, _, b in ps]
+        lower = {
+            k: sum(a[k] < b[k] for a, b in zip(mine, theirs, strict=True))
+            for k in ("protocol", "final_success")
+        }
+        n_tasks = len({t for t, _, _ in ps})
+        rows.append(
+            f"| all ({_tasks(n_tasks)}) | {tag} | each its own default | {len(ps)} pairs; lower in "
+            f"{lower['protocol']} / {lower['final_success']} (protocol / final) | "
+            f"{_pair(mine, theirs, 'protocol', 1)} | {_pair(mine, theirs, 'final_success', 1)} | "
+            f"{_pair(mine, theirs, 'steps', 0)} |"
+        )
     return [
         "",
         "Ablations seed by seed: each tagged CurveFlow variant next to the untagged run of the same frame on the"
         " same task and the same training seeds (means over those seeds; in brackets the ablation minus the"
-        " default). The columns above average each variant over all of its own seeds.",
+        ' default). The columns above average each variant over all of its own seeds. The rows "all" average'
+        " every (task, seed) pair of a tag with equal weight and count the pairs where the ablation is lower.",
         "",
         "| task | ablation (tag) | next to | training seeds | protocol: ablation / default | final: ablation / default"
         " | steps: ablation / default |",

@@ -269,6 +269,10 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
         "| reach | obs1 | CurveFlow (VN frame) | 0 | 81.3 / 80.0 (+1.3) | 30.0 / 30.0 (+0.0) | 100 / 100 (+0) |",
         "| lever-pull | obs1 | CurveFlow (gripper frame) | 1, 2 | 81.5 / 87.0 (-5.5) | 90.0 / 95.0 (-5.0) "
         "| 150 / 200 (-50) |",
+        # every (task, seed) pair weighs the same: (81.26 + 83 + 80) / 3 against (80.04 + 84 + 90) / 3; the
+        # ablation is lower on lever-pull's two seeds, not on reach (higher protocol, equal final)
+        "| all (2 tasks) | obs1 | each its own default | 3 pairs; lower in 2 / 2 (protocol / final) "
+        "| 81.4 / 84.7 (-3.3) | 70.0 / 73.3 (-3.3) | 133 / 167 (-34) |",
     ]
     # a record without "train_seed" takes its seed from its key
     old = {k: {f: v for f, v in r.items() if f != "train_seed"} for k, r in runs.items()}
