@@ -502,7 +502,9 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
         if r["policy"] == "curveflow"
     }
     rows = []
-    pairs: dict[str, list[tuple[str, dict, dict]]] = {}  # tag -> (task, ablation run, default run)
+    pairs: dict[
+        tuple[str, str], list[tuple[str, dict, dict]]
+    ] = {}  # (frame, tag) -> (task, ablation, default)
     order = {t: i for i, t in enumerate(tasks)}
     for task, variant in sorted(
         {(t, v) for t, v, _ in runs if "+" in v}, key=lambda tv: (order[tv[0]], tv[1])
@@ -513,7 +515,7 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
             continue
         mine = [runs[(task, variant, s)] for s in seeds]
         theirs = [runs[(task, base, s)] for s in seeds]
-        pairs.setdefault(tag, []).extend((task, a, b) for a, b in zip(mine, theirs, strict=True))
+        pairs.setdefault((base, tag), []).extend((task, a, b) for a, b in zip(mine, theirs, strict=True))
         rows.append(
             f"| {task} | {tag} | {_label('curveflow', base)} | {', '.join(map(str, seeds))} | "
             f"{_pair(mine, theirs, 'protocol', 1)} | {_pair(mine, theirs, 'final_success', 1)} | "
@@ -521,17 +523,21 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
         )
     if not rows:
         return []
-    for tag, ps in sorted(pairs.items()):
-        # every (task, seed) pair weighs the same; "lower in k" counts the pairs where the ablation is below
-        mine, theirs = [a for _, a, _ in ps], [b for _, _, b in ps]
-        lower = {
-            k: sum(a[k] < b[k] for a, b in zip(mine, theirs, strict=True))
-            for k in ("protocol", "final_success")
-        }
+    for (base, tag), ps in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         n_tasks = len({t for t, _, _ in ps})
+        if n_tasks < 2:
+            continue  # the task's own row says it all
+        # every (task, seed) pair weighs the same; the counts say in how many pairs the ablation is lower / equal
+        mine, theirs = [a for _, a, _ in ps], [b for _, _, b in ps]
+
+        def counts(key: str, mine=mine, theirs=theirs) -> str:
+            lower = sum(a[key] < b[key] for a, b in zip(mine, theirs, strict=True))
+            equal = sum(a[key] == b[key] for a, b in zip(mine, theirs, strict=True))
+            return f"lower in {lower}, equal in {equal}"
+
         rows.append(
-            f"| all ({_tasks(n_tasks)}) | {tag} | each its own default | {len(ps)} pairs; lower in "
-            f"{lower['protocol']} / {lower['final_success']} (protocol / final) | "
+            f"| all ({_tasks(n_tasks)}) | {tag} | {_label('curveflow', base)} | {len(ps)} pairs; protocol "
+            f"{counts('protocol')}; final {counts('final_success')} | "
             f"{_pair(mine, theirs, 'protocol', 1)} | {_pair(mine, theirs, 'final_success', 1)} | "
             f"{_pair(mine, theirs, 'steps', 0)} |"
         )
@@ -540,7 +546,8 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
         "Ablations seed by seed: each tagged CurveFlow variant next to the untagged run of the same frame on the"
         " same task and the same training seeds (means over those seeds; in brackets the ablation minus the"
         ' default). The columns above average each variant over all of its own seeds. The rows "all" average'
-        " every (task, seed) pair of a tag with equal weight and count the pairs where the ablation is lower.",
+        " every (task, seed) pair of a tag and frame on two or more tasks with equal weight, and count the pairs"
+        " where the ablation is lower and equal.",
         "",
         "| task | ablation (tag) | next to | training seeds | protocol: ablation / default | final: ablation / default"
         " | steps: ablation / default |",

@@ -152,6 +152,15 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
         run["frame"] == "gripper"
         and (tmp_path / "reach" / "curveflow_gripper_seed0" / "train_done.json").exists()
     )
+    # a pilot run records its budget, and the same folder with another budget is refused
+    done = json.loads((tmp_path / "reach" / "curveflow_gripper_seed0" / "train_done.json").read_text())
+    assert done["settings"]["minutes"] == 1.0 and run["minutes_budget"] == 1.0
+    args.minutes = 2.0
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(
+            args, task="reach", policy="curveflow", variant="gripper", frame="gripper", seed=0, floor=0.0
+        )
+    args.minutes = 1.0
     # A tagged variant (a sweep point) trains in its own folder, never on the untagged run's results.
     args.lr = 3e-4
     calls.clear()
@@ -250,6 +259,10 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
             "lever-pull", "curveflow", "gripper+obs1", 0.0, 0.0, seed=3, steps=9000
         ),
         "push|curveflow|gripper+obs1|seed5": _run("push", "curveflow", "gripper+obs1", 50.0, 50.0, seed=5),
+        "hammer|curveflow|gripper|seed0": _run("hammer", "curveflow", "gripper", 70.0, 80.0, seed=0),
+        "hammer|curveflow|gripper+obs1|seed0": _run(
+            "hammer", "curveflow", "gripper+obs1", 70.0, 90.0, seed=0
+        ),
         # paired with its own frame's untagged run (vn), not with gripper; the difference shown is that of the
         # rounded means (81.3 - 80.0), not the rounded difference (1.22 -> 1.2)
         "reach|curveflow|vn|seed0": _run("reach", "curveflow", "vn", 80.04, 30.0, seed=0),
@@ -269,10 +282,11 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
         "| reach | obs1 | CurveFlow (VN frame) | 0 | 81.3 / 80.0 (+1.3) | 30.0 / 30.0 (+0.0) | 100 / 100 (+0) |",
         "| lever-pull | obs1 | CurveFlow (gripper frame) | 1, 2 | 81.5 / 87.0 (-5.5) | 90.0 / 95.0 (-5.0) "
         "| 150 / 200 (-50) |",
-        # every (task, seed) pair weighs the same: (81.26 + 83 + 80) / 3 against (80.04 + 84 + 90) / 3; the
-        # ablation is lower on lever-pull's two seeds, not on reach (higher protocol, equal final)
-        "| all (2 tasks) | obs1 | each its own default | 3 pairs; lower in 2 / 2 (protocol / final) "
-        "| 81.4 / 84.7 (-3.3) | 70.0 / 73.3 (-3.3) | 133 / 167 (-34) |",
+        "| hammer | obs1 | CurveFlow (gripper frame) | 0 | 70.0 / 70.0 (+0.0) | 90.0 / 80.0 (+10.0) | 100 / 100 (+0) |",
+        # the gripper frame's obs1 on two tasks: every (task, seed) pair weighs the same, (83 + 80 + 70) / 3
+        # against (84 + 90 + 70) / 3; reach's obs1 is next to the VN frame, on one task: no row of its own
+        "| all (2 tasks) | obs1 | CurveFlow (gripper frame) | 3 pairs; protocol lower in 2, equal in 1; final lower "
+        "in 2, equal in 0 | 77.7 / 81.3 (-3.6) | 90.0 / 90.0 (+0.0) | 133 / 167 (-34) |",
     ]
     # a record without "train_seed" takes its seed from its key
     old = {k: {f: v for f, v in r.items() if f != "train_seed"} for k, r in runs.items()}
