@@ -502,9 +502,8 @@ def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
         if r["policy"] == "curveflow"
     }
     rows = []
-    pairs: dict[
-        tuple[str, str], list[tuple[str, dict, dict]]
-    ] = {}  # (frame, tag) -> (task, ablation, default)
+    # (frame, tag) -> [(task, ablation run, default run)]
+    pairs: dict[tuple[str, str], list[tuple[str, dict, dict]]] = {}
     order = {t: i for i, t in enumerate(tasks)}
     for task, variant in sorted(
         {(t, v) for t, v, _ in runs if "+" in v}, key=lambda tv: (order[tv[0]], tv[1])
