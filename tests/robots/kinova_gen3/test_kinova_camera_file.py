@@ -112,9 +112,8 @@ def test_training_without_the_camera_names_the_robots_own_file(make_twin_robot, 
     # The README's lerobot-train command gives no layout: the first error is the layouts', with the hint.
     with pytest.raises(ValueError, match="CurveFlow needs `state_layout`") as err:
         make_policy(CurveFlowConfig(device="cpu"), ds_meta=meta)
-    assert command in str(
-        err.value
-    ) and "--policy.joint_space=true. It was recorded on the kinova_gen3" in str(err.value)
+    assert command in str(err.value)
+    assert "--policy.joint_space=true. It was recorded on the kinova_gen3" in str(err.value)
     # With the layouts given, the camera error carries it.
     cfg = CurveFlowConfig(device="cpu", state_layout=list(STATE_LAYOUT), action_layout=list(ACTION_LAYOUT))
     with pytest.raises(ValueError, match="no camera parameters were found") as err:
