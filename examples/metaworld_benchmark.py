@@ -491,43 +491,56 @@ def _pair(mine: list[dict], theirs: list[dict], key: str, digits: int) -> str:
     return f"{a:.{digits}f} / {b:.{digits}f} ({a - b:+.{digits}f})"
 
 
-def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
-    """CurveFlow's tagged variants (``--tag``) next to the untagged run of the same frame on the same task and
-    the same training seeds, in the order of ``tasks``: the lines of a markdown table (none when no tagged run
-    has such a partner)."""
+def _ablation_pairs(
+    table: dict, tasks: list[str]
+) -> dict[tuple[str, str], list[tuple[str, int, dict, dict]]]:
+    """{(frame, tag): [(task, training seed, ablation run, default run)]}: each of CurveFlow's tagged variants
+    (``--tag``) next to the untagged run of the same frame, task and training seed, in the order of ``tasks``
+    and then of the seeds (no entry for a tag without such a partner)."""
     runs = {
         # a run's seed is in its key too ("...|seedN"), for records older than the "train_seed" field
         (r["task"], r["variant"], r.get("train_seed", int(key.rpartition("|seed")[2]))): r
         for key, r in table["runs"].items()
         if r["policy"] == "curveflow"
     }
-    rows = []
-    # (frame, tag) -> [(task, ablation run, default run)]
-    pairs: dict[tuple[str, str], list[tuple[str, dict, dict]]] = {}
     order = {t: i for i, t in enumerate(tasks)}
-    for task, variant in sorted(
-        {(t, v) for t, v, _ in runs if "+" in v}, key=lambda tv: (order[tv[0]], tv[1])
+    pairs: dict[tuple[str, str], list[tuple[str, int, dict, dict]]] = {}
+    for task, variant, seed in sorted(
+        (k for k in runs if "+" in k[1]), key=lambda k: (order[k[0]], k[1], k[2])
     ):
         base, _, tag = variant.partition("+")
-        seeds = sorted(s for t, v, s in runs if (t, v) == (task, variant) and (task, base, s) in runs)
-        if not seeds:
-            continue
-        mine = [runs[(task, variant, s)] for s in seeds]
-        theirs = [runs[(task, base, s)] for s in seeds]
-        pairs.setdefault((base, tag), []).extend((task, a, b) for a, b in zip(mine, theirs, strict=True))
+        if (task, base, seed) in runs:
+            pairs.setdefault((base, tag), []).append(
+                (task, seed, runs[(task, variant, seed)], runs[(task, base, seed)])
+            )
+    return pairs
+
+
+def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
+    """The ablations of ``_ablation_pairs`` as the lines of a markdown table, one row per task and variant in
+    the order of ``tasks`` (none when no tagged run has a partner)."""
+    pairs = _ablation_pairs(table, tasks)
+    order = {t: i for i, t in enumerate(tasks)}
+    rows = []
+    for task, base, tag in sorted(
+        {(t, b, g) for (b, g), ps in pairs.items() for t, _, _, _ in ps},
+        key=lambda x: (order[x[0]], f"{x[1]}+{x[2]}"),
+    ):
+        ps = [(s, a, b) for t, s, a, b in pairs[(base, tag)] if t == task]
+        mine, theirs = [a for _, a, _ in ps], [b for _, _, b in ps]
         rows.append(
-            f"| {task} | {tag} | {_label('curveflow', base)} | {', '.join(map(str, seeds))} | "
+            f"| {task} | {tag} | {_label('curveflow', base)} | {', '.join(str(s) for s, _, _ in ps)} | "
             f"{_pair(mine, theirs, 'protocol', 1)} | {_pair(mine, theirs, 'final_success', 1)} | "
             f"{_pair(mine, theirs, 'steps', 0)} |"
         )
     if not rows:
         return []
     for (base, tag), ps in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        n_tasks = len({t for t, _, _ in ps})
+        n_tasks = len({t for t, _, _, _ in ps})
         if n_tasks < 2:
             continue  # the task's own row says it all
         # every (task, seed) pair weighs the same; the counts say in how many pairs the ablation is lower / equal
-        mine, theirs = [a for _, a, _ in ps], [b for _, _, b in ps]
+        mine, theirs = [a for _, _, a, _ in ps], [b for _, _, _, b in ps]
 
         def counts(key: str, mine=mine, theirs=theirs) -> str:
             lower = sum(a[key] < b[key] for a, b in zip(mine, theirs, strict=True))
@@ -617,23 +630,49 @@ def write_markdown(table: dict, path: Path) -> None:
 
 
 COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
-# How strongly a column takes its policy's colour: one policy's variants (frames, sweep tags) step down this
-# list, the one run on the most tasks first (the reference carried forward, not a two-task sweep point), so
-# that no two of a policy's first four columns share a shade (a fifth and later take the palest).
+# CurveFlow's frames each have their own colour; any other frame takes the policy's.
+FRAME_COLOURS = {"gripper": "#1f77b4", "none": "#9467bd", "vn": "#2ca02c"}
+# The ablations' colours, one per (frame, tag) in sorted order, away from the columns' colours above.
+ABLATION_COLOURS = ("#d62728", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#1f3f7f", "#ff9896")
+# How strongly a column takes its colour: the variants that share one colour (a policy's sweep tags) step down
+# this list, the one run on the most tasks first (the reference carried forward, not a two-task sweep point),
+# so that no two of the first four share a shade (a fifth and later take the palest).
 SHADES = (1.0, 0.6, 0.35, 0.2)
 
 
+def _family(policy: str, variant: str) -> str:
+    """The colour a column takes: CurveFlow's frame's, else its policy's."""
+    base = variant.partition("+")[0]
+    if policy == "curveflow" and base in FRAME_COLOURS:
+        return FRAME_COLOURS[base]
+    return COLOURS.get(policy, "#2ca02c")
+
+
 def _shades(groups: dict[tuple[str, str], dict[str, list[dict]]]) -> dict[tuple[str, str], float]:
-    """{(policy, variant): shade}; a policy's variants by the number of tasks they ran, most first."""
+    """{(policy, variant): shade}; the variants of one colour by the number of tasks they ran, most first."""
     out: dict = {}
-    for pol in sorted({p for p, _ in groups}):
-        variants = sorted((v for p, v in groups if p == pol), key=lambda v: (-len(groups[(pol, v)]), v))
-        for i, var in enumerate(variants):
-            out[(pol, var)] = SHADES[min(i, len(SHADES) - 1)]
+    for fam in sorted({_family(*m) for m in groups}):
+        variants = sorted((m for m in groups if _family(*m) == fam), key=lambda m: (-len(groups[m]), m))
+        for i, m in enumerate(variants):
+            out[m] = SHADES[min(i, len(SHADES) - 1)]
     return out
 
 
+def _columns(table: dict, tasks: list[str]) -> dict[tuple[str, str], dict[str, list[dict]]]:
+    """The bar chart's columns: every (policy, variant) except CurveFlow's ablations that have a default to
+    be drawn against (those are drawn as differences, below the bars)."""
+    paired = {(b, g) for b, g in _ablation_pairs(table, tasks)}
+    return {
+        (pol, var): runs
+        for (pol, var), runs in _grouped(table).items()
+        if not (pol == "curveflow" and tuple(var.partition("+")[::2]) in paired)
+    }
+
+
 def plot(table: dict, path: Path) -> None:
+    """Top: DP3's protocol number per task for DP3 (published) and each column that is not a paired ablation.
+    Below, when there are ablations: each ablation minus its default on the same task and training seed, one
+    dot per seed and a bar at their mean, for DP3's protocol number (left) and the final checkpoint (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -646,8 +685,9 @@ def plot(table: dict, path: Path) -> None:
     tasks += sorted({t for g in groups.values() for t in g} - set(tasks))
     if not tasks:
         return
-    methods = sorted(groups)
-    shades = _shades(groups)
+    columns = _columns(table, tasks)
+    pairs = _ablation_pairs(table, tasks)
+    shades = _shades(columns)
     series = [
         (
             "DP3 (published)",
@@ -655,14 +695,19 @@ def plot(table: dict, path: Path) -> None:
             COLOURS["DP3 (published)"],
         )
     ]
-    for pol, var in methods:
-        vals = [
-            _mean([r["protocol"] for r in groups[(pol, var)][t]]) if t in groups[(pol, var)] else np.nan
-            for t in tasks
-        ]
-        base = np.array(mcolors.to_rgb(COLOURS.get(pol, "#2ca02c")))
-        series.append((_label(pol, var), vals, tuple(1 - shades[(pol, var)] * (1 - base))))
-    fig, ax = plt.subplots(figsize=(max(7, 1.1 * len(tasks) + 3), 4.5))
+    for m in sorted(columns):
+        vals = [_mean([r["protocol"] for r in columns[m][t]]) if t in columns[m] else np.nan for t in tasks]
+        base = np.array(mcolors.to_rgb(_family(*m)))
+        series.append((_label(*m), vals, tuple(1 - shades[m] * (1 - base))))
+    width_in = max(7, 1.1 * len(tasks) + 3)
+    if pairs:
+        fig = plt.figure(figsize=(width_in, 8.5))
+        grid = fig.add_gridspec(2, 2, height_ratios=(1.25, 1))
+        ax = fig.add_subplot(grid[0, :])
+        diffs = [fig.add_subplot(grid[1, 0]), fig.add_subplot(grid[1, 1])]
+    else:
+        fig, ax = plt.subplots(figsize=(width_in, 4.5))
+        diffs = []
     width = 0.8 / len(series)
     x = np.arange(len(tasks))
     for i, (name, vals, colour) in enumerate(series):
@@ -673,7 +718,30 @@ def plot(table: dict, path: Path) -> None:
     ax.set_title(
         "Meta-World, 10 demos per task (this package: 2-core CPU, v3; DP3: published, v2)", fontsize=10
     )
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=min(len(series), 3))
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    if pairs:
+        ab_tasks = [t for t in tasks if any(t == p[0] for ps in pairs.values() for p in ps)]
+        xs = {t: i for i, t in enumerate(ab_tasks)}
+        keys = sorted(pairs, key=lambda k: (k[1], k[0]))
+        step = 0.8 / len(keys)
+        for j, key in enumerate(keys):
+            colour = ABLATION_COLOURS[j % len(ABLATION_COLOURS)]
+            offset = (j - (len(keys) - 1) / 2) * step
+            label = f"{key[1]} ({FRAME_LABELS.get(key[0], key[0] + ' frame')})"
+            for d_ax, field in zip(diffs, ("protocol", "final_success"), strict=True):
+                for n, t in enumerate(t for t in ab_tasks if any(p[0] == t for p in pairs[key])):
+                    d = [a[field] - b[field] for task, _, a, b in pairs[key] if task == t]
+                    d_ax.scatter([xs[t] + offset] * len(d), d, s=14, color=colour, alpha=0.7, zorder=3)
+                    lo, hi = xs[t] + offset - step / 2, xs[t] + offset + step / 2
+                    d_ax.hlines(_mean(d), lo, hi, color=colour, lw=2, label=label if n == 0 else None)
+        for d_ax, what in zip(diffs, ("DP3's protocol number", "final checkpoint"), strict=True):
+            d_ax.axhline(0, color="black", lw=0.8)
+            d_ax.set_xticks(range(len(ab_tasks)), ab_tasks, rotation=30, ha="right")
+            d_ax.set_ylabel(f"ablation - default, {what} (points)", fontsize=8)
+            d_ax.set_title(
+                "CurveFlow's ablations, same task and seed: dots are seeds, bars their mean", fontsize=8
+            )
+        diffs[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -218,12 +218,48 @@ def test_each_column_of_one_policy_gets_its_own_shade():
         ("diffusion", "-+lr1e-3"): {"hammer": []},
         ("diffusion", "-+lr3e-4"): {"reach": [], "hammer": [], "push": []},
     }
+    groups[("curveflow", "gripper+lr3e-4")] = {
+        "reach": []
+    }  # a tag without a default shares its frame's colour
     shades = bench._shades(groups)
     assert shades[("diffusion", "-+lr3e-4")] == 1.0  # the column on the most tasks keeps the full colour
-    assert shades[("curveflow", "gripper")] == 1.0
-    for pol in ("curveflow", "diffusion"):
-        mine = [shades[m] for m in groups if m[0] == pol]
-        assert len(set(mine)) == len(mine)
+    assert shades[("curveflow", "gripper")] == 1.0 and shades[("curveflow", "gripper+lr3e-4")] < 1.0
+    assert shades[("curveflow", "none")] == 1.0  # each frame has its own colour
+    looks = [(bench._family(*m), shades[m]) for m in groups]
+    assert len(set(looks)) == len(looks)
+
+
+def test_paired_ablations_are_drawn_as_differences_not_bars(tmp_path):
+    import matplotlib.image
+
+    runs = {
+        "lever-pull|curveflow|gripper|seed0": _run("lever-pull", "curveflow", "gripper", 78.0, 90.0, seed=0),
+        "lever-pull|curveflow|gripper|seed1": _run("lever-pull", "curveflow", "gripper", 84.0, 94.0, seed=1),
+        "lever-pull|curveflow|gripper+cw0|seed1": _run(
+            "lever-pull", "curveflow", "gripper+cw0", 80.0, 96.0, seed=1
+        ),
+        # no default on its seed: a column of its own
+        "push|curveflow|gripper+linear|seed5": _run(
+            "push", "curveflow", "gripper+linear", 50.0, 50.0, seed=5
+        ),
+        "push|diffusion|-+lr3e-4|seed0": _run("push", "diffusion", "-+lr3e-4", 36.0, 44.0, seed=0),
+    }
+    table = {"runs": runs}
+    tasks = ["lever-pull", "push"]
+    pairs = bench._ablation_pairs(table, tasks)
+    assert list(pairs) == [("gripper", "cw0")]
+    ((task, seed, ablation, default),) = pairs[("gripper", "cw0")]
+    assert (task, seed, ablation["protocol"], default["protocol"]) == ("lever-pull", 1, 80.0, 84.0)
+    assert set(bench._columns(table, tasks)) == {
+        ("curveflow", "gripper"),
+        ("curveflow", "gripper+linear"),
+        ("diffusion", "-+lr3e-4"),
+    }
+    bench.plot(table, tmp_path / "with.png")
+    bench.plot({"runs": {k: r for k, r in runs.items() if "cw0" not in k}}, tmp_path / "without.png")
+    # the differences' panels below the bars make the figure taller
+    tall, short = (matplotlib.image.imread(tmp_path / f).shape[0] for f in ("with.png", "without.png"))
+    assert tall > 1.5 * short
 
 
 def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
