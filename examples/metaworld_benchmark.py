@@ -517,8 +517,9 @@ def _ablation_pairs(
 
 
 def _paired_ablations(table: dict, tasks: list[str]) -> list[str]:
-    """The ablations of ``_ablation_pairs`` as the lines of a markdown table, one row per task and variant in
-    the order of ``tasks`` (none when no tagged run has a partner)."""
+    """The ablations of ``_ablation_pairs`` as a markdown section: its heading text and table, one row per task
+    and variant in the order of ``tasks``, then an "all" row per frame and tag paired on two or more tasks
+    (no lines when no tagged run has a partner)."""
     pairs = _ablation_pairs(table, tasks)
     order = {t: i for i, t in enumerate(tasks)}
     rows = []
@@ -630,10 +631,13 @@ def write_markdown(table: dict, path: Path) -> None:
 
 
 COLOURS = {"DP3 (published)": "#9e9e9e", "curveflow": "#1f77b4", "diffusion": "#ff7f0e"}
-# CurveFlow's frames each have their own colour; any other frame takes the policy's.
+# Every CurveFlow frame (``FRAMES``) has its own colour; a policy without one of its own takes OTHER_COLOUR.
 FRAME_COLOURS = {"gripper": "#1f77b4", "none": "#9467bd", "vn": "#2ca02c"}
-# The ablations' colours, one per (frame, tag) in sorted order, away from the columns' colours above.
-ABLATION_COLOURS = ("#d62728", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#1f3f7f", "#ff9896")
+OTHER_COLOUR = "#17becf"
+# The ablations' colours, one per (frame, tag) in the order of (tag, frame), none of them the columns' above;
+# past the last the colours start again with the next marker.
+ABLATION_COLOURS = ("#d62728", "#8c564b", "#e377c2", "#bcbd22", "#000000")
+ABLATION_MARKERS = ("o", "s", "^", "D")
 # How strongly a column takes its colour: the variants that share one colour (a policy's sweep tags) step down
 # this list, the one run on the most tasks first (the reference carried forward, not a two-task sweep point),
 # so that no two of the first four share a shade (a fifth and later take the palest).
@@ -641,11 +645,10 @@ SHADES = (1.0, 0.6, 0.35, 0.2)
 
 
 def _family(policy: str, variant: str) -> str:
-    """The colour a column takes: CurveFlow's frame's, else its policy's."""
-    base = variant.partition("+")[0]
-    if policy == "curveflow" and base in FRAME_COLOURS:
-        return FRAME_COLOURS[base]
-    return COLOURS.get(policy, "#2ca02c")
+    """The colour a column takes: its CurveFlow frame's, else its policy's."""
+    if policy == "curveflow":
+        return FRAME_COLOURS.get(variant.partition("+")[0], OTHER_COLOUR)
+    return COLOURS.get(policy, OTHER_COLOUR)
 
 
 def _shades(groups: dict[tuple[str, str], dict[str, list[dict]]]) -> dict[tuple[str, str], float]:
@@ -658,21 +661,19 @@ def _shades(groups: dict[tuple[str, str], dict[str, list[dict]]]) -> dict[tuple[
     return out
 
 
-def _columns(table: dict, tasks: list[str]) -> dict[tuple[str, str], dict[str, list[dict]]]:
-    """The bar chart's columns: every (policy, variant) except CurveFlow's ablations that have a default to
-    be drawn against (those are drawn as differences, below the bars)."""
-    paired = {(b, g) for b, g in _ablation_pairs(table, tasks)}
-    return {
-        (pol, var): runs
-        for (pol, var), runs in _grouped(table).items()
-        if not (pol == "curveflow" and tuple(var.partition("+")[::2]) in paired)
-    }
+def _columns(table: dict, pairs: dict) -> dict[tuple[str, str], dict[str, list[dict]]]:
+    """The bar chart's columns, ``_grouped`` over every run except the ablation runs in ``pairs`` (those are
+    drawn as differences from their default, below the bars); an ablation's runs without a default on their
+    task and seed stay a column."""
+    paired = {id(a) for ps in pairs.values() for _, _, a, _ in ps}
+    return _grouped({"runs": {k: r for k, r in table["runs"].items() if id(r) not in paired}})
 
 
 def plot(table: dict, path: Path) -> None:
-    """Top: DP3's protocol number per task for DP3 (published) and each column that is not a paired ablation.
-    Below, when there are ablations: each ablation minus its default on the same task and training seed, one
-    dot per seed and a bar at their mean, for DP3's protocol number (left) and the final checkpoint (right)."""
+    """Top: DP3's protocol number per task for DP3 (published) and each column of ``_columns``. Below, when
+    there are ablations: each ablation minus its default on the same task and training seed (percentage
+    points), one dot per seed and a line at their mean, for DP3's protocol number (left) and the final
+    checkpoint (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -685,8 +686,8 @@ def plot(table: dict, path: Path) -> None:
     tasks += sorted({t for g in groups.values() for t in g} - set(tasks))
     if not tasks:
         return
-    columns = _columns(table, tasks)
     pairs = _ablation_pairs(table, tasks)
+    columns = _columns(table, pairs)
     shades = _shades(columns)
     series = [
         (
@@ -698,7 +699,10 @@ def plot(table: dict, path: Path) -> None:
     for m in sorted(columns):
         vals = [_mean([r["protocol"] for r in columns[m][t]]) if t in columns[m] else np.nan for t in tasks]
         base = np.array(mcolors.to_rgb(_family(*m)))
-        series.append((_label(*m), vals, tuple(1 - shades[m] * (1 - base))))
+        label = _label(*m)
+        if m[0] == "curveflow" and tuple(m[1].partition("+")[::2]) in pairs:
+            label += " (runs without a default on their seed)"
+        series.append((label, vals, tuple(1 - shades[m] * (1 - base))))
     width_in = max(7, 1.1 * len(tasks) + 3)
     if pairs:
         fig = plt.figure(figsize=(width_in, 8.5))
@@ -721,25 +725,34 @@ def plot(table: dict, path: Path) -> None:
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if pairs:
         ab_tasks = [t for t in tasks if any(t == p[0] for ps in pairs.values() for p in ps)]
-        xs = {t: i for i, t in enumerate(ab_tasks)}
         keys = sorted(pairs, key=lambda k: (k[1], k[0]))
         step = 0.8 / len(keys)
         for j, key in enumerate(keys):
             colour = ABLATION_COLOURS[j % len(ABLATION_COLOURS)]
-            offset = (j - (len(keys) - 1) / 2) * step
+            marker = ABLATION_MARKERS[(j // len(ABLATION_COLOURS)) % len(ABLATION_MARKERS)]
+            centre = (j - (len(keys) - 1) / 2) * step
             label = f"{key[1]} ({FRAME_LABELS.get(key[0], key[0] + ' frame')})"
             for d_ax, field in zip(diffs, ("protocol", "final_success"), strict=True):
                 for n, t in enumerate(t for t in ab_tasks if any(p[0] == t for p in pairs[key])):
                     d = [a[field] - b[field] for task, _, a, b in pairs[key] if task == t]
-                    d_ax.scatter([xs[t] + offset] * len(d), d, s=14, color=colour, alpha=0.7, zorder=3)
-                    lo, hi = xs[t] + offset - step / 2, xs[t] + offset + step / 2
-                    d_ax.hlines(_mean(d), lo, hi, color=colour, lw=2, label=label if n == 0 else None)
+                    at = ab_tasks.index(t) + centre
+                    # the seeds spread across the ablation's slot, so that equal differences stay countable
+                    spread = np.linspace(-0.3, 0.3, len(d)) * step if len(d) > 1 else np.zeros(1)
+                    d_ax.scatter(at + spread, d, s=14, color=colour, marker=marker, alpha=0.8, zorder=3)
+                    d_ax.hlines(
+                        _mean(d),
+                        at - step / 2,
+                        at + step / 2,
+                        color=colour,
+                        lw=2,
+                        label=label if n == 0 else None,
+                    )
         for d_ax, what in zip(diffs, ("DP3's protocol number", "final checkpoint"), strict=True):
             d_ax.axhline(0, color="black", lw=0.8)
             d_ax.set_xticks(range(len(ab_tasks)), ab_tasks, rotation=30, ha="right")
-            d_ax.set_ylabel(f"ablation - default, {what} (points)", fontsize=8)
+            d_ax.set_ylabel("ablation - default (percentage points)", fontsize=8)
             d_ax.set_title(
-                "CurveFlow's ablations, same task and seed: dots are seeds, bars their mean", fontsize=8
+                f"{what}: CurveFlow's ablations, same task and seed (dots: seeds; lines: mean)", fontsize=8
             )
         diffs[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
@@ -782,6 +795,12 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--eval-episodes must be >= {PROTOCOL_EPISODES} and --protocol-checkpoints >= 1")
     if args.steps is not None and args.steps < args.protocol_checkpoints:
         p.error(f"--steps must be >= --protocol-checkpoints ({args.protocol_checkpoints}), got {args.steps}")
+    if args.tag is not None and (
+        not args.tag or any(c in args.tag for c in "|+/") or args.tag != args.tag.strip()
+    ):
+        p.error(
+            f"--tag must be a non-empty name without '|', '+', '/' or surrounding spaces, got {args.tag!r}"
+        )
     tasks = [canonical_task(t) for t in args.tasks]
     seeds = list(range(EVAL_SEED, EVAL_SEED + args.eval_episodes))
     for task in tasks:

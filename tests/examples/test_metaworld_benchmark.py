@@ -229,8 +229,12 @@ def test_each_column_of_one_policy_gets_its_own_shade():
     assert len(set(looks)) == len(looks)
 
 
-def test_paired_ablations_are_drawn_as_differences_not_bars(tmp_path):
-    import matplotlib.image
+def test_paired_ablations_are_drawn_as_differences_not_bars(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PathCollection
+
+    def dots(ax):
+        return [list(c.get_offsets()[:, 1]) for c in ax.collections if isinstance(c, PathCollection)]
 
     runs = {
         "lever-pull|curveflow|gripper|seed0": _run("lever-pull", "curveflow", "gripper", 78.0, 90.0, seed=0),
@@ -238,28 +242,56 @@ def test_paired_ablations_are_drawn_as_differences_not_bars(tmp_path):
         "lever-pull|curveflow|gripper+cw0|seed1": _run(
             "lever-pull", "curveflow", "gripper+cw0", 80.0, 96.0, seed=1
         ),
-        # no default on its seed: a column of its own
+        # no default on its seed: a column, beside the differences of the same tag's paired run
+        "push|curveflow|gripper+cw0|seed5": _run("push", "curveflow", "gripper+cw0", 50.0, 50.0, seed=5),
+        # a tag with no default anywhere: a column only
         "push|curveflow|gripper+linear|seed5": _run(
-            "push", "curveflow", "gripper+linear", 50.0, 50.0, seed=5
+            "push", "curveflow", "gripper+linear", 40.0, 40.0, seed=5
         ),
         "push|diffusion|-+lr3e-4|seed0": _run("push", "diffusion", "-+lr3e-4", 36.0, 44.0, seed=0),
     }
     table = {"runs": runs}
-    tasks = ["lever-pull", "push"]
-    pairs = bench._ablation_pairs(table, tasks)
+    pairs = bench._ablation_pairs(table, ["lever-pull", "push"])
     assert list(pairs) == [("gripper", "cw0")]
     ((task, seed, ablation, default),) = pairs[("gripper", "cw0")]
     assert (task, seed, ablation["protocol"], default["protocol"]) == ("lever-pull", 1, 80.0, 84.0)
-    assert set(bench._columns(table, tasks)) == {
+    columns = bench._columns(table, pairs)
+    assert set(columns) == {
         ("curveflow", "gripper"),
+        ("curveflow", "gripper+cw0"),
         ("curveflow", "gripper+linear"),
         ("diffusion", "-+lr3e-4"),
     }
+    assert set(columns[("curveflow", "gripper+cw0")]) == {"push"}  # lever-pull's cw0 is drawn below only
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
     bench.plot(table, tmp_path / "with.png")
-    bench.plot({"runs": {k: r for k, r in runs.items() if "cw0" not in k}}, tmp_path / "without.png")
-    # the differences' panels below the bars make the figure taller
-    tall, short = (matplotlib.image.imread(tmp_path / f).shape[0] for f in ("with.png", "without.png"))
-    assert tall > 1.5 * short
+    top, protocol, final = figures[0].axes[:3]
+    labels = top.get_legend_handles_labels()[1]
+    assert "CurveFlow (gripper frame), cw0 (runs without a default on their seed)" in labels
+    assert "CurveFlow (gripper frame), linear" in labels
+    # the ablation minus its default: 80 - 84 on the protocol number, 96 - 94 on the final checkpoint
+    assert dots(protocol) == [[-4.0]] and dots(final) == [[2.0]]
+    assert final.get_legend_handles_labels()[1] == ["cw0 (gripper frame)"]
+    bench.plot({"runs": {k: r for k, r in runs.items() if "seed1" not in k}}, tmp_path / "without.png")
+    assert len(figures[1].axes) == 1  # no pairs: the bars alone
+
+
+def test_every_frame_has_its_own_colour_and_no_ablation_takes_one():
+    assert set(bench.FRAMES) == set(bench.FRAME_COLOURS)
+    assert (
+        bench.FRAME_COLOURS["gripper"] == bench.COLOURS["curveflow"]
+    )  # the default frame: CurveFlow's colour
+    used = [*bench.FRAME_COLOURS.values(), bench.COLOURS["DP3 (published)"], bench.COLOURS["diffusion"]]
+    used.append(bench.OTHER_COLOUR)
+    assert len(set(used)) == len(used) and not set(used) & set(bench.ABLATION_COLOURS)
+
+
+@pytest.mark.parametrize("tag", ["", "a+b", "a|b", "a/b", " x"])
+def test_tags_that_would_break_a_runs_key_are_refused(tag, capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["--tag", tag])
+    assert "--tag must be a non-empty name" in capsys.readouterr().err
 
 
 def test_mean_row_compares_each_column_with_dp3_on_the_tasks_it_ran(tmp_path):
