@@ -218,9 +218,8 @@ def test_each_column_of_one_policy_gets_its_own_shade():
         ("diffusion", "-+lr1e-3"): {"hammer": []},
         ("diffusion", "-+lr3e-4"): {"reach": [], "hammer": [], "push": []},
     }
-    groups[("curveflow", "gripper+lr3e-4")] = {
-        "reach": []
-    }  # a tag without a default shares its frame's colour
+    # a tag without a default shares its frame's colour
+    groups[("curveflow", "gripper+lr3e-4")] = {"reach": []}
     shades = bench._shades(groups)
     assert shades[("diffusion", "-+lr3e-4")] == 1.0  # the column on the most tasks keeps the full colour
     assert shades[("curveflow", "gripper")] == 1.0 and shades[("curveflow", "gripper+lr3e-4")] < 1.0
@@ -279,9 +278,8 @@ def test_paired_ablations_are_drawn_as_differences_not_bars(tmp_path, monkeypatc
 
 def test_every_frame_has_its_own_colour_and_no_ablation_takes_one():
     assert set(bench.FRAMES) == set(bench.FRAME_COLOURS)
-    assert (
-        bench.FRAME_COLOURS["gripper"] == bench.COLOURS["curveflow"]
-    )  # the default frame: CurveFlow's colour
+    # the default frame takes CurveFlow's colour
+    assert bench.FRAME_COLOURS["gripper"] == bench.COLOURS["curveflow"]
     used = [*bench.FRAME_COLOURS.values(), bench.COLOURS["DP3 (published)"], bench.COLOURS["diffusion"]]
     used.append(bench.OTHER_COLOUR)
     assert len(set(used)) == len(used) and not set(used) & set(bench.ABLATION_COLOURS)
