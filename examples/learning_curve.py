@@ -5,7 +5,7 @@
     uv run python examples/learning_curve.py --plot results/learning_curve.json --png results/learning_curve.png
 
 For each ``checkpoints/<step>/pretrained_model`` of the run (or, with ``--at-minutes 5,10,20``, the last one
-saved at or before each mark), ``lerobot-eval`` on ``--episodes`` seeds from
+saved at or before each mark; with ``--at-steps 1000,4000``, those steps), ``lerobot-eval`` on ``--episodes`` seeds from
 ``--seed`` (50 held-out seeds from 1000 by default), and the training minutes at that step, read from the
 run's log (``--log``, default ``<run>/../train.log``: the time from "Start offline training" to "Checkpoint
 policy after step N"; whole seconds). Results are appended to ``--out`` (one JSON list for all curves), with the success of doing
@@ -51,6 +51,32 @@ def minutes_at_steps(log: Path) -> dict[int, float]:
     return out
 
 
+def choose_checkpoints(
+    saved: list[int],
+    minutes: dict[int, float],
+    *,
+    at_minutes: list[float] | None = None,
+    at_steps: list[int] | None = None,
+) -> list[int]:
+    """The saved steps to evaluate: all of them, or per minute mark the last one saved at or before it, or
+    exactly the steps of ``at_steps`` (an error naming those the run did not save)."""
+    if at_minutes and at_steps:
+        raise ValueError("give --at-minutes or --at-steps, not both")
+    if at_steps:
+        missing = sorted(set(at_steps) - set(saved))
+        if missing:
+            raise ValueError(f"the run saved no checkpoint at steps {missing} (it saved {saved})")
+        return sorted(set(at_steps))
+    if not at_minutes:
+        return list(saved)
+    chosen: list[int] = []
+    for mark in at_minutes:
+        before = [s for s in saved if minutes.get(s, float("inf")) <= mark + 1e-9]
+        if before and before[-1] not in chosen:
+            chosen.append(before[-1])
+    return chosen
+
+
 def evaluate(checkpoint: Path, *, task: str, episodes: int, seed: int, out: Path, extra: list[str]) -> float:
     exe = Path(sys.executable).parent / "lerobot-eval"
     config = json.loads((checkpoint / "config.json").read_text())
@@ -80,15 +106,8 @@ def curve(args: argparse.Namespace) -> None:
     run = Path(args.run)
     log = Path(args.log) if args.log else run.parent / "train.log"
     minutes = minutes_at_steps(log)
-    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
-    if args.at_minutes:
-        # One checkpoint per requested minute mark: the last one saved at or before it.
-        chosen = []
-        for mark in args.at_minutes:
-            before = [s for s in steps if minutes.get(s, float("inf")) <= mark + 1e-9]
-            if before and before[-1] not in chosen:
-                chosen.append(before[-1])
-        steps = chosen
+    saved = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    steps = choose_checkpoints(saved, minutes, at_minutes=args.at_minutes, at_steps=args.at_steps)
     seeds = list(range(args.seed, args.seed + args.episodes))
     floor = 100.0 * zero_action_success(task=args.task, seeds=seeds, num_points=256)
     points = []
@@ -201,6 +220,12 @@ def main(argv: list[str] | None = None) -> None:
         type=lambda text: [float(x) for x in text.split(",")],
         default=None,
         help="evaluate only the last checkpoint at or before each of these training minutes, e.g. 5,10,20,40,60",
+    )
+    p.add_argument(
+        "--at-steps",
+        type=lambda text: [int(x) for x in text.split(",")],
+        default=None,
+        help="evaluate only these saved steps, e.g. 1000,2000,4000 (to compare runs at equal steps)",
     )
     p.add_argument(
         "--eval-dir",
