@@ -27,11 +27,17 @@ Policies (``--policies``):
   about gravity estimated from the points, at the tool);
 - ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
   never turned): the ablation of the paper's claim that the frame makes random-yaw tasks learnable;
+- ``cf_tool``: the same with ``--policy.canonical_network=state``: no frame network, the frame turned with
+  the tool's own yaw (from the state's rotation), the Kinova counterpart of the gripper frame that won on
+  Meta-World (there the end-effector -> finger-pad direction);
 - ``diffusion``: LeRobot's diffusion on the robot's state and the privileged object and target poses
   (more than the camera gives; LeRobot leaves ``observation.environment_state`` unnormalised: metres and
   raw yaw angles), with the changes to LeRobot's defaults of ``metaworld_benchmark.py``
   (``DIFFUSION_CHANGES``) and its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World
   sweep; LeRobot's default 1e-4).
+
+``--steps N`` trains every run of the command for N steps instead of the pilot-timed budget (no pilot): a
+comparison at equal steps with a run trained before, on a CPU that other jobs share.
 
 A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
 threads, flags, the YAML config's text) differ from the command's is an error, not a reuse; a trained run
@@ -77,11 +83,13 @@ CONFIG = "configs/kinova_gen3_twin.yaml"
 POLICIES = {
     "cf_vn": [f"--config_path={CONFIG}"],
     "cf_norot": [f"--config_path={CONFIG}", "--policy.use_canonical=false"],
+    "cf_tool": [f"--config_path={CONFIG}", "--policy.canonical_network=state"],
     "diffusion": list(DIFFUSION_FLAGS),
 }
 LABELS = {
     "cf_vn": "CurveFlow (VN frame)",
     "cf_norot": "CurveFlow, no rotation",
+    "cf_tool": "CurveFlow (the tool's yaw)",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 EVAL_SEED = 1000
@@ -154,7 +162,12 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
     return max(200, int(60.0 * minutes / step_s + 1e-6) // 100 * 100)  # 1e-6: 900 / 0.6 is 1499.99...
 
 
-TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "demos", "threads")  # what the training depends on
+# What the training depends on ("steps" only where --steps replaced the budget; .get: older runs lack it).
+TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads")
+
+
+def _train_settings(stored: dict) -> dict:
+    return {k: stored.get(k) for k in TRAIN_SETTINGS}
 
 
 def settings(args, *, policy: str, levels: list[float] | None) -> dict:
@@ -162,10 +175,11 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
     run with other evaluation settings, ``eval_settings``, is evaluated again)."""
     flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
     config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
+    steps = getattr(args, "steps", None)
     return {
         "flags": flags,
         "config_sha256": hashlib.sha256(Path(config).read_bytes()).hexdigest()[:16] if config else None,
-        "minutes": float(args.minutes),
+        **({"minutes": None, "steps": int(steps)} if steps else {"minutes": float(args.minutes)}),
         "demos": int(args.demos),
         "threads": int(args.threads),
         **eval_settings(args, levels=levels),
@@ -269,7 +283,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
     plan_path, done_path = run_dir / "plan.json", run_dir / "train_done.json"
     if done_path.exists():
         plan = json.loads(plan_path.read_text())
-        if {k: plan["settings"].get(k) for k in TRAIN_SETTINGS} != {k: wanted[k] for k in TRAIN_SETTINGS}:
+        if _train_settings(plan["settings"]) != _train_settings(wanted):
             raise SystemExit(
                 f"{run_dir} was trained with other settings ({plan['settings']}, this command: {wanted}); "
                 "delete it to train again"
@@ -281,21 +295,25 @@ def one_run(args, *, task: str, policy: str) -> dict:
                 shutil.rmtree(old)
             elif old.exists():
                 old.unlink()
-        pilot = run_dir / "pilot"
-        shutil.rmtree(pilot, ignore_errors=True)
-        cmd = train_command(flags=flags, data=data, out=pilot, steps=PILOT_STEPS, pilot=True)
-        _run(cmd, log=run_dir / "pilot.log", env=env)
-        shutil.rmtree(pilot, ignore_errors=True)
-        step_s = step_seconds((run_dir / "pilot.log").read_text())
-        steps = budget_steps(minutes=args.minutes, step_s=step_s)
+        if wanted.get("steps"):
+            step_s, steps = None, wanted["steps"]  # matched to another run's steps: no pilot, no budget
+            print(f"[{task} {name}] {steps} steps (--steps, no pilot)", flush=True)
+        else:
+            pilot = run_dir / "pilot"
+            shutil.rmtree(pilot, ignore_errors=True)
+            cmd = train_command(flags=flags, data=data, out=pilot, steps=PILOT_STEPS, pilot=True)
+            _run(cmd, log=run_dir / "pilot.log", env=env)
+            shutil.rmtree(pilot, ignore_errors=True)
+            step_s = step_seconds((run_dir / "pilot.log").read_text())
+            steps = budget_steps(minutes=args.minutes, step_s=step_s)
+            print(f"[{task} {name}] {step_s:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         plan = {
             "pilot_step_s": step_s,
             "steps": steps,
             "commit": _git_commit(),
-            "settings": {k: wanted[k] for k in TRAIN_SETTINGS},
+            "settings": {k: v for k, v in wanted.items() if k in TRAIN_SETTINGS},
         }
         plan_path.write_text(json.dumps(plan))
-        print(f"[{task} {name}] {step_s:.3f} s/step -> {steps} steps for {args.minutes} min", flush=True)
         cmd = train_command(flags=flags, data=data, out=run_dir / "train", steps=steps, pilot=False)
         trained = {"train_wall_s": _run(cmd, log=run_dir / "train.log", env=env)}
         done_path.write_text(json.dumps(trained))
@@ -340,7 +358,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         "policy": policy,
         "name": name,
         **{k: plan["settings"][k] for k in ("demos", "threads", "flags", "config_sha256")},
-        "minutes_budget": plan["settings"]["minutes"],
+        "minutes_budget": plan["settings"].get("minutes"),
         "steps": steps,
         "pilot_step_s": plan["pilot_step_s"],
         "train_wall_s": trained["train_wall_s"],
@@ -466,7 +484,12 @@ def write_markdown(table: dict, path: Path) -> None:
             f"- {r['task']}, {labels[r['name']]}: {r['commit']}, "
             f"{'evaluated at ' + ', '.join(evaluated) if evaluated else 'the evaluation commit not recorded'}, "
             f"{r['date']}, {r['machine']}, "
-            f"{r['pilot_step_s']:.3f} s/step, {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
+            + (
+                f"{r['pilot_step_s']:.3f} s/step"
+                if r.get("pilot_step_s") is not None
+                else f"no pilot ({r['steps']} steps given)"
+            )
+            + f", {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
             f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
@@ -491,7 +514,12 @@ def plot(table: dict, path: Path) -> None:
     bars = [(n, split) for n in names for split in SPLITS]
     width = 0.8 / len(bars)
     x = np.arange(len(tasks))
-    colours = {"cf_vn": "tab:blue", "cf_norot": "tab:cyan", "diffusion": "tab:orange"}
+    colours = {
+        "cf_vn": "tab:blue",
+        "cf_norot": "tab:cyan",
+        "cf_tool": "tab:purple",
+        "diffusion": "tab:orange",
+    }
     for i, (n, split) in enumerate(bars):
         # a run not made yet is a gap, not a 0% bar
         vals = [runs[(t, n)]["success"][split]["success"] if (t, n) in runs else np.nan for t in tasks]
@@ -533,6 +561,18 @@ def _levels(text: str) -> list[float] | None | str:
     return levels
 
 
+def _steps(text: str) -> int:
+    try:
+        steps = int(text)
+    except ValueError:
+        steps = 0
+    if steps < 2:
+        raise argparse.ArgumentTypeError(
+            f"at least 2 steps (checkpoints at half and at the end), got '{text}'"
+        )
+    return steps
+
+
 def _learning_rate(text: str) -> str:
     try:
         if float(text) > 0:
@@ -549,6 +589,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=TASK_NAMES)
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     p.add_argument("--minutes", type=float, default=15.0, help="training wall-clock budget per run")
+    p.add_argument(
+        "--steps",
+        type=_steps,
+        default=None,
+        help="train every run this many steps instead of the pilot-timed --minutes (equal steps with another run)",
+    )
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--episodes", type=int, default=20, help="evaluation layouts per object split")
     p.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each process")
@@ -581,7 +627,7 @@ def main(argv: list[str] | None = None) -> None:
                 )  # collected: in the table
                 wanted = settings(args, policy=policy, levels=run_levels(args, data=own))
                 have = stored.get("settings", {})
-                if any(have.get(k) != wanted[k] for k in TRAIN_SETTINGS):
+                if _train_settings(have) != _train_settings(wanted):
                     raise SystemExit(
                         f"[{key}] is in {args.results}.json with other training settings ({have}, this "
                         f"command: {wanted}): delete it there, or give another --results"

@@ -95,7 +95,9 @@ class CurveFlowConfig(PreTrainedConfig):
             is dominated by the arm and drifts 13-16 cm per episode).
         canonical_network / canonical_window / canonical_num_points: the frame network ("pointnet": per-point
             VN layers, cheap; "dgcnn": VN edge convolutions; "state": no network, the yaw of the direction
-            from the state's first to its second position slice, Fetch: gripper -> goal, so2 only), whether every frame of the window defines the
+            from the state's first to its second position slice, Fetch: gripper -> goal, or with one position
+            slice the yaw of the state's first rotation6d slice, Kinova: the tool's; so2 only), whether every
+            frame of the window defines the
             frame (default: the latest frame, steadier on Fetch: README), and how many points of each cloud
             it sees (every (N // k)-th by distance from the origin: an equivariant, order-free subsample;
             default None: all).

@@ -7,7 +7,9 @@ the gripper on Fetch and Kinova) or the centroid of the latest cloud (``"centroi
 comes from the canonicaliser on the latest frame or on every frame of the window (``canonical_window``),
 on ``canonical_num_points`` points of each cloud spread over all distances from the origin (every
 (N // k)-th point by distance: an equivariant, order-free choice), or, with ``canonical_network="state"``,
-from the horizontal direction between the latest state's first two position slices (no network).
+from the horizontal direction between the latest state's first two position slices, or, with one
+position slice, from the horizontal part of the latest state's first rotation6d slice's first column (the
+tool's own yaw; no network either way).
 With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion (of the chosen group) of the
 inputs, whatever the backbone does with the canonical coordinates: that is what canonicalisation buys.
 
@@ -48,8 +50,9 @@ TEMPORAL_NEEDS_TRANSFORMER = (
 # arm needs, whose actions do not move with the scene.
 CANONICAL_ORIGINS = ("state", "centroid", "base")
 # Where the frame's rotation comes from: an equivariant network on the cloud (canonical.py), or "state": the
-# yaw of the direction from the state's first to its second position slice (Fetch: gripper -> goal), with
-# no network (exact and equivariant; SO(2) only).
+# yaw of the direction from the state's first to its second position slice (Fetch: gripper -> goal;
+# Meta-World: end-effector -> finger pad) or, with one position slice, of the state's tool rotation (Kinova),
+# with no network (exact and equivariant; SO(2) only).
 FRAME_NETWORKS = (*CANONICAL_NETWORKS, "state")
 
 
@@ -159,13 +162,19 @@ class CurveFlowEncoder(nn.Module):
         if canonical_network not in FRAME_NETWORKS:
             raise ValueError(f"canonical_network must be one of {FRAME_NETWORKS}, got {canonical_network!r}")
         self._direction = None  # (from, to) position slices of a state-defined yaw
+        self._heading_rotation = None  # or the rotation6d slice whose first column gives it
+        rotations = [sl for sl in self.state_slices if sl.kind == "rotation6d"]
         if use_canonical and canonical_network == "state":
-            if canonical_group != "so2" or len(positions) < 2:
+            if canonical_group != "so2" or (len(positions) < 2 and not rotations):
                 raise ValueError(
-                    "canonical_network='state' needs canonical_group='so2' and two 'position:3' slices in "
-                    f"state_layout (got group {canonical_group!r}, layout {list(state_layout)})"
+                    "canonical_network='state' needs canonical_group='so2' and two 'position:3' slices or a "
+                    f"'rotation6d:6' slice in state_layout (got group {canonical_group!r}, layout "
+                    f"{list(state_layout)})"
                 )
-            self._direction = (positions[0], positions[1])
+            if len(positions) >= 2:
+                self._direction = (positions[0], positions[1])
+            else:
+                self._heading_rotation = rotations[0]
         self.canonicalizer = (
             Canonicalizer(
                 group=canonical_group,
@@ -174,7 +183,7 @@ class CurveFlowEncoder(nn.Module):
                 num_layers=canonical_layers,
                 k_neighbors=k_neighbors,
             )
-            if use_canonical and self._direction is None
+            if use_canonical and self._direction is None and self._heading_rotation is None
             else None
         )
         if encoder_type == "equivariant":
@@ -231,6 +240,12 @@ class CurveFlowEncoder(nn.Module):
             start, stop = self._direction
             heading = state[:, -1, stop.start : stop.stop] - state[:, -1, start.start : start.stop]
             return CanonicalFrame(rotation=yaw_frame(heading), origin=origin, scale=self.position_scale)
+        if self._heading_rotation is not None:
+            # The tool's own yaw: its x axis (first column) on the floor, its y axis where x is vertical.
+            sl = self._heading_rotation
+            rot6 = state[:, -1, sl.start : sl.stop]
+            rotation = yaw_frame(rot6[:, 0:3], rot6[:, 3:6])
+            return CanonicalFrame(rotation=rotation, origin=origin, scale=self.position_scale)
         if self.canonicalizer is None:
             return CanonicalFrame.translation(origin, scale=self.position_scale)
         k = n if self.canonical_num_points is None else min(n, self.canonical_num_points)

@@ -23,6 +23,7 @@ bench = _load()
 def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_path):
     assert bench.policy_flags("cf_vn", diffusion_lr="3e-4") == ["--config_path=configs/kinova_gen3_twin.yaml"]
     assert "--policy.use_canonical=false" in bench.policy_flags("cf_norot", diffusion_lr="3e-4")
+    assert "--policy.canonical_network=state" in bench.policy_flags("cf_tool", diffusion_lr="3e-4")
     flags = bench.policy_flags("diffusion", diffusion_lr="3e-4")
     assert (
         flags[: len(bench.DIFFUSION_FLAGS)] == bench.DIFFUSION_FLAGS
@@ -260,6 +261,50 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
     args.minutes = 5.0
     with pytest.raises(SystemExit, match="other settings"):
         bench.one_run(args, task="battery_slot", policy="cf_norot")
+
+
+def test_given_steps_replace_the_pilot_and_the_budget(tmp_path, monkeypatch):
+    """``--steps``: no pilot, the run trains exactly those steps, and they are part of its settings (a run
+    trained for a budget is not reused for them, nor the other way round)."""
+    calls = []
+
+    def fake_run(cmd, *, log, env=None):
+        calls.append(cmd)
+        flag = {c.split("=", 1)[0]: c.split("=", 1)[1] for c in cmd[1:] if "=" in c}
+        if cmd[0].endswith("lerobot-train"):
+            steps = int(flag["--steps"])
+            (Path(flag["--output_dir"]) / "checkpoints" / f"{steps:06d}" / "pretrained_model").mkdir(
+                parents=True
+            )
+        else:
+            out = Path(flag["--output_dir"])
+            out.mkdir(parents=True)
+            metrics = {"successes": [True, False], "max_rewards": [1.0, 0.0]}
+            (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+        log.write_text("done\n")
+        return 30.0
+
+    data = _demos(tmp_path / "data", [1.0, 0.0])
+    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "collect", lambda **kw: data)
+    args = _args(tmp_path)
+    args.steps = 1900
+    run = bench.one_run(args, task="tool_container", policy="cf_tool")
+    assert [c[0].rsplit("/", 1)[-1] for c in calls] == ["lerobot-train"] + ["lerobot-eval"] * 2
+    assert "--steps=1900" in calls[0] and "--save_freq=950" in calls[0]
+    assert "--policy.canonical_network=state" in calls[0]
+    assert run["steps"] == 1900 and run["pilot_step_s"] is None and run["minutes_budget"] is None
+    assert run["settings"]["steps"] == 1900
+    table = {"runs": {"tool_container|cf_tool": run}, "floors": {}}
+    bench.write_markdown(table, tmp_path / "k.md")
+    text = (tmp_path / "k.md").read_text()
+    assert "CurveFlow (the tool's yaw)" in text and "no pilot (1900 steps given)" in text
+    args.steps = None  # the same run for a budget: other settings
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(args, task="tool_container", policy="cf_tool")
+    for bad in ("1", "many", "-5"):
+        with pytest.raises(argparse.ArgumentTypeError, match="at least 2 steps"):
+            bench._steps(bad)
 
 
 def test_doing_nothing_solves_no_layout():

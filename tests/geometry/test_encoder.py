@@ -327,10 +327,48 @@ def test_state_direction_frame_is_exact_and_equivariant(encoder_type):
     torch.testing.assert_close(out_g.rotation, g @ out.rotation, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
+def test_tool_yaw_frame_with_one_position_is_exact_and_equivariant(encoder_type):
+    """canonical_network='state' on a state with one position (Kinova): x axis = the horizontal part of the
+    tool rotation's first column, its second column where the first is vertical; equivariant in float64."""
+    gen = torch.Generator().manual_seed(12)
+    enc = _enc(
+        KINOVA,
+        13,
+        canonical_group="so2",
+        canonical_network="state",
+        canonical_origin="state",
+        encoder_type=encoder_type,
+    )
+    assert enc.canonicalizer is None
+    pts, state = _inputs(3, 40, KINOVA, gen)
+    # Sample 2: the tool's x axis straight down, so its y axis gives the yaw.
+    state[2, -1, 3:6] = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    state[2, -1, 6:9] = torch.tensor([0.6, 0.8, 0.0], dtype=torch.float64)
+    out = enc(pts, state)
+    heading = state[:, -1, 3:6].clone()
+    heading[2] = state[2, -1, 6:9]
+    heading[:, 2] = 0
+    torch.testing.assert_close(out.rotation[..., 0], heading / heading.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(out.frame.origin, state[:, -1, 0:3])
+    g, t = random_yaw(3, generator=gen), torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    out_g = enc(*_move(pts, state, KINOVA, g, t))
+    assert (out_g.cond - out.cond).norm() / out.cond.norm() < 1e-12
+    torch.testing.assert_close(out_g.rotation, g @ out.rotation, rtol=0, atol=1e-12)
+    # The tool turned about the vertical by a: the frame turns by a, the points stay put.
+    turned = state.clone()
+    a = random_yaw(3, generator=gen)
+    rot = turned[:, -1, 3:9].reshape(3, 2, 3).transpose(1, 2)
+    turned[:, -1, 3:9] = (a @ rot).transpose(1, 2).reshape(3, 6)
+    torch.testing.assert_close(enc(pts, turned).rotation, a @ out.rotation, rtol=0, atol=1e-12)
+
+
 def test_state_direction_frame_needs_so2_and_two_positions():
     with pytest.raises(ValueError, match="canonical_network='state' needs"):
         _enc(FETCH, 8, canonical_group="se3", canonical_network="state")
     with pytest.raises(ValueError, match="canonical_network='state' needs"):
         _enc(["position:3", "scalar:5"], 8, canonical_group="so2", canonical_network="state")
+    with pytest.raises(ValueError, match="or a 'rotation6d:6' slice"):
+        _enc(KINOVA, 13, canonical_group="se3", canonical_network="state")
     with pytest.raises(ValueError, match="canonical_network must be one of"):
         _enc(FETCH, 8, canonical_network="mlp")
