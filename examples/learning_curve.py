@@ -95,7 +95,12 @@ def evaluate(checkpoint: Path, *, task: str, episodes: int, seed: int, out: Path
         *points,
         *extra,
     ]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # An evaluation already made by the same command (checkpoint, seeds, flags) is read, not run again, so a
+    # curve can be evaluated in parts while its run still trains.
+    made = out / "eval_command.json"
+    if not ((out / "eval_info.json").exists() and made.exists() and json.loads(made.read_text()) == cmd[1:]):
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        made.write_text(json.dumps(cmd[1:]))
     return float(json.loads((out / "eval_info.json").read_text())["overall"]["pc_success"])
 
 

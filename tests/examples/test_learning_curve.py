@@ -48,3 +48,24 @@ def test_minutes_from_the_training_log(tmp_path):
     log.write_text("nothing here\n")
     with pytest.raises(ValueError, match="Start offline training"):
         lc.minutes_at_steps(log)
+
+
+def test_an_evaluation_made_by_the_same_command_is_read_not_run_again(tmp_path, monkeypatch):
+    runs = []
+
+    def fake_run(cmd, **kw):
+        runs.append(cmd)
+        out = Path(next(c.split("=", 1)[1] for c in cmd if c.startswith("--output_dir=")))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "eval_info.json").write_text('{"overall": {"pc_success": 42.0}}')
+
+    monkeypatch.setattr(lc.subprocess, "run", fake_run)
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    (ck / "config.json").write_text("{}")
+    where = dict(task="push", episodes=50, seed=1000, out=tmp_path / "eval" / "001000")
+    assert lc.evaluate(ck, **where, extra=[]) == 42.0
+    assert lc.evaluate(ck, **where, extra=[]) == 42.0 and len(runs) == 1
+    assert lc.evaluate(ck, **where, extra=["--policy.n_action_steps=4"]) == 42.0 and len(runs) == 2
+    assert lc.evaluate(ck, **{**where, "episodes": 20}, extra=["--policy.n_action_steps=4"]) == 42.0
+    assert len(runs) == 3
