@@ -383,7 +383,13 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
             env=env,
             log=run_dir / "train.log",
         )
-        trained = {"steps": steps, "pilot_step_s": sec, "train_wall_s": wall, "settings": settings}
+        trained = {
+            "steps": steps,
+            "pilot_step_s": sec,
+            "train_wall_s": wall,
+            "settings": settings,
+            "commit": commit,
+        }
         done_marker.write_text(json.dumps(trained))
     steps = trained["steps"]
     every = steps // args.protocol_checkpoints
@@ -429,7 +435,10 @@ def one_run(args, *, task: str, policy: str, variant: str, frame: str, seed: int
         "final_episodes": evaluations[-1]["episodes"],
         "protocol": protocol_number([e["success_20"] for e in evaluations]),
         "zero_action": floor,
-        "commit": commit,
+        # the code the run trained with (a resumed run's own; None: trained before markers recorded it) and
+        # the code its evaluations started with
+        "commit": trained.get("commit"),
+        "eval_commit": commit,
         "date": datetime.now(UTC).strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
     }
@@ -620,7 +629,13 @@ def write_markdown(table: dict, path: Path) -> None:
                 else "steps set with --steps, no pilot"
             )
             + f"), {r['threads']} thread(s); 20-episode evaluations {evals}; final {r['final_success']:.0f}% "
-            f"on {r['final_episodes']}; commit {r['commit']}, {r['date']}, {r['machine']}"
+            f"on {r['final_episodes']}; commit {r['commit'] or 'not recorded'}"
+            + (
+                f" (evaluated at {r['eval_commit']})"
+                if r.get("eval_commit", r["commit"]) != r["commit"]
+                else ""
+            )
+            + f", {r['date']}, {r['machine']}"
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
                 if r.get("changes_to_defaults")

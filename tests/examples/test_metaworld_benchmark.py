@@ -188,6 +188,16 @@ def test_one_run_steps_checkpoints_and_tagged_folders(tmp_path, monkeypatch):
     calls.clear()  # the same --steps again: the finished training is reused, only evaluated
     bench.one_run(args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0)
     assert [c[0] for c in calls] == ["eval", "eval", "eval"]
+    # a resumed run keeps the commit it trained with; its evaluations' commit is recorded beside it
+    marker = tmp_path / "reach" / "curveflow_none_seed0" / "train_done.json"
+    done = json.loads(marker.read_text())
+    assert done["commit"] == bench._git_commit()
+    marker.write_text(json.dumps({**done, "commit": "0ld0000"}))
+    calls.clear()
+    again = bench.one_run(
+        args, task="reach", policy="curveflow", variant="none", frame="none", seed=0, floor=0.0
+    )
+    assert again["commit"] == "0ld0000" and again["eval_commit"] == bench._git_commit()
     # a --steps folder finished by an older version, which also recorded the unused --minutes, is reused
     marker = tmp_path / "reach" / "curveflow_none_seed0" / "train_done.json"
     done = json.loads(marker.read_text())
