@@ -22,7 +22,7 @@ Per task:
    ``envs/kinova.py``). Doing nothing (the arm held still for an episode's 15 s on the
    same layouts) is the floor.
 
-Policies (``--policies``):
+Policies (``--policies``; by default all but ``cf_tool``):
 - ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes; the VN frame network, a yaw
   about gravity estimated from the points, at the tool);
 - ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
@@ -86,6 +86,7 @@ POLICIES = {
     "cf_tool": [f"--config_path={CONFIG}", "--policy.canonical_network=state"],
     "diffusion": list(DIFFUSION_FLAGS),
 }
+DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool on request (--policies)
 LABELS = {
     "cf_vn": "CurveFlow (VN frame)",
     "cf_norot": "CurveFlow, no rotation",
@@ -587,7 +588,7 @@ def main(argv: list[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=TASK_NAMES)
-    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+    p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES), choices=list(POLICIES))
     p.add_argument("--minutes", type=float, default=15.0, help="training wall-clock budget per run")
     p.add_argument(
         "--steps",
