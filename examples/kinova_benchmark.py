@@ -28,7 +28,7 @@ Policies (``--policies``; by default all but ``cf_tool``):
 - ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
   never turned): the ablation of the paper's claim that the frame makes random-yaw tasks learnable;
 - ``cf_tool``: the same with ``--policy.canonical_network=state``: no frame network, the frame turned with
-  the tool's own yaw (from the state's rotation), the Kinova counterpart of the gripper frame that won on
+  the gripper's own yaw (from the state's rotation), the Kinova counterpart of the gripper frame that won on
   Meta-World (there the end-effector -> finger-pad direction);
 - ``diffusion``: LeRobot's diffusion on the robot's state and the privileged object and target poses
   (more than the camera gives; LeRobot leaves ``observation.environment_state`` unnormalised: metres and
@@ -90,7 +90,7 @@ DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool on request (--p
 LABELS = {
     "cf_vn": "CurveFlow (VN frame)",
     "cf_norot": "CurveFlow, no rotation",
-    "cf_tool": "CurveFlow (the tool's yaw)",
+    "cf_tool": "CurveFlow (the gripper's yaw)",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 EVAL_SEED = 1000

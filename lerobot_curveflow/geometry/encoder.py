@@ -9,7 +9,7 @@ on ``canonical_num_points`` points of each cloud spread over all distances from 
 (N // k)-th point by distance: an equivariant, order-free choice), or, with ``canonical_network="state"``,
 from the horizontal direction between the latest state's first two position slices, or, with one
 position slice, from the horizontal part of the latest state's first rotation6d slice's first column (the
-tool's own yaw; no network either way).
+gripper's own yaw; no network either way).
 With ``use_canonical`` every entry of ``cond`` is invariant under a rigid motion (of the chosen group) of the
 inputs, whatever the backbone does with the canonical coordinates: that is what canonicalisation buys.
 
@@ -241,7 +241,7 @@ class CurveFlowEncoder(nn.Module):
             heading = state[:, -1, stop.start : stop.stop] - state[:, -1, start.start : start.stop]
             return CanonicalFrame(rotation=yaw_frame(heading), origin=origin, scale=self.position_scale)
         if self._heading_rotation is not None:
-            # The tool's own yaw: its x axis (first column) on the floor, its y axis where x is vertical.
+            # The gripper's own yaw: its tool frame's x axis (first column) on the floor, its y axis where x is vertical.
             sl = self._heading_rotation
             rot6 = state[:, -1, sl.start : sl.stop]
             rotation = yaw_frame(rot6[:, 0:3], rot6[:, 3:6])

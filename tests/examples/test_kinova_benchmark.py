@@ -298,7 +298,7 @@ def test_given_steps_replace_the_pilot_and_the_budget(tmp_path, monkeypatch):
     table = {"runs": {"tool_container|cf_tool": run}, "floors": {}}
     bench.write_markdown(table, tmp_path / "k.md")
     text = (tmp_path / "k.md").read_text()
-    assert "CurveFlow (the tool's yaw)" in text and "no pilot (1900 steps given)" in text
+    assert "CurveFlow (the gripper's yaw)" in text and "no pilot (1900 steps given)" in text
     args.steps = None  # the same run for a budget: other settings
     with pytest.raises(SystemExit, match="other settings"):
         bench.one_run(args, task="tool_container", policy="cf_tool")
