@@ -97,10 +97,15 @@ def evaluate(checkpoint: Path, *, task: str, episodes: int, seed: int, out: Path
     ]
     # An evaluation already made by the same command (checkpoint, seeds, flags) is read, not run again, so a
     # curve can be evaluated in parts while its run still trains.
+    # The weights' size and time stamp are part of the key: a run trained again in the same folder is evaluated again.
+    weights = [
+        (w.name, w.stat().st_size, w.stat().st_mtime_ns) for w in sorted(checkpoint.glob("*.safetensors"))
+    ]
+    key = {"command": cmd[1:], "weights": [list(w) for w in weights]}
     made = out / "eval_command.json"
-    if not ((out / "eval_info.json").exists() and made.exists() and json.loads(made.read_text()) == cmd[1:]):
+    if not ((out / "eval_info.json").exists() and made.exists() and json.loads(made.read_text()) == key):
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        made.write_text(json.dumps(cmd[1:]))
+        made.write_text(json.dumps(key))
     return float(json.loads((out / "eval_info.json").read_text())["overall"]["pc_success"])
 
 

@@ -69,3 +69,8 @@ def test_an_evaluation_made_by_the_same_command_is_read_not_run_again(tmp_path, 
     assert lc.evaluate(ck, **where, extra=["--policy.n_action_steps=4"]) == 42.0 and len(runs) == 2
     assert lc.evaluate(ck, **{**where, "episodes": 20}, extra=["--policy.n_action_steps=4"]) == 42.0
     assert len(runs) == 3
+    (ck / "model.safetensors").write_bytes(b"retrained")  # the same folder trained again: evaluated again
+    assert lc.evaluate(ck, **{**where, "episodes": 20}, extra=["--policy.n_action_steps=4"]) == 42.0
+    assert len(runs) == 4
+    assert lc.evaluate(ck, **{**where, "episodes": 20}, extra=["--policy.n_action_steps=4"]) == 42.0
+    assert len(runs) == 4
