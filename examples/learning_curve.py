@@ -8,7 +8,8 @@ For each ``checkpoints/<step>/pretrained_model`` of the run (or, with ``--at-min
 saved at or before each mark; with ``--at-steps 1000,4000``, those steps), ``lerobot-eval`` on ``--episodes`` seeds from
 ``--seed`` (50 held-out seeds from 1000 by default), and the training minutes at that step, read from the
 run's log (``--log``, default ``<run>/../train.log``: the time from "Start offline training" to "Checkpoint
-policy after step N"; whole seconds). Results are appended to ``--out`` (one JSON list for all curves), with the success of doing
+policy after step N"; whole seconds; a resumed run: its logs in order, the minutes continued from the
+checkpoint it resumed from). Results are appended to ``--out`` (one JSON list for all curves), with the success of doing
 nothing on the same seeds. ``--plot`` draws every curve of such a file (one panel per task) as a PNG.
 """
 
@@ -34,20 +35,25 @@ STAMP = re.compile(
 )
 
 
-def minutes_at_steps(log: Path) -> dict[int, float]:
-    """Training minutes at each saved checkpoint's step, from lerobot-train's log."""
-    start, out = None, {}
-    for line in log.read_text(errors="replace").splitlines():
-        m = STAMP.search(line)
-        if not m:
-            continue
-        t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
-        if m.group(2).startswith("Start"):
-            start = t
-        elif start is not None:
-            out[int(m.group(3))] = (t - start).total_seconds() / 60.0
-    if start is None:
-        raise ValueError(f"{log}: no 'Start offline training' line (is it a lerobot-train log?)")
+def minutes_at_steps(*logs: Path) -> dict[int, float]:
+    """Training minutes at each saved checkpoint's step, from lerobot-train's log, or from the logs of a run
+    and its resumptions (``--resume=true``) in order: a resumed run goes on from its latest checkpoint, so
+    its minutes continue from that checkpoint's (the time between the stop and the resumption, and the
+    steps after the latest checkpoint that the stop lost, are not training time of any saved step)."""
+    out: dict[int, float] = {}
+    for log in logs:
+        start, offset = None, 0.0
+        for line in log.read_text(errors="replace").splitlines():
+            m = STAMP.search(line)
+            if not m:
+                continue
+            t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
+            if m.group(2).startswith("Start"):
+                start, offset = t, (out[max(out)] if out else 0.0)
+            elif start is not None:
+                out[int(m.group(3))] = offset + (t - start).total_seconds() / 60.0
+        if start is None:
+            raise ValueError(f"{log}: no 'Start offline training' line (is it a lerobot-train log?)")
     return out
 
 
@@ -114,8 +120,8 @@ def curve(args: argparse.Namespace) -> None:
     from main_job import zero_action_success
 
     run = Path(args.run)
-    log = Path(args.log) if args.log else run.parent / "train.log"
-    minutes = minutes_at_steps(log)
+    logs = [Path(x) for x in args.log] if args.log else [run.parent / "train.log"]
+    minutes = minutes_at_steps(*logs)
     saved = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
     steps = choose_checkpoints(saved, minutes, at_minutes=args.at_minutes, at_steps=args.at_steps)
     seeds = list(range(args.seed, args.seed + args.episodes))
@@ -219,7 +225,12 @@ def plot(path: Path, png: Path, title: str | None = None) -> None:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", help="a lerobot-train output_dir with checkpoints/")
-    p.add_argument("--log", default=None)
+    p.add_argument(
+        "--log",
+        nargs="+",
+        default=None,
+        help="the run's lerobot-train log, then those of its resumptions in order (default: <run>/../train.log)",
+    )
     p.add_argument("--label", default="CurveFlow")
     p.add_argument("--task", default="push")
     p.add_argument("--episodes", type=int, default=50)

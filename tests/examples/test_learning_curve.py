@@ -50,6 +50,22 @@ def test_minutes_from_the_training_log(tmp_path):
         lc.minutes_at_steps(log)
 
 
+def test_a_resumed_run_continues_from_its_latest_checkpoint_minutes(tmp_path):
+    first, resumed = tmp_path / "train.log", tmp_path / "train_resume.log"
+    first.write_text(
+        "INFO 2026-12-16 10:00:00 ot_train.py:1 Start offline training on a fixed dataset\n"
+        "INFO 2026-12-16 10:06:00 ot_train.py:2 Checkpoint policy after step 1000\n"
+        "INFO 2026-12-16 10:12:00 ot_train.py:2 Checkpoint policy after step 2000\n"
+        "INFO 2026-12-16 10:14:00 ot_train.py:3 step:2K smpl:70K loss:0.1\n"  # then stopped, lost
+    )
+    resumed.write_text(  # an hour later, from the 2000-step checkpoint
+        "INFO 2026-12-16 11:15:00 ot_train.py:1 Start offline training on a fixed dataset\n"
+        "INFO 2026-12-16 11:18:00 ot_train.py:2 Checkpoint policy after step 3000\n"
+    )
+    assert lc.minutes_at_steps(first, resumed) == {1000: 6.0, 2000: 12.0, 3000: 15.0}
+    assert lc.minutes_at_steps(resumed) == {3000: 3.0}  # alone, it does not know what came before
+
+
 def test_an_evaluation_made_by_the_same_command_is_read_not_run_again(tmp_path, monkeypatch):
     runs = []
 
