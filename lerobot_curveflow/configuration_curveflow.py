@@ -21,7 +21,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot_curveflow.constants import ACTION, OBS_POINTS, OBS_STATE
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS
 from lerobot_curveflow.flow.head import OBJECTIVES
-from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES
+from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES, INFERENCE_GRAPHS
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS
 from lerobot_curveflow.flow.schedule import SCHEDULES
 from lerobot_curveflow.flow.shortcut import MAX_LEVELS
@@ -157,6 +157,10 @@ class CurveFlowConfig(PreTrainedConfig):
             bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower
             at the main job's widths: results/README.md). FiLM terms are computed in float32 and rounded to
             bfloat16; the ODE state stays float32; training is unaffected.
+        inference_graph: "eager" or "frozen": on CPU the sampler's solver steps run a frozen TorchScript graph
+            of the U-Net with its convolutions as matrix products, traced at the first chunk of each batch
+            size (``flow/lowp.py``; the same numbers to float rounding, and fewer interpreter calls per step:
+            results/README.md, chunk latency); on other devices, and in training, the modules as they are.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
@@ -253,6 +257,7 @@ class CurveFlowConfig(PreTrainedConfig):
     mean_fraction: float = 0.25
     shortcut_levels: int = 7
     inference_dtype: str = "float32"  # "float32" | "bfloat16" (the sampler's U-Net steps; flow/lowp.py)
+    inference_graph: str = "eager"  # "eager" | "frozen" (the sampler's U-Net steps on CPU; flow/lowp.py)
     loss_power: float = 0.0
     time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -302,6 +307,7 @@ class CurveFlowConfig(PreTrainedConfig):
             "hold_action": HOLD_ACTIONS,
             "head_objective": OBJECTIVES,
             "inference_dtype": tuple(INFERENCE_DTYPES),
+            "inference_graph": INFERENCE_GRAPHS,
             "solver": tuple(EVALUATIONS_PER_STEP),
         }
         for name, allowed in choices.items():

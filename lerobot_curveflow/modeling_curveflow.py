@@ -111,6 +111,7 @@ def _head_from_config(config: CurveFlowConfig, *, action_dim: int, cond_dim: int
         loss_power=config.loss_power,
         shortcut_levels=config.shortcut_levels,
         inference_dtype=config.inference_dtype,
+        inference_graph=config.inference_graph,
         time_scale=config.time_scale,
         degree=config.schedule_degree,
         max_warp=config.schedule_max_warp,

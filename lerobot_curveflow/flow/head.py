@@ -14,7 +14,12 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regulariser
-from lerobot_curveflow.flow.lowp import INFERENCE_DTYPES, low_precision_copy
+from lerobot_curveflow.flow.lowp import (
+    INFERENCE_DTYPES,
+    INFERENCE_GRAPHS,
+    FrozenSolverStep,
+    low_precision_copy,
+)
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
 from lerobot_curveflow.flow.path import TIME_SAMPLINGS, interpolate, sample_time, target_velocity
 from lerobot_curveflow.flow.schedule import SCHEDULES, CurvedSchedule, make_schedule
@@ -59,6 +64,9 @@ class CurveFlowHead(nn.Module):
         inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
             U-Net (``lowp.py``; FiLM terms are computed in float32 and rounded, the ODE state stays float32).
             Training is unaffected.
+        inference_graph: "eager" or "frozen": on CPU the solver steps run a frozen TorchScript graph of the
+            U-Net's matrix-product copy, traced once per input shape (``lowp.FrozenSolverStep``); elsewhere,
+            and in training, the modules as they are.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -88,6 +96,7 @@ class CurveFlowHead(nn.Module):
         loss_power: float = 0.0,
         shortcut_levels: int = 7,
         inference_dtype: str = "float32",
+        inference_graph: str = "eager",
         **schedule_options,
     ):
         super().__init__()
@@ -115,7 +124,12 @@ class CurveFlowHead(nn.Module):
             raise ValueError(
                 f"unknown inference_dtype {inference_dtype!r}; expected one of {tuple(INFERENCE_DTYPES)}"
             )
+        if inference_graph not in INFERENCE_GRAPHS:
+            raise ValueError(
+                f"unknown inference_graph {inference_graph!r}; expected one of {INFERENCE_GRAPHS}"
+            )
         self.inference_dtype = inference_dtype
+        self.inference_graph = inference_graph
         self._lowp_cache: tuple[tuple, nn.Module] | None = None
         # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
         self.register_load_state_dict_post_hook(_drop_inference_copy)
@@ -263,9 +277,10 @@ class CurveFlowHead(nn.Module):
             flow, weighted = flow.mean(), weighted.mean()
         return weighted + curv, {"flow_loss": flow, "curvature_loss": curv}
 
-    # ---- the low-precision copy's lifetime ----------------------------------------------------------
+    # ---- the inference copy's lifetime ----------------------------------------------------------
     def clear_inference_cache(self) -> None:
-        """Drop the bfloat16 copy of the U-Net; the next ``sample`` rebuilds it from the current weights."""
+        """Drop the U-Net's inference copy (bfloat16 or frozen); the next ``sample`` rebuilds it from the current
+        weights."""
         self._lowp_cache = None
 
     def train(self, mode: bool = True) -> CurveFlowHead:
@@ -284,7 +299,8 @@ class CurveFlowHead(nn.Module):
     # ---- sampling -----------------------------------------------------------------------------------
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
         """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
-        own dtype ("float32": whatever the weights are, float64 after ``.double()``), or its bfloat16 copy.
+        own dtype ("float32": whatever the weights are, float64 after ``.double()``), its bfloat16 copy, or
+        (``inference_graph="frozen"`` on CPU) the frozen graphs of a matrix-product copy in that dtype.
 
         The copy is rebuilt when a weight or buffer changed: an in-place update (the EMA's ``lerp_``) bumps
         its version; ``load_state_dict``, a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop
@@ -292,15 +308,20 @@ class CurveFlowHead(nn.Module):
         ``torch.inference_mode`` (inference tensors have no version), does neither: call
         ``clear_inference_cache()`` after one.
         """
+        weight = next(self.unet.parameters())
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
-            return self.unet, next(self.unet.parameters()).dtype
+            dtype = weight.dtype  # float64 after .double()
+        frozen = self.inference_graph == "frozen" and weight.device.type == "cpu"
+        if dtype == weight.dtype and not frozen:
+            return self.unet, dtype
         key = tuple(
             (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
             for p in (*self.unet.parameters(), *self.unet.buffers())
-        )
+        ) + (frozen,)
         if self._lowp_cache is None or self._lowp_cache[0] != key:
-            self._lowp_cache = (key, low_precision_copy(self.unet, dtype))
+            net = low_precision_copy(self.unet, dtype)
+            self._lowp_cache = (key, FrozenSolverStep(net) if frozen else net)
         return self._lowp_cache[1], dtype
 
     @torch.no_grad()

@@ -1,4 +1,5 @@
-"""A bfloat16 copy of the U-Net for sampling on CPUs (``--policy.inference_dtype=bfloat16``).
+"""Inference copies of the U-Net for sampling on CPUs: bfloat16 (``--policy.inference_dtype=bfloat16``) and
+a frozen graph (``--policy.inference_graph=frozen``).
 
 At B = 1 the U-Net's solver step is bound by reading its weights (the full-size 256-512-1024 U-Net holds
 about 70 M parameters, ~0.27 GB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's
@@ -6,19 +7,31 @@ CPU bfloat16 convolution re-packs the weights on every call and measured no fast
 product over the unfolded windows (oneDNN's bfloat16 GEMM, AMX where the CPU has it) is. So the copy holds
 each convolution's weight once, reshaped for that product (``MatmulConv1d``, ``MatmulConvTranspose1d``),
 and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms are computed in float32
-and rounded to bfloat16, the ODE state stays in float32 (``CurveFlowHead.sample``). Numbers:
-results/README.md, chunk latency.
+and rounded to bfloat16, the ODE state stays in float32 (``CurveFlowHead.sample``).
+
+At the benchmarks' widths (U-Net 64-128-256) the solver step is bound by the interpreter instead: ~33
+convolutions, GroupNorms and Mish calls of a few microseconds' work each. ``FrozenSolverStep`` traces the
+matrix-product copy (in any dtype, float32 by default) once per input shape and freezes it
+(``torch.jit.freeze``: weights folded in as constants, one graph call per step). TorchScript is deprecated
+from torch 2.11 on; should tracing fail (a torch without it), the step logs a warning and runs the copy
+unfrozen. Numbers: results/README.md, chunk latency.
 """
 
 from __future__ import annotations
 
 import copy
+import logging
+import warnings
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+logger = logging.getLogger(__name__)
+
 INFERENCE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+# "eager": the solver step calls the modules; "frozen": a frozen graph of the matrix-product copy (CPU only)
+INFERENCE_GRAPHS = ("eager", "frozen")
 
 
 def _check_plain(conv: nn.Conv1d | nn.ConvTranspose1d) -> None:
@@ -106,3 +119,51 @@ def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
             elif isinstance(sub, nn.Conv1d):
                 setattr(parent, attr, MatmulConv1d(sub, dtype=dtype))
     return out.to(dtype)
+
+
+class _Step(nn.Module):
+    def __init__(self, unet: nn.Module):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, x: Tensor, film: list[Tensor]) -> Tensor:
+        return self.unet.forward_with_film(x, film)
+
+
+class FrozenSolverStep(nn.Module):
+    """``forward_with_film`` of a U-Net copy as frozen TorchScript graphs, one traced per input shape.
+
+    ``unet`` is the copy to trace (``low_precision_copy``: plain matrix products trace and freeze into a
+    short graph); it is neither copied nor changed. A graph holds the weights as they were when it was
+    traced: the owner drops this object when they change (``CurveFlowHead._solver_network``).
+    x (B, H, A), film [block] (B, 2 C_i) -> (B, H, A).
+    """
+
+    def __init__(self, unet: nn.Module):
+        super().__init__()
+        self.unet = unet
+        self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def forward_with_film(self, x: Tensor, film: list[Tensor]) -> Tensor:
+        key = (tuple(x.shape), x.dtype, x.device, tuple(tuple(f.shape) for f in film))
+        graph = self._graphs.get(key)
+        if graph is None:
+            self.unet.check_horizon(x.shape[1])  # checked here: inside the trace it would be a constant
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    # the horizon check inside forward_with_film reads a traced size (checked above);
+                    # torch 2.11 marks TorchScript deprecated (see the module docstring)
+                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    traced = torch.jit.trace(_Step(self.unet).eval(), (x, list(film)), check_trace=False)
+                    graph = torch.jit.freeze(traced)
+            except Exception as err:  # e.g. a torch without TorchScript: the copy, unfrozen
+                logger.warning(
+                    "curveflow: could not freeze the U-Net's solver step (%s: %s); sampling with the "
+                    "unfrozen copy (the same numbers, slower)",
+                    type(err).__name__,
+                    err,
+                )
+                graph = self.unet.forward_with_film
+            self._graphs[key] = graph
+        return graph(x, list(film))

@@ -1,4 +1,5 @@
-"""The bfloat16 sampling copy of the U-Net: convolutions as matrix products, the cache, the head option."""
+"""The U-Net's sampling copies (bfloat16; a frozen graph): convolutions as matrix products, the cache, the
+head options."""
 
 import copy
 import pickle
@@ -8,7 +9,12 @@ import torch
 from torch import nn
 
 from lerobot_curveflow.flow.head import CurveFlowHead
-from lerobot_curveflow.flow.lowp import MatmulConv1d, MatmulConvTranspose1d, low_precision_copy
+from lerobot_curveflow.flow.lowp import (
+    FrozenSolverStep,
+    MatmulConv1d,
+    MatmulConvTranspose1d,
+    low_precision_copy,
+)
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
 
 SMALL = dict(
@@ -160,3 +166,92 @@ def test_a_module_with_a_replaced_method_is_refused_by_name():
     unet.forward_with_film = lambda z, film: z  # as torch.compile(unet.forward_with_film) would be bound
     with pytest.raises(ValueError, match="forward_with_film"):
         low_precision_copy(unet, torch.bfloat16)
+
+
+@pytest.mark.parametrize("objective", ["velocity", "shortcut"])
+def test_frozen_sampling_is_eager_sampling_in_float64_at_every_batch_size(objective):
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, objective=objective, inference_graph="frozen").double()
+    torch.manual_seed(0)
+    ref = CurveFlowHead(**SMALL, objective=objective).double()
+    for batch in (4, 1, 4):
+        c, noise = torch.randn(batch, 5, dtype=torch.float64), torch.randn(batch, 8, 3, dtype=torch.float64)
+        for steps in (1, 3):
+            out = head.sample(c, num_steps=steps, noise=noise)
+            assert out.dtype == torch.float64
+            torch.testing.assert_close(
+                out, ref.sample(c, num_steps=steps, noise=noise), rtol=1e-10, atol=1e-10
+            )
+    step = head._solver_network()[0]
+    assert isinstance(step, FrozenSolverStep)
+    assert len(step._graphs) == 2  # one graph per batch size, reused
+    assert head.state_dict().keys() == ref.state_dict().keys()  # nothing of the graphs is saved
+
+
+def test_frozen_sampling_follows_in_place_updates_and_loads_and_is_never_pickled():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_graph="frozen")
+    torch.manual_seed(0)
+    ref = CurveFlowHead(**SMALL)
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    torch.testing.assert_close(
+        head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
+    )
+    built = head._solver_network()[0]
+    with torch.no_grad():  # as the EMA's lerp_: the graphs hold the old weights as constants
+        for p, q in zip(head.unet.parameters(), ref.unet.parameters(), strict=True):
+            p.mul_(0.5)
+            q.mul_(0.5)
+    assert head._solver_network()[0] is not built
+    torch.testing.assert_close(
+        head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
+    )
+    torch.manual_seed(3)
+    other = CurveFlowHead(**SMALL)
+    with torch.inference_mode():  # load_state_dict under inference_mode bumps no version: the hook drops it
+        head.sample(c, num_steps=2, noise=noise)
+        head.load_state_dict(other.state_dict())
+        torch.testing.assert_close(
+            head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
+        )
+    assert pickle.loads(pickle.dumps(head))._lowp_cache is None
+
+
+def test_frozen_bfloat16_sampling_is_the_bfloat16_copy():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_dtype="bfloat16", inference_graph="frozen")
+    torch.manual_seed(0)
+    ref = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    out = head.sample(c, num_steps=2, noise=noise)
+    assert out.dtype == torch.float32 and isinstance(head._solver_network()[0], FrozenSolverStep)
+    torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise), rtol=1e-2, atol=1e-2)
+
+
+def test_a_frozen_step_checks_the_horizon_and_an_unknown_inference_graph_raises():
+    unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4,
+                             time_embed_dim=16)  # fmt: skip
+    step = FrozenSolverStep(low_precision_copy(unet, torch.float32))
+    film = unet.film(torch.tensor([0.5]), torch.randn(1, 5))
+    with pytest.raises(ValueError, match="horizon 5"):
+        step.forward_with_film(torch.randn(1, 5, 3), film)
+    assert not step._graphs
+    with pytest.raises(ValueError, match="inference_graph"):
+        CurveFlowHead(**SMALL, inference_graph="compiled")
+
+
+def test_a_step_that_cannot_be_frozen_warns_and_samples_unfrozen(monkeypatch, caplog):
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_graph="frozen")
+    torch.manual_seed(0)
+    ref = CurveFlowHead(**SMALL)
+
+    def no_torchscript(*args, **kwargs):
+        raise RuntimeError("TorchScript is not available")
+
+    monkeypatch.setattr(torch.jit, "trace", no_torchscript)
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    with caplog.at_level("WARNING", logger="lerobot_curveflow.flow.lowp"):
+        out = head.sample(c, num_steps=2, noise=noise)
+    assert "could not freeze" in caplog.text and "TorchScript is not available" in caplog.text
+    torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise))
