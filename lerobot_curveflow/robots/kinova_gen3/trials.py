@@ -100,6 +100,7 @@ def run_trials(
     settle_periods: int = 10,
     device: str = "cpu",
     num_inference_steps: int | None = None,
+    inference_graph: str | None = None,
     gripper_levels: list[float] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -125,6 +126,8 @@ def run_trials(
     if num_inference_steps is not None:  # the sampler's steps (None: the checkpoint's), as --policy.* would
         config.num_inference_steps = int(num_inference_steps)
         config.inference_time_grid = None
+    if inference_graph is not None:  # "eager" | "frozen" (None: the checkpoint's)
+        config.inference_graph = inference_graph
     policy = CurveFlowPolicy.from_pretrained(str(policy_path), config=config)
     policy.to(device).eval()
     pre, post = make_pre_post_processors(
@@ -175,6 +178,16 @@ def run_trials(
     results, overruns, steps_total = [], 0, 0
     robot.connect()
     try:
+        if policy.config.inference_graph == "frozen":
+            # the first chunk traces the solver step's graph (0.4-0.9 s at the twin's and the default sizes,
+            # results/README.md): done here, on the first layout, so that no trial's clock holds it
+            robot.reset_twin(seed=seed)
+            engine.reset()
+            policy.reset()
+            engine.get_action(build_dataset_frame(features, robot.get_observation(), prefix=OBS_STR))
+            chunk_times.clear()
+            times["preprocess"].clear()
+            times["postprocess"].clear()
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
             s = seed + i
             start, steps, success, error = time.perf_counter(), 0, False, None
@@ -241,6 +254,7 @@ def run_trials(
         "steps_over_period": overruns,
         "steps": steps_total,
         "num_inference_steps": policy.config.num_inference_steps,
+        "inference_graph": policy.config.inference_graph,
         "gripper_levels": config.gripper_levels,
     }
 
@@ -250,7 +264,8 @@ def format_report(report: dict[str, Any]) -> str:
         f"{report['task']} ({report['task_split']} objects): "
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
-        f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, gripper levels {report['gripper_levels']})",
+        f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, "
+        f"{report.get('inference_graph', 'eager')} solver step, gripper levels {report['gripper_levels']})",
         f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
         "| stage | median ms | p95 ms | max ms | n |",
         "|---|---|---|---|---|",
@@ -279,6 +294,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--num-inference-steps", type=int, help="the sampler's steps (default: the checkpoint's)")
     p.add_argument(
+        "--inference-graph",
+        choices=["eager", "frozen"],
+        help="the sampler's solver step (--policy.inference_graph; default: the checkpoint's)",
+    )
+    p.add_argument(
         "--gripper-levels",
         type=float,
         nargs="+",
@@ -298,6 +318,7 @@ def main(argv: list[str] | None = None) -> None:
         task_split=a.split,
         device=a.device,
         num_inference_steps=a.num_inference_steps,
+        inference_graph=a.inference_graph,
         gripper_levels=a.gripper_levels,
     )
     print(format_report(report))

@@ -43,9 +43,15 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
         realtime=False,
         max_seconds=0.2,
         num_inference_steps=1,
+        inference_graph="frozen",
         progress=False,
     )
     assert one["num_inference_steps"] == 1 and "NFE 1" in format_report(one)
+    assert report["inference_graph"] == "eager" and one["inference_graph"] == "frozen"
+    assert "frozen solver step" in format_report(one)
+    # the frozen graph is traced before the first trial, outside every trial's clock and stage times
+    assert one["latency_ms"]["step"]["n"] == one["latency_ms"]["preprocess"]["n"] == 4
+    assert one["latency_ms"]["chunk"]["n"] == 1
 
 
 def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
