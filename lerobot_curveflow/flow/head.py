@@ -37,6 +37,14 @@ def _drop_inference_copy(head: CurveFlowHead, _incompatible_keys) -> None:
     head.clear_inference_cache()
 
 
+def _weights_key(tensors: tuple[Tensor, ...], *options) -> tuple:
+    """What an inference copy of these tensors depends on: each one's storage, device, dtype and version."""
+    return (
+        tuple((p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version) for p in tensors)
+        + options
+    )
+
+
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
     """Draw on the generator's device (so a CPU generator reproduces the same numbers anywhere)."""
     return generator.device if generator is not None else device
@@ -130,7 +138,7 @@ class CurveFlowHead(nn.Module):
             )
         self.inference_dtype = inference_dtype
         self.inference_graph = inference_graph
-        self._lowp_cache: tuple[tuple, nn.Module] | None = None
+        self._lowp_cache: tuple[tuple, nn.Module, tuple[Tensor, ...]] | None = None
         # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
         self.register_load_state_dict_post_hook(_drop_inference_copy)
         self.objective = objective
@@ -304,9 +312,9 @@ class CurveFlowHead(nn.Module):
 
         The copy is rebuilt when a weight or buffer changed: an in-place update (the EMA's ``lerp_``) bumps
         its version; ``load_state_dict``, a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop
-        the copy. A write through ``p.data``, or an in-place update of weights made under
-        ``torch.inference_mode`` (inference tensors have no version), does neither: call
-        ``clear_inference_cache()`` after one.
+        the copy. A write through ``p.data``, an in-place update of weights made under
+        ``torch.inference_mode`` (inference tensors have no version), or a weight replaced by a new tensor
+        (``module.weight = nn.Parameter(...)``) does neither: call ``clear_inference_cache()`` after one.
         """
         weight = next(self.unet.parameters())
         dtype = INFERENCE_DTYPES[self.inference_dtype]
@@ -315,13 +323,17 @@ class CurveFlowHead(nn.Module):
         frozen = self.inference_graph == "frozen" and weight.device.type == "cpu"
         if dtype == weight.dtype and not frozen:
             return self.unet, dtype
-        key = tuple(
-            (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version)
-            for p in (*self.unet.parameters(), *self.unet.buffers())
-        ) + (frozen,)
-        if self._lowp_cache is None or self._lowp_cache[0] != key:
+        # the tensors the copy was made from are listed once per copy: walking the module tree on every
+        # chunk cost ~0.5 ms at the benchmarks' widths (0.08 ms with the list)
+        cached = self._lowp_cache
+        if cached is None or cached[0] != _weights_key(cached[2], frozen, dtype):
+            tensors = (*self.unet.parameters(), *self.unet.buffers())
             net = low_precision_copy(self.unet, dtype)
-            self._lowp_cache = (key, FrozenSolverStep(net) if frozen else net)
+            self._lowp_cache = (
+                _weights_key(tensors, frozen, dtype),
+                FrozenSolverStep(net) if frozen else net,
+                tensors,
+            )
         return self._lowp_cache[1], dtype
 
     @torch.no_grad()
