@@ -7,11 +7,11 @@ MeanFlow head; "shortcut", the same network as MeanFlow's trained by self-consis
 10: the median time of preprocessor -> select_action right after reset (so a whole chunk is sampled) ->
 postprocessor, measured side by side in one run, under ``torch.inference_mode`` and ``torch.no_grad``, with
 ``--policy.inference_dtype=bfloat16`` (the solver steps on a bfloat16 copy of the U-Net, ``flow/lowp.py``;
-the copy is built in the warm-up call), with ``--policy.inference_graph=frozen`` (float32: the solver steps
-run a frozen TorchScript graph of the U-Net's matrix-product copy, traced in the warm-up call) and, with
-``--compile``, with the encoder and the U-Net's solver step
-under ``torch.compile`` (float32, inference_mode; compilation happens in the warm-up call), with the ratio to
-the velocity head at NFE 10 and of bfloat16 to float32. Untrained weights (latency does not depend on them).
+the copy is built in the warm-up call), with ``--policy.inference_graph=traced`` (float32: the solver steps
+run a TorchScript graph of the U-Net's matrix-product copy, traced in the warm-up call) and, with
+``--compile``, with the encoder and the U-Net's solver step under ``torch.compile`` (float32,
+inference_mode; compilation happens in the warm-up call), with the ratio to the velocity head at NFE 10, of
+bfloat16 to float32 and of traced to eager. Untrained weights (latency does not depend on them).
 
 Run: ``uv run python benchmarks/bench_latency.py [--threads 2 --repeats 20 --compile]``.
 """
@@ -129,9 +129,9 @@ def main(argv: list[str] | None = None) -> None:
                 with torch.inference_mode():
                     times["bfloat16"] = median_ms(chunk, args.repeats)
                 head.inference_dtype = "float32"
-                head.inference_graph = "frozen"  # traced and frozen in the warm-up call
+                head.inference_graph = "traced"  # traced in the warm-up call
                 with torch.inference_mode():
-                    times["frozen"] = median_ms(chunk, args.repeats)
+                    times["traced"] = median_ms(chunk, args.repeats)
                 head.inference_graph = "eager"
                 if args.compile:
                     compiled(policy)
@@ -143,15 +143,15 @@ def main(argv: list[str] | None = None) -> None:
         extra = " compiled ms | compiled / inference_mode |" if args.compile else ""
         print(
             "| head | NFE | inference_mode ms | no_grad ms | ratio | bfloat16 ms | bfloat16 / float32 "
-            "| frozen ms | frozen / eager |" + extra
+            "| traced ms | traced / eager |" + extra
         )
         print("|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
         for objective, nfe, t in rows:
             line = (
                 f"| {objective} | {nfe} | {t['inference_mode']:.1f} | {t['no_grad']:.1f} | "
                 f"{t['inference_mode'] / base:.2f} | {t['bfloat16']:.1f} | "
-                f"{t['bfloat16'] / t['inference_mode']:.2f} | {t['frozen']:.1f} | "
-                f"{t['frozen'] / t['inference_mode']:.2f} |"
+                f"{t['bfloat16'] / t['inference_mode']:.2f} | {t['traced']:.1f} | "
+                f"{t['traced'] / t['inference_mode']:.2f} |"
             )
             if args.compile:
                 line += f" {t['compiled']:.1f} | {t['compiled'] / t['inference_mode']:.2f} |"

@@ -157,10 +157,11 @@ class CurveFlowConfig(PreTrainedConfig):
             bfloat16 GEMMs it cut the full-size chunk 1.5-1.9x in most cells measured, and is mostly slower
             at the main job's widths: results/README.md). FiLM terms are computed in float32 and rounded to
             bfloat16; the ODE state stays float32; training is unaffected.
-        inference_graph: "eager" or "frozen": on CPU the sampler's solver steps run a frozen TorchScript graph
-            of the U-Net with its convolutions as matrix products, traced at the first chunk of each batch
-            size (``flow/lowp.py``; the same numbers to float rounding, and fewer interpreter calls per step:
-            results/README.md, chunk latency); on other devices, and in training, the modules as they are.
+        inference_graph: "eager" (default) or "traced": on CPU the sampler's solver steps run a TorchScript
+            graph of a copy of the U-Net with its convolutions as matrix products, traced at the first chunk
+            of each batch size (``flow/lowp.py``; the same numbers to float rounding in fewer interpreter
+            calls: results/README.md, chunk latency; the copy is a second set of the U-Net's weights); on
+            other devices, and in training mode, the modules as they are.
         down_dims / kernel_size / n_groups / time_embed_dim: the conditional 1-D U-Net of the head
             (``flow/unet.py``; horizon must be a multiple of 2 ** (len(down_dims) - 1)).
         scalar_norm_eps: smallest half-range of a scalar slice's min-max map (a scalar that barely moves
@@ -257,7 +258,7 @@ class CurveFlowConfig(PreTrainedConfig):
     mean_fraction: float = 0.25
     shortcut_levels: int = 7
     inference_dtype: str = "float32"  # "float32" | "bfloat16" (the sampler's U-Net steps; flow/lowp.py)
-    inference_graph: str = "eager"  # "eager" | "frozen" (the sampler's U-Net steps on CPU; flow/lowp.py)
+    inference_graph: str = "eager"  # "eager" | "traced" (the sampler's U-Net steps on CPU; flow/lowp.py)
     loss_power: float = 0.0
     time_scale: float = 100.0
     down_dims: tuple[int, ...] = (256, 512, 1024)

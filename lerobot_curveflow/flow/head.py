@@ -17,7 +17,7 @@ from lerobot_curveflow.flow.curvature import CURVATURE_METHODS, curvature_regula
 from lerobot_curveflow.flow.lowp import (
     INFERENCE_DTYPES,
     INFERENCE_GRAPHS,
-    FrozenSolverStep,
+    TracedSolverStep,
     low_precision_copy,
 )
 from lerobot_curveflow.flow.meanflow import adaptive_weighted, mean_velocity_target, sample_interval
@@ -37,12 +37,19 @@ def _drop_inference_copy(head: CurveFlowHead, _incompatible_keys) -> None:
     head.clear_inference_cache()
 
 
-def _weights_key(tensors: tuple[Tensor, ...], *options) -> tuple:
-    """What an inference copy of these tensors depends on: each one's storage, device, dtype and version."""
-    return (
-        tuple((p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version) for p in tensors)
-        + options
+def _count_load(unet: nn.Module, _incompatible_keys) -> None:
+    """A load_state_dict post hook of the U-Net: loads into it directly (under ``torch.inference_mode``, or
+    with ``assign=True``) change no version the key below sees."""
+    unet._state_loads = getattr(unet, "_state_loads", 0) + 1
+
+
+def _weights_key(tensors: tuple[Tensor, ...], unet: nn.Module, options: tuple) -> tuple:
+    """What an inference copy of ``tensors`` (the U-Net's, listed when it was made) depends on: each one's
+    storage, device, dtype and version, the U-Net's loads and the copy's options."""
+    versions = tuple(
+        (p.data_ptr(), p.device, p.dtype, -1 if p.is_inference() else p._version) for p in tensors
     )
+    return (*versions, getattr(unet, "_state_loads", 0), options)
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device) -> torch.device:
@@ -72,9 +79,9 @@ class CurveFlowHead(nn.Module):
         inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
             U-Net (``lowp.py``; FiLM terms are computed in float32 and rounded, the ODE state stays float32).
             Training is unaffected.
-        inference_graph: "eager" or "frozen": on CPU the solver steps run a frozen TorchScript graph of the
-            U-Net's matrix-product copy, traced once per input shape (``lowp.FrozenSolverStep``); elsewhere,
-            and in training, the modules as they are.
+        inference_graph: "eager" or "traced": in eval mode on CPU the solver steps run a TorchScript graph of
+            the U-Net's matrix-product copy, traced once per input shape (``lowp.TracedSolverStep``);
+            elsewhere, and in training mode, the modules as they are.
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -138,7 +145,7 @@ class CurveFlowHead(nn.Module):
             )
         self.inference_dtype = inference_dtype
         self.inference_graph = inference_graph
-        self._lowp_cache: tuple[tuple, nn.Module, tuple[Tensor, ...]] | None = None
+        self._lowp_cache: tuple[tuple, nn.Module, tuple[Tensor, ...]] | None = None  # key, copy, tensors
         # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
         self.register_load_state_dict_post_hook(_drop_inference_copy)
         self.objective = objective
@@ -177,6 +184,7 @@ class CurveFlowHead(nn.Module):
             interval_input=objective in JUMP_OBJECTIVES,
         )
         self.unet.check_horizon(horizon)
+        self.unet.register_load_state_dict_post_hook(_count_load)
 
     # ---- checks (shapes only: values are checked once where data enters, ``validation.py``) -----------
     def _check_cond(self, cond: Tensor) -> None:
@@ -287,8 +295,8 @@ class CurveFlowHead(nn.Module):
 
     # ---- the inference copy's lifetime ----------------------------------------------------------
     def clear_inference_cache(self) -> None:
-        """Drop the U-Net's inference copy (bfloat16 or frozen); the next ``sample`` rebuilds it from the current
-        weights."""
+        """Drop the U-Net's inference copy (bfloat16 or traced); the next ``sample`` rebuilds it from the
+        current weights."""
         self._lowp_cache = None
 
     def train(self, mode: bool = True) -> CurveFlowHead:
@@ -308,11 +316,11 @@ class CurveFlowHead(nn.Module):
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
         """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
         own dtype ("float32": whatever the weights are, float64 after ``.double()``), its bfloat16 copy, or
-        (``inference_graph="frozen"`` on CPU) the frozen graphs of a matrix-product copy in that dtype.
+        (``inference_graph="traced"``, eval mode, CPU) the traced graphs of a matrix-product copy in that dtype.
 
-        The copy is rebuilt when a weight or buffer changed: an in-place update (the EMA's ``lerp_``) bumps
-        its version; ``load_state_dict``, a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop
-        the copy. A write through ``p.data``, an in-place update of weights made under
+        The copy is rebuilt (a traced one refreshed in place) when a weight or buffer changed: an in-place
+        update (the EMA's ``lerp_``) bumps its version, ``load_state_dict`` (the head's or the U-Net's) is
+        counted; a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write through ``p.data``, an in-place update of weights made under
         ``torch.inference_mode`` (inference tensors have no version), or a weight replaced by a new tensor
         (``module.weight = nn.Parameter(...)``) does neither: call ``clear_inference_cache()`` after one.
         """
@@ -320,20 +328,25 @@ class CurveFlowHead(nn.Module):
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
             dtype = weight.dtype  # float64 after .double()
-        frozen = self.inference_graph == "frozen" and weight.device.type == "cpu"
-        if dtype == weight.dtype and not frozen:
+        traced = self.inference_graph == "traced" and weight.device.type == "cpu" and not self.training
+        if dtype == weight.dtype and not traced:
+            self._lowp_cache = None
             return self.unet, dtype
+        options = (traced, dtype)
         # the tensors the copy was made from are listed once per copy: walking the module tree on every
         # chunk cost ~0.5 ms at the benchmarks' widths (0.08 ms with the list)
         cached = self._lowp_cache
-        if cached is None or cached[0] != _weights_key(cached[2], frozen, dtype):
+        if cached is None or cached[0] != _weights_key(cached[2], self.unet, options):
             tensors = (*self.unet.parameters(), *self.unet.buffers())
             net = low_precision_copy(self.unet, dtype)
-            self._lowp_cache = (
-                _weights_key(tensors, frozen, dtype),
-                FrozenSolverStep(net) if frozen else net,
-                tensors,
-            )
+            if traced:
+                step = cached[1] if cached is not None and cached[0][-1] == options else None
+                if isinstance(step, TracedSolverStep):
+                    step.refresh(net)  # the new weights into the graphs' tensors: nothing is traced again
+                    net = step
+                else:
+                    net = TracedSolverStep(net)
+            self._lowp_cache = (_weights_key(tensors, self.unet, options), net, tensors)
         return self._lowp_cache[1], dtype
 
     @torch.no_grad()

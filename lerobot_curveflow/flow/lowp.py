@@ -1,5 +1,5 @@
 """Inference copies of the U-Net for sampling on CPUs: bfloat16 (``--policy.inference_dtype=bfloat16``) and
-a frozen graph (``--policy.inference_graph=frozen``).
+a traced graph (``--policy.inference_graph=traced``).
 
 At B = 1 the U-Net's solver step is bound by reading its weights (the full-size 256-512-1024 U-Net holds
 about 70 M parameters, ~0.27 GB in float32, read once per evaluation). bfloat16 halves that, but PyTorch's
@@ -10,11 +10,13 @@ and every other layer cast to bfloat16. Only the solver step uses it: FiLM terms
 and rounded to bfloat16, the ODE state stays in float32 (``CurveFlowHead.sample``).
 
 At the benchmarks' widths (U-Net 64-128-256) the solver step is bound by the interpreter instead: ~33
-convolutions, GroupNorms and Mish calls of a few microseconds' work each. ``FrozenSolverStep`` traces the
-matrix-product copy (in any dtype, float32 by default) once per input shape and freezes it
-(``torch.jit.freeze``: weights folded in as constants, one graph call per step). TorchScript is deprecated
-from torch 2.11 on; should tracing fail (a torch without it), the step logs a warning and runs the copy
-unfrozen. Numbers: results/README.md, chunk latency.
+convolutions, GroupNorms and Mish calls of a few microseconds' work each. ``TracedSolverStep`` runs the
+matrix-product copy (in any dtype, float32 by default) as a TorchScript graph traced once per input shape:
+one graph call per step. The graph reads the copy's tensors, so new weights are copied into them in place
+(``refresh``) and nothing is traced again; the copy is a second set of the U-Net's weights in memory.
+TorchScript is deprecated (torch 2.11 warns on tracing, and says it may break on Python 3.14+); should
+tracing fail, the step logs a warning and runs the copy untraced (the same numbers). Numbers:
+results/README.md, chunk latency.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import copy
 import logging
 import warnings
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -30,8 +33,9 @@ from torch import Tensor, nn
 logger = logging.getLogger(__name__)
 
 INFERENCE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-# "eager": the solver step calls the modules; "frozen": a frozen graph of the matrix-product copy (CPU only)
-INFERENCE_GRAPHS = ("eager", "frozen")
+# "eager": the solver step calls the modules; "traced": a traced graph of the matrix-product copy (CPU only)
+INFERENCE_GRAPHS = ("eager", "traced")
+MAX_TRACED_SHAPES = 8  # graphs kept per copy (one per batch size seen), the oldest dropped first
 
 
 def _check_plain(conv: nn.Conv1d | nn.ConvTranspose1d) -> None:
@@ -99,7 +103,8 @@ class MatmulConvTranspose1d(nn.Module):
 
 
 def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
-    """A frozen copy of ``module`` in ``dtype`` with every Conv1d / ConvTranspose1d as a matrix product."""
+    """A copy of ``module`` in ``dtype`` (eval mode, no gradients) with every Conv1d / ConvTranspose1d as a
+    matrix product."""
     for sub in module.modules():
         # a deep copy keeps instance attributes: a forward replaced by a function (e.g. a torch.compile'd
         # bound method) would run the original float32 weights on bfloat16 inputs
@@ -122,6 +127,8 @@ def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
 
 
 class _Step(nn.Module):
+    """The module ``torch.jit.trace`` takes: ``forward`` is the U-Net's solver step."""
+
     def __init__(self, unet: nn.Module):
         super().__init__()
         self.unet = unet
@@ -130,40 +137,65 @@ class _Step(nn.Module):
         return self.unet.forward_with_film(x, film)
 
 
-class FrozenSolverStep(nn.Module):
-    """``forward_with_film`` of a U-Net copy as frozen TorchScript graphs, one traced per input shape.
+class TracedSolverStep(nn.Module):
+    """``forward_with_film`` of a U-Net copy as TorchScript graphs, one traced per input shape.
 
-    ``unet`` is the copy to trace (``low_precision_copy``: plain matrix products trace and freeze into a
-    short graph); it is neither copied nor changed. A graph holds the weights as they were when it was
-    traced: the owner drops this object when they change (``CurveFlowHead._solver_network``).
-    x (B, H, A), film [block] (B, 2 C_i) -> (B, H, A).
+    ``unet`` is the copy to trace (``low_precision_copy``: plain matrix products trace into a short graph);
+    it is put in eval mode and not copied. The graphs read its tensors at every call: ``refresh`` copies new
+    weights into them. x (B, H, A), film [block] (B, 2 C_i) -> (B, H, A).
     """
 
     def __init__(self, unet: nn.Module):
         super().__init__()
-        self.unet = unet
-        self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+        self.unet = unet.eval()
+        self._graphs: dict[tuple, Callable] = {}
+
+    @property
+    def traced(self) -> bool:
+        """Whether every input shape seen so far (at least one) runs a traced graph."""
+        return bool(self._graphs) and all(
+            isinstance(g, torch.jit.ScriptModule) for g in self._graphs.values()
+        )
+
+    def refresh(self, source: nn.Module) -> None:
+        """Copy the tensors of ``source`` (a copy of the same U-Net, same dtype and device) into this one's."""
+        new, own = source.state_dict(), self.unet.state_dict()
+        if new.keys() != own.keys() or any(
+            (new[k].shape, new[k].dtype, new[k].device) != (own[k].shape, own[k].dtype, own[k].device)
+            for k in own
+        ):
+            raise ValueError(
+                "refresh needs a copy of the same U-Net in the same dtype and on the same device"
+            )
+        with torch.inference_mode():  # the copy's tensors may be inference tensors (made under it)
+            for k, t in own.items():
+                t.copy_(new[k])
 
     def forward_with_film(self, x: Tensor, film: list[Tensor]) -> Tensor:
-        key = (tuple(x.shape), x.dtype, x.device, tuple(tuple(f.shape) for f in film))
+        film = list(film)
+        key = (tuple(x.shape), x.dtype, x.device, tuple((tuple(f.shape), f.dtype) for f in film))
         graph = self._graphs.get(key)
         if graph is None:
             self.unet.check_horizon(x.shape[1])  # checked here: inside the trace it would be a constant
-            try:
-                with torch.no_grad(), warnings.catch_warnings():
-                    # the horizon check inside forward_with_film reads a traced size (checked above);
-                    # torch 2.11 marks TorchScript deprecated (see the module docstring)
-                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                    warnings.simplefilter("ignore", DeprecationWarning)
-                    traced = torch.jit.trace(_Step(self.unet).eval(), (x, list(film)), check_trace=False)
-                    graph = torch.jit.freeze(traced)
-            except Exception as err:  # e.g. a torch without TorchScript: the copy, unfrozen
-                logger.warning(
-                    "curveflow: could not freeze the U-Net's solver step (%s: %s); sampling with the "
-                    "unfrozen copy (the same numbers, slower)",
-                    type(err).__name__,
-                    err,
-                )
-                graph = self.unet.forward_with_film
+            graph = self._trace(x, film)
+            if len(self._graphs) >= MAX_TRACED_SHAPES:
+                self._graphs.pop(next(iter(self._graphs)))
             self._graphs[key] = graph
-        return graph(x, list(film))
+        return graph(x, film)
+
+    def _trace(self, x: Tensor, film: list[Tensor]) -> Callable:
+        try:
+            with torch.no_grad(), warnings.catch_warnings():
+                # the horizon check inside forward_with_film reads a traced size (checked by the caller)
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.filterwarnings("ignore", message=r"`torch\.jit\.", category=DeprecationWarning)
+                return torch.jit.trace(_Step(self.unet), (x, film), check_trace=False)
+        except Exception as err:  # e.g. a torch without TorchScript: the copy untraced
+            self.unet.forward_with_film(x, film)  # a bad input raises its own error here, not a warning
+            logger.warning(
+                "curveflow: could not trace the U-Net's solver step (%s: %s); sampling with the untraced "
+                "copy (the same numbers, slower)",
+                type(err).__name__,
+                err,
+            )
+            return self.unet.forward_with_film

@@ -165,7 +165,7 @@ def test_from_config_passes_every_head_field():
         down_dims=[16, 32], kernel_size=3, n_groups=4, time_embed_dim=16, head_objective="mean_velocity",
         mean_fraction=0.5, schedule_degree=4, schedule_max_warp=0.2, schedule_init_std=0.5, loss_power=0.5,
         time_scale=10.0, inference_time_grid=None, shortcut_levels=3, inference_dtype="bfloat16",
-        inference_graph="frozen",
+        inference_graph="traced",
     )  # fmt: skip
     head = _head_from_config(cfg, action_dim=3, cond_dim=5)
     assert (
@@ -175,7 +175,7 @@ def test_from_config_passes_every_head_field():
     assert (head.curvature_weight, head.curvature_grid_size, head.curvature_method) == (0.3, 16, "analytic")
     assert (head.time_sampling, head.num_inference_steps, head.solver) == ("stratified", 4, "heun")
     assert (head.objective, head.mean_fraction, head.loss_power) == ("mean_velocity", 0.5, 0.5)
-    assert (head.shortcut_levels, head.inference_dtype, head.inference_graph) == (3, "bfloat16", "frozen")
+    assert (head.shortcut_levels, head.inference_dtype, head.inference_graph) == (3, "bfloat16", "traced")
     scales = {m.scale for m in head.unet.modules() if isinstance(m, SinusoidalTimeEmbedding)}
     assert scales == {10.0}
     assert head.schedule.learnable
@@ -191,7 +191,7 @@ def test_from_config_passes_every_head_field():
         curvature_method="analytic", time_sampling="stratified", num_inference_steps=4, solver="heun",
         down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16, objective="mean_velocity",
         mean_fraction=0.5, degree=4, max_warp=0.2, init_std=0.5, loss_power=0.5, time_scale=10.0,
-        shortcut_levels=3, inference_dtype="bfloat16", inference_graph="frozen",
+        shortcut_levels=3, inference_dtype="bfloat16", inference_graph="traced",
     )  # fmt: skip
     sa, sb = a.state_dict(), b.state_dict()
     assert list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)

@@ -1,4 +1,4 @@
-"""The U-Net's sampling copies (bfloat16; a frozen graph): convolutions as matrix products, the cache, the
+"""The U-Net's sampling copies (bfloat16; a traced graph): convolutions as matrix products, the cache, the
 head options."""
 
 import copy
@@ -10,9 +10,10 @@ from torch import nn
 
 from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.flow.lowp import (
-    FrozenSolverStep,
+    MAX_TRACED_SHAPES,
     MatmulConv1d,
     MatmulConvTranspose1d,
+    TracedSolverStep,
     low_precision_copy,
 )
 from lerobot_curveflow.flow.unet import ConditionalUnet1d
@@ -169,9 +170,9 @@ def test_a_module_with_a_replaced_method_is_refused_by_name():
 
 
 @pytest.mark.parametrize("objective", ["velocity", "shortcut"])
-def test_frozen_sampling_is_eager_sampling_in_float64_at_every_batch_size(objective):
+def test_traced_sampling_is_eager_sampling_in_float64_at_every_batch_size(objective, caplog):
     torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, objective=objective, inference_graph="frozen").double()
+    head = CurveFlowHead(**SMALL, objective=objective, inference_graph="traced").double().eval()
     torch.manual_seed(0)
     ref = CurveFlowHead(**SMALL, objective=objective).double()
     for batch in (4, 1, 4):
@@ -183,66 +184,98 @@ def test_frozen_sampling_is_eager_sampling_in_float64_at_every_batch_size(object
                 out, ref.sample(c, num_steps=steps, noise=noise), rtol=1e-10, atol=1e-10
             )
     step = head._solver_network()[0]
-    assert isinstance(step, FrozenSolverStep)
-    assert len(step._graphs) == 2  # one graph per batch size, reused
+    assert isinstance(step, TracedSolverStep) and step.traced  # graphs, not the untraced fallback
+    assert len(step._graphs) == 2  # one per batch size, reused
+    assert all(isinstance(g, torch.jit.ScriptModule) for g in step._graphs.values())
+    assert "could not trace" not in caplog.text
     assert head.state_dict().keys() == ref.state_dict().keys()  # nothing of the graphs is saved
 
 
-def test_frozen_sampling_follows_in_place_updates_and_loads_and_is_never_pickled():
+def test_traced_sampling_follows_updates_and_loads_without_tracing_again():
     torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, inference_graph="frozen")
+    head = CurveFlowHead(**SMALL, inference_graph="traced").eval()
     torch.manual_seed(0)
     ref = CurveFlowHead(**SMALL)
     c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
     torch.testing.assert_close(
         head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
     )
-    built = head._solver_network()[0]
-    with torch.no_grad():  # as the EMA's lerp_: the graphs hold the old weights as constants
+    step = head._solver_network()[0]
+    graph = next(iter(step._graphs.values()))
+    assert isinstance(graph, torch.jit.ScriptModule)
+    with torch.no_grad():  # as the EMA's lerp_: copied into the graph's tensors, not traced again
         for p, q in zip(head.unet.parameters(), ref.unet.parameters(), strict=True):
             p.mul_(0.5)
             q.mul_(0.5)
-    assert head._solver_network()[0] is not built
     torch.testing.assert_close(
         head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
     )
+    assert head._solver_network()[0] is step and next(iter(step._graphs.values())) is graph
     torch.manual_seed(3)
     other = CurveFlowHead(**SMALL)
-    with torch.inference_mode():  # load_state_dict under inference_mode bumps no version: the hook drops it
-        head.sample(c, num_steps=2, noise=noise)
-        head.load_state_dict(other.state_dict())
+    with torch.inference_mode():  # loads bump no version under inference_mode: the hooks see them
+        head.load_state_dict(other.state_dict())  # the head's own load drops the copy
         torch.testing.assert_close(
             head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
         )
+        step = head._solver_network()[0]
+        head.unet.load_state_dict(ref.unet.state_dict())  # straight into the U-Net: counted, copied in
+        torch.testing.assert_close(
+            head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
+        )
+        assert head._solver_network()[0] is step
+    head.unet.load_state_dict(other.unet.state_dict(), assign=True)  # new tensors, not copied into
+    torch.testing.assert_close(
+        head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
+    )
+    assert head._solver_network()[0] is step and step.traced
     assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
-def test_frozen_bfloat16_sampling_is_the_bfloat16_copy():
+def test_training_mode_samples_eagerly_and_the_eager_option_drops_the_copy():
     torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, inference_dtype="bfloat16", inference_graph="frozen")
+    head = CurveFlowHead(**SMALL, inference_graph="traced")
+    assert head.training and head._solver_network()[0] is head.unet
+    head.eval()
+    assert isinstance(head._solver_network()[0], TracedSolverStep)
+    head.inference_graph = "eager"
+    assert head._solver_network()[0] is head.unet and head._lowp_cache is None
+
+
+def test_traced_bfloat16_sampling_is_the_bfloat16_copy():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_dtype="bfloat16", inference_graph="traced").eval()
     torch.manual_seed(0)
     ref = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
     c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
     out = head.sample(c, num_steps=2, noise=noise)
-    assert out.dtype == torch.float32 and isinstance(head._solver_network()[0], FrozenSolverStep)
+    assert out.dtype == torch.float32 and head._solver_network()[0].traced
     torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise), rtol=1e-2, atol=1e-2)
 
 
-def test_a_frozen_step_checks_the_horizon_and_an_unknown_inference_graph_raises():
+def test_a_traced_step_checks_its_inputs_and_keeps_a_few_shapes():
     unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4,
                              time_embed_dim=16)  # fmt: skip
-    step = FrozenSolverStep(low_precision_copy(unet, torch.float32))
+    step = TracedSolverStep(low_precision_copy(unet, torch.float32))
     film = unet.film(torch.tensor([0.5]), torch.randn(1, 5))
     with pytest.raises(ValueError, match="horizon 5"):
         step.forward_with_film(torch.randn(1, 5, 3), film)
-    assert not step._graphs
+    assert not step._graphs and not step.traced
+    for batch in range(1, MAX_TRACED_SHAPES + 3):
+        x = torch.randn(batch, 8, 3)
+        film_b = unet.film(torch.full((batch,), 0.5), torch.randn(batch, 5))
+        with torch.no_grad():
+            torch.testing.assert_close(step.forward_with_film(x, film_b), unet.forward_with_film(x, film_b))
+    assert len(step._graphs) == MAX_TRACED_SHAPES
+    with pytest.raises(ValueError, match="same U-Net"):
+        step.refresh(low_precision_copy(unet, torch.float64))
     with pytest.raises(ValueError, match="inference_graph"):
-        CurveFlowHead(**SMALL, inference_graph="compiled")
+        CurveFlowHead(**SMALL, inference_graph="frozen")
 
 
-def test_a_step_that_cannot_be_frozen_warns_and_samples_unfrozen(monkeypatch, caplog):
+def test_a_step_that_cannot_be_traced_warns_and_samples_untraced(monkeypatch, caplog):
     torch.manual_seed(0)
-    head = CurveFlowHead(**SMALL, inference_graph="frozen")
+    head = CurveFlowHead(**SMALL, inference_graph="traced").eval()
     torch.manual_seed(0)
     ref = CurveFlowHead(**SMALL)
 
@@ -253,5 +286,8 @@ def test_a_step_that_cannot_be_frozen_warns_and_samples_unfrozen(monkeypatch, ca
     c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
     with caplog.at_level("WARNING", logger="lerobot_curveflow.flow.lowp"):
         out = head.sample(c, num_steps=2, noise=noise)
-    assert "could not freeze" in caplog.text and "TorchScript is not available" in caplog.text
+    assert "could not trace" in caplog.text and "TorchScript is not available" in caplog.text
+    assert not head._solver_network()[0].traced
     torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise))
+    with pytest.raises(RuntimeError):  # a bad input raises its own error, not the warning
+        head._solver_network()[0].forward_with_film(torch.randn(2, 8, 4), head.unet.film(torch.ones(2), c))

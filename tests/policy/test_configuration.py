@@ -185,7 +185,7 @@ def test_every_field_is_documented_under_args():
         ("solver", ("euler", "midpoint", "heun", "rk4")),
         ("head_objective", ("velocity", "mean_velocity", "shortcut")),
         ("inference_dtype", ("float32", "bfloat16")),
-        ("inference_graph", ("eager", "frozen")),
+        ("inference_graph", ("eager", "traced")),
         ("hold_action", ("auto", "zero", "pose")),
         ("encoder_type", ("equivariant", "dp3")),
         ("canonical_group", ("se3", "so2")),

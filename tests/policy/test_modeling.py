@@ -322,20 +322,20 @@ def test_bfloat16_sampling_round_trips_and_stays_close_to_float32(tmp_path):
     assert 0 < ((low - full).norm() / full.norm()).item() < 0.05
 
 
-def test_frozen_sampling_round_trips_and_gives_the_eager_actions(tmp_path):
-    policy = CurveFlowPolicy(make_config(use_ema=True, inference_graph="frozen")).eval()
+def test_traced_sampling_round_trips_and_gives_the_eager_actions(tmp_path):
+    policy = CurveFlowPolicy(make_config(use_ema=True, inference_graph="traced")).eval()
     policy.save_pretrained(tmp_path)
     loaded = CurveFlowPolicy.from_pretrained(tmp_path)
-    assert loaded.config.inference_graph == "frozen"
+    assert loaded.config.inference_graph == "traced"
     reference = CurveFlowPolicy.from_pretrained(tmp_path, config=make_config(use_ema=True)).eval()
     assert reference.config.inference_graph == "eager"
     batch = make_batch()
     with torch.inference_mode():
         for _ in range(2):  # traced in the first chunk, reused in the second
-            frozen = loaded.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+            traced = loaded.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
             eager = reference.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
-            torch.testing.assert_close(frozen, eager, rtol=1e-4, atol=1e-5)
-    assert "FrozenSolverStep" in type(loaded._inference_model().head._lowp_cache[1]).__name__
+            torch.testing.assert_close(traced, eager, rtol=1e-4, atol=1e-5)
+    assert loaded._inference_model().head._lowp_cache[1].traced  # a graph was traced under inference_mode
 
 
 @pytest.mark.parametrize(

@@ -33,6 +33,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+
+from lerobot_curveflow.flow.lowp import INFERENCE_GRAPHS, TracedSolverStep
 
 logger = logging.getLogger(__name__)
 
@@ -126,7 +129,7 @@ def run_trials(
     if num_inference_steps is not None:  # the sampler's steps (None: the checkpoint's), as --policy.* would
         config.num_inference_steps = int(num_inference_steps)
         config.inference_time_grid = None
-    if inference_graph is not None:  # "eager" | "frozen" (None: the checkpoint's)
+    if inference_graph is not None:  # "eager" | "traced" (None: the checkpoint's)
         config.inference_graph = inference_graph
     policy = CurveFlowPolicy.from_pretrained(str(policy_path), config=config)
     policy.to(device).eval()
@@ -176,18 +179,9 @@ def run_trials(
     )
     period = 1.0 / fps
     results, overruns, steps_total = [], 0, 0
+    _warm_up(policy)
     robot.connect()
     try:
-        if policy.config.inference_graph == "frozen":
-            # the first chunk traces the solver step's graph (0.4-0.9 s at the twin's and the default sizes,
-            # results/README.md): done here, on the first layout, so that no trial's clock holds it
-            robot.reset_twin(seed=seed)
-            engine.reset()
-            policy.reset()
-            engine.get_action(build_dataset_frame(features, robot.get_observation(), prefix=OBS_STR))
-            chunk_times.clear()
-            times["preprocess"].clear()
-            times["postprocess"].clear()
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
             s = seed + i
             start, steps, success, error = time.perf_counter(), 0, False, None
@@ -255,8 +249,31 @@ def run_trials(
         "steps": steps_total,
         "num_inference_steps": policy.config.num_inference_steps,
         "inference_graph": policy.config.inference_graph,
+        "solver_step_traced": _is_traced(policy),
         "gripper_levels": config.gripper_levels,
     }
+
+
+def _warm_up(policy, *, calls: int = 3) -> None:
+    """Sample a few chunks from a zero condition before the first trial, so that what the first chunk builds
+    (the traced solver step's graph: 0.4-0.9 s; a bfloat16 copy) is outside every trial's clock. It touches
+    neither the twin nor the policy's queues; a failure here is logged and left to the trials."""
+    head = policy._inference_model().head
+    param = next(head.parameters())
+    cond = torch.zeros(1, head.cond_dim, device=param.device, dtype=param.dtype)
+    noise = torch.zeros(1, head.horizon, head.action_dim, device=param.device, dtype=param.dtype)
+    try:
+        with torch.inference_mode():
+            for _ in range(calls):  # TorchScript optimises a graph over its first calls
+                head.sample(cond, noise=noise)
+    except Exception as e:  # the trials report what fails
+        logger.warning("warm-up chunk failed with %s: %s", type(e).__name__, e)
+
+
+def _is_traced(policy) -> bool:
+    """Whether the policy's solver step ran a traced graph (``--policy.inference_graph=traced`` on CPU)."""
+    step = policy._inference_model().head._lowp_cache
+    return step is not None and isinstance(step[1], TracedSolverStep) and step[1].traced
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -265,7 +282,7 @@ def format_report(report: dict[str, Any]) -> str:
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
         f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, "
-        f"{report.get('inference_graph', 'eager')} solver step, gripper levels {report['gripper_levels']})",
+        f"{'traced' if report.get('solver_step_traced') else 'eager'} solver step, gripper levels {report['gripper_levels']})",
         f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
         "| stage | median ms | p95 ms | max ms | n |",
         "|---|---|---|---|---|",
@@ -295,7 +312,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--num-inference-steps", type=int, help="the sampler's steps (default: the checkpoint's)")
     p.add_argument(
         "--inference-graph",
-        choices=["eager", "frozen"],
+        choices=list(INFERENCE_GRAPHS),
         help="the sampler's solver step (--policy.inference_graph; default: the checkpoint's)",
     )
     p.add_argument(

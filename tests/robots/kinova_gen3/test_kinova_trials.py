@@ -5,9 +5,17 @@ import time
 
 import pytest
 
+from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
-from lerobot_curveflow.robots.kinova_gen3.trials import STAGES, format_report, main, run_trials
+from lerobot_curveflow.robots.kinova_gen3.trials import (
+    STAGES,
+    _is_traced,
+    _warm_up,
+    format_report,
+    main,
+    run_trials,
+)
 
 
 @pytest.fixture(scope="module")
@@ -43,15 +51,27 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
         realtime=False,
         max_seconds=0.2,
         num_inference_steps=1,
-        inference_graph="frozen",
+        inference_graph="traced",
         progress=False,
     )
     assert one["num_inference_steps"] == 1 and "NFE 1" in format_report(one)
-    assert report["inference_graph"] == "eager" and one["inference_graph"] == "frozen"
-    assert "frozen solver step" in format_report(one)
-    # the frozen graph is traced before the first trial, outside every trial's clock and stage times
-    assert one["latency_ms"]["step"]["n"] == one["latency_ms"]["preprocess"]["n"] == 4
-    assert one["latency_ms"]["chunk"]["n"] == 1
+    assert report["inference_graph"] == "eager" and not report["solver_step_traced"]
+    assert one["inference_graph"] == "traced" and one["solver_step_traced"]
+    assert "traced solver step" in format_report(one) and "eager solver step" in format_report(report)
+
+
+def test_the_warm_up_traces_the_solver_step_and_touches_no_queue(checkpoint, caplog):
+    config = CurveFlowConfig.from_pretrained(str(checkpoint))
+    config.inference_graph = "traced"
+    policy = CurveFlowPolicy.from_pretrained(str(checkpoint), config=config).eval()
+    policy.reset()
+    queues = {k: len(v) for k, v in policy._queues.items()}
+    assert not _is_traced(policy)
+    _warm_up(policy)
+    assert _is_traced(policy) and {k: len(v) for k, v in policy._queues.items()} == queues
+    policy._inference_model().head.cond_dim += 1  # a warm-up that fails is logged; the trials go on
+    _warm_up(policy)
+    assert "warm-up chunk failed" in caplog.text
 
 
 def test_real_time_trial_and_the_command(checkpoint, tmp_path, capsys):
