@@ -314,15 +314,16 @@ class CurveFlowHead(nn.Module):
 
     # ---- sampling -----------------------------------------------------------------------------------
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
-        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in its
-        own dtype ("float32": whatever the weights are, float64 after ``.double()``), its bfloat16 copy, or
-        (``inference_graph="traced"``, eval mode, CPU) the traced graphs of a matrix-product copy in that dtype.
+        """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in
+        its own dtype ("float32": whatever the weights are, float64 after ``.double()``), its bfloat16 copy,
+        or (``inference_graph="traced"``, eval mode, CPU) the traced graphs of a matrix-product copy.
 
         The copy is rebuilt (a traced one refreshed in place) when a weight or buffer changed: an in-place
-        update (the EMA's ``lerp_``) bumps its version, ``load_state_dict`` (the head's or the U-Net's) is
-        counted; a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write through ``p.data``, an in-place update of weights made under
-        ``torch.inference_mode`` (inference tensors have no version), or a weight replaced by a new tensor
-        (``module.weight = nn.Parameter(...)``) does neither: call ``clear_inference_cache()`` after one.
+        update (the EMA's ``lerp_``) bumps its version, a ``load_state_dict`` of the head or of the U-Net
+        is counted; a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write
+        through ``p.data``, an in-place update of weights made under ``torch.inference_mode`` (inference
+        tensors have no version), or a weight replaced by a new tensor (``module.weight = nn.Parameter(...)``)
+        does neither: call ``clear_inference_cache()`` after one.
         """
         weight = next(self.unet.parameters())
         dtype = INFERENCE_DTYPES[self.inference_dtype]

@@ -158,7 +158,7 @@ class TracedSolverStep(nn.Module):
         )
 
     def refresh(self, source: nn.Module) -> None:
-        """Copy the tensors of ``source`` (a copy of the same U-Net, same dtype and device) into this one's."""
+        """Copy the tensors of ``source`` (a copy of the same U-Net, dtype and device) into this one's."""
         new, own = source.state_dict(), self.unet.state_dict()
         if new.keys() != own.keys() or any(
             (new[k].shape, new[k].dtype, new[k].device) != (own[k].shape, own[k].dtype, own[k].device)
