@@ -132,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
                 head.inference_graph = "traced"  # traced in the warm-up call
                 with torch.inference_mode():
                     times["traced"] = median_ms(chunk, args.repeats)
+                if not head._solver_network()[0].traced:
+                    raise SystemExit("the traced column ran untraced (see the warning above)")
                 head.inference_graph = "eager"
                 if args.compile:
                     compiled(policy)

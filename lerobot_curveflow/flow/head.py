@@ -33,13 +33,14 @@ JUMP_OBJECTIVES = ("mean_velocity", "shortcut")  # the network is an average vel
 
 
 def _drop_inference_copy(head: CurveFlowHead, _incompatible_keys) -> None:
-    """A load_state_dict post hook (module level, so that the head still pickles)."""
-    head.clear_inference_cache()
+    """A load_state_dict post hook of the head (module level, so that the head still pickles): the load is
+    counted on the U-Net, so the next ``sample`` refreshes the inference copy."""
+    _count_load(head.unet, _incompatible_keys)
 
 
 def _count_load(unet: nn.Module, _incompatible_keys) -> None:
-    """A load_state_dict post hook of the U-Net: loads into it directly (under ``torch.inference_mode``, or
-    with ``assign=True``) change no version the key below sees."""
+    """A load_state_dict post hook of the U-Net: a load with ``assign=True``, or into inference tensors
+    (which have no version), changes no version the key below sees."""
     unet._state_loads = getattr(unet, "_state_loads", 0) + 1
 
 
@@ -79,9 +80,9 @@ class CurveFlowHead(nn.Module):
         inference_dtype: "float32" or "bfloat16": the sampler's solver steps run a cached bfloat16 copy of the
             U-Net (``lowp.py``; FiLM terms are computed in float32 and rounded, the ODE state stays float32).
             Training is unaffected.
-        inference_graph: "eager" or "traced": in eval mode on CPU the solver steps run a TorchScript graph of
-            the U-Net's matrix-product copy, traced once per input shape (``lowp.TracedSolverStep``);
-            elsewhere, and in training mode, the modules as they are.
+        inference_graph: "eager" or "traced": on CPU the solver steps run a TorchScript graph of the U-Net's
+            matrix-product copy, traced once per input shape (``lowp.TracedSolverStep``); elsewhere the
+            modules as they are. Training is unaffected (only ``sample`` uses it).
         loss_power: adaptive loss weight p (``meanflow.adaptive_weighted``; 0: plain squared error).
         down_dims, kernel_size, n_groups, time_embed_dim, time_scale: U-Net options (``unet.py``).
         **schedule_options: passed to ``CurvedSchedule`` (``degree``, ``max_warp``, ``init_std``).
@@ -145,7 +146,8 @@ class CurveFlowHead(nn.Module):
             )
         self.inference_dtype = inference_dtype
         self.inference_graph = inference_graph
-        self._lowp_cache: tuple[tuple, nn.Module, tuple[Tensor, ...]] | None = None  # key, copy, tensors
+        # (key, copy, the U-Net's tensors and the U-Net it was made from)
+        self._lowp_cache: tuple[tuple, nn.Module, tuple[Tensor, ...], nn.Module] | None = None
         # load_state_dict under torch.inference_mode bumps no version (inference tensors have none)
         self.register_load_state_dict_post_hook(_drop_inference_copy)
         self.objective = objective
@@ -299,10 +301,6 @@ class CurveFlowHead(nn.Module):
         current weights."""
         self._lowp_cache = None
 
-    def train(self, mode: bool = True) -> CurveFlowHead:
-        self.clear_inference_cache()
-        return super().train(mode)
-
     def _apply(self, fn, recurse: bool = True):  # .to(), .cuda(), .double(), ...
         self.clear_inference_cache()
         return super()._apply(fn, recurse)
@@ -316,20 +314,20 @@ class CurveFlowHead(nn.Module):
     def _solver_network(self) -> tuple[nn.Module, torch.dtype]:
         """The module whose ``forward_with_film`` the solver steps call, and its dtype: the U-Net itself in
         its own dtype ("float32": whatever the weights are, float64 after ``.double()``), its bfloat16 copy,
-        or (``inference_graph="traced"``, eval mode, CPU) the traced graphs of a matrix-product copy.
+        or (``inference_graph="traced"``, CPU) the traced graphs of a matrix-product copy.
 
-        The copy is rebuilt (a traced one refreshed in place) when a weight or buffer changed: an in-place
-        update (the EMA's ``lerp_``) bumps its version, a ``load_state_dict`` of the head or of the U-Net
-        is counted; a device or dtype move (``_apply``) and ``train()`` / ``eval()`` drop the copy. A write
-        through ``p.data``, an in-place update of weights made under ``torch.inference_mode`` (inference
-        tensors have no version), or a weight replaced by a new tensor (``module.weight = nn.Parameter(...)``)
-        does neither: call ``clear_inference_cache()`` after one.
+        The copy is rebuilt (a traced one refreshed in place, not traced again) when a weight or buffer
+        changed: an in-place update (an optimiser step, the EMA's ``lerp_``) bumps its version, a
+        ``load_state_dict`` of the head or of the U-Net is counted, a new ``self.unet`` is seen; a device or
+        dtype move (``_apply``) drops the copy. A write through ``p.data``, an in-place update of inference
+        tensors outside a load (they have no version), or a weight replaced by a new tensor
+        (``module.weight = nn.Parameter(...)``) does neither: call ``clear_inference_cache()`` after one.
         """
         weight = next(self.unet.parameters())
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         if dtype == torch.float32:
             dtype = weight.dtype  # float64 after .double()
-        traced = self.inference_graph == "traced" and weight.device.type == "cpu" and not self.training
+        traced = self.inference_graph == "traced" and weight.device.type == "cpu"
         if dtype == weight.dtype and not traced:
             self._lowp_cache = None
             return self.unet, dtype
@@ -337,17 +335,21 @@ class CurveFlowHead(nn.Module):
         # the tensors the copy was made from are listed once per copy: walking the module tree on every
         # chunk cost ~0.5 ms at the benchmarks' widths (0.08 ms with the list)
         cached = self._lowp_cache
-        if cached is None or cached[0] != _weights_key(cached[2], self.unet, options):
+        if (
+            cached is None
+            or cached[3] is not self.unet
+            or cached[0] != _weights_key(cached[2], self.unet, options)
+        ):
             tensors = (*self.unet.parameters(), *self.unet.buffers())
             net = low_precision_copy(self.unet, dtype)
             if traced:
-                step = cached[1] if cached is not None and cached[0][-1] == options else None
-                if isinstance(step, TracedSolverStep):
+                step = cached[1] if cached is not None and cached[3] is self.unet else None
+                if isinstance(step, TracedSolverStep) and step.can_refresh(net):
                     step.refresh(net)  # the new weights into the graphs' tensors: nothing is traced again
                     net = step
                 else:
                     net = TracedSolverStep(net)
-            self._lowp_cache = (_weights_key(tensors, self.unet, options), net, tensors)
+            self._lowp_cache = (_weights_key(tensors, self.unet, options), net, tensors, self.unet)
         return self._lowp_cache[1], dtype
 
     @torch.no_grad()

@@ -13,7 +13,8 @@ At the benchmarks' widths (U-Net 64-128-256) the solver step is bound by the int
 convolutions, GroupNorms and Mish calls of a few microseconds' work each. ``TracedSolverStep`` runs the
 matrix-product copy (in any dtype, float32 by default) as a TorchScript graph traced once per input shape:
 one graph call per step. The graph reads the copy's tensors, so new weights are copied into them in place
-(``refresh``) and nothing is traced again; the copy is a second set of the U-Net's weights in memory.
+(``refresh``) and nothing is traced again (each trace keeps ~9 MB in TorchScript's process-wide registry for
+good, so at most ``MAX_TRACED_SHAPES`` are traced); the copy is a second set of the U-Net's weights.
 TorchScript is deprecated (torch 2.11 warns on tracing, and says it may break on Python 3.14+); should
 tracing fail, the step logs a warning and runs the copy untraced (the same numbers). Numbers:
 results/README.md, chunk latency.
@@ -35,7 +36,7 @@ logger = logging.getLogger(__name__)
 INFERENCE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 # "eager": the solver step calls the modules; "traced": a traced graph of the matrix-product copy (CPU only)
 INFERENCE_GRAPHS = ("eager", "traced")
-MAX_TRACED_SHAPES = 8  # graphs kept per copy (one per batch size seen), the oldest dropped first
+MAX_TRACED_SHAPES = 8  # graphs per copy (one per batch size seen); further shapes run untraced
 
 
 def _check_plain(conv: nn.Conv1d | nn.ConvTranspose1d) -> None:
@@ -126,6 +127,11 @@ def low_precision_copy(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     return out.to(dtype)
 
 
+def _tensors(module: nn.Module) -> dict[str, Tensor]:
+    """Every parameter and buffer by name, the non-persistent buffers (not in ``state_dict``) included."""
+    return {**dict(module.named_parameters()), **dict(module.named_buffers())}
+
+
 class _Step(nn.Module):
     """The module ``torch.jit.trace`` takes: ``forward`` is the U-Net's solver step."""
 
@@ -149,6 +155,7 @@ class TracedSolverStep(nn.Module):
         super().__init__()
         self.unet = unet.eval()
         self._graphs: dict[tuple, Callable] = {}
+        self._full = False  # MAX_TRACED_SHAPES reached (warned once)
 
     @property
     def traced(self) -> bool:
@@ -157,18 +164,24 @@ class TracedSolverStep(nn.Module):
             isinstance(g, torch.jit.ScriptModule) for g in self._graphs.values()
         )
 
-    def refresh(self, source: nn.Module) -> None:
-        """Copy the tensors of ``source`` (a copy of the same U-Net, dtype and device) into this one's."""
-        new, own = source.state_dict(), self.unet.state_dict()
-        if new.keys() != own.keys() or any(
-            (new[k].shape, new[k].dtype, new[k].device) != (own[k].shape, own[k].dtype, own[k].device)
+    def can_refresh(self, source: nn.Module) -> bool:
+        """Whether ``source`` has this copy's tensors (names, shapes, dtypes, devices), so ``refresh`` applies."""
+        new, own = _tensors(source), _tensors(self.unet)
+        return new.keys() == own.keys() and all(
+            (new[k].shape, new[k].dtype, new[k].device) == (own[k].shape, own[k].dtype, own[k].device)
             for k in own
-        ):
+        )
+
+    def refresh(self, source: nn.Module) -> None:
+        """Copy every parameter and buffer of ``source`` (a copy of the same U-Net, dtype and device) into
+        this one's, which the graphs read at each call."""
+        if not self.can_refresh(source):
             raise ValueError(
                 "refresh needs a copy of the same U-Net in the same dtype and on the same device"
             )
+        new = _tensors(source)
         with torch.inference_mode():  # the copy's tensors may be inference tensors (made under it)
-            for k, t in own.items():
+            for k, t in _tensors(self.unet).items():
                 t.copy_(new[k])
 
     def forward_with_film(self, x: Tensor, film: list[Tensor]) -> Tensor:
@@ -177,9 +190,17 @@ class TracedSolverStep(nn.Module):
         graph = self._graphs.get(key)
         if graph is None:
             self.unet.check_horizon(x.shape[1])  # checked here: inside the trace it would be a constant
-            graph = self._trace(x, film)
             if len(self._graphs) >= MAX_TRACED_SHAPES:
-                self._graphs.pop(next(iter(self._graphs)))
+                # each trace keeps ~9 MB in TorchScript's process-wide registry: beyond a few shapes, none
+                if not self._full:
+                    logger.warning(
+                        "curveflow: %d input shapes traced; sampling shape %s with the untraced copy",
+                        MAX_TRACED_SHAPES,
+                        tuple(x.shape),
+                    )
+                    self._full = True
+                return self.unet.forward_with_film(x, film)
+            graph = self._trace(x, film)
             self._graphs[key] = graph
         return graph(x, film)
 

@@ -99,7 +99,7 @@ def test_an_unknown_inference_dtype_raises():
         CurveFlowHead(**SMALL, inference_dtype="float16")
 
 
-def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_pickled():
+def test_the_copy_is_rebuilt_on_load_moves_and_by_hand_kept_across_mode_switches_and_never_pickled():
     torch.manual_seed(0)
     head = CurveFlowHead(**SMALL, inference_dtype="bfloat16")
     other = CurveFlowHead(**SMALL)  # other weights
@@ -110,15 +110,14 @@ def test_the_copy_is_dropped_on_load_moves_mode_switches_and_by_hand_and_never_p
     assert head._solver_network()[0] is not built
     low, full = head.sample(c, num_steps=1, noise=noise), other.sample(c, num_steps=1, noise=noise)
     assert ((low - full).norm() / full.norm()).item() < 0.05
-    for switch in (
-        lambda: head.to("cpu"),
-        lambda: head.double().float(),
-        lambda: head.train(),
-        lambda: head.eval(),
-    ):
+    for switch in (lambda: head.to("cpu"), lambda: head.double().float()):
         built = head._solver_network()[0]
         switch()
         assert head._solver_network()[0] is not built
+    built = head._solver_network()[0]
+    head.train()
+    head.eval()
+    assert head._solver_network()[0] is built  # the same weights: the same copy
     built = head._solver_network()[0]
     with torch.no_grad():  # a write through .data bumps no version: clear_inference_cache() is the way
         for p in head.unet.parameters():
@@ -191,52 +190,82 @@ def test_traced_sampling_is_eager_sampling_in_float64_at_every_batch_size(object
     assert head.state_dict().keys() == ref.state_dict().keys()  # nothing of the graphs is saved
 
 
-def test_traced_sampling_follows_updates_and_loads_without_tracing_again():
+def test_traced_sampling_follows_updates_loads_and_mode_switches_without_tracing_again():
     torch.manual_seed(0)
     head = CurveFlowHead(**SMALL, inference_graph="traced").eval()
     torch.manual_seed(0)
     ref = CurveFlowHead(**SMALL)
     c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
-    torch.testing.assert_close(
-        head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
-    )
-    step = head._solver_network()[0]
-    graph = next(iter(step._graphs.values()))
-    assert isinstance(graph, torch.jit.ScriptModule)
-    with torch.no_grad():  # as the EMA's lerp_: copied into the graph's tensors, not traced again
-        for p, q in zip(head.unet.parameters(), ref.unet.parameters(), strict=True):
-            p.mul_(0.5)
-            q.mul_(0.5)
-    torch.testing.assert_close(
-        head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
-    )
-    assert head._solver_network()[0] is step and next(iter(step._graphs.values())) is graph
-    torch.manual_seed(3)
-    other = CurveFlowHead(**SMALL)
-    with torch.inference_mode():  # loads bump no version under inference_mode: the hooks see them
-        head.load_state_dict(other.state_dict())  # the head's own load drops the copy
-        torch.testing.assert_close(
-            head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
-        )
-        step = head._solver_network()[0]
-        head.unet.load_state_dict(ref.unet.state_dict())  # straight into the U-Net: counted, copied in
+
+    def same():
         torch.testing.assert_close(
             head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
         )
-        assert head._solver_network()[0] is step
-    head.unet.load_state_dict(other.unet.state_dict(), assign=True)  # new tensors, not copied into
-    torch.testing.assert_close(
-        head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
-    )
-    assert head._solver_network()[0] is step and step.traced
+
+    same()
+    step = head._solver_network()[0]
+    graph = next(iter(step._graphs.values()))
+    assert isinstance(graph, torch.jit.ScriptModule)
+    with torch.no_grad():  # as an optimiser step or the EMA's lerp_
+        for p, q in zip(head.unet.parameters(), ref.unet.parameters(), strict=True):
+            p.mul_(0.5)
+            q.mul_(0.5)
+    same()
+    head.train()  # sampled in training mode too (the same graph), and across eval() calls
+    same()
+    head.eval()
+    torch.manual_seed(3)
+    other = CurveFlowHead(**SMALL)
+    ref.load_state_dict(other.state_dict())
+    head.load_state_dict(other.state_dict())  # the head's own load
+    same()
+    ref.load_state_dict(CurveFlowHead(**SMALL).state_dict())
+    head.unet.load_state_dict(ref.unet.state_dict(), assign=True)  # new tensors, not copied into
+    same()
+    assert head._solver_network()[0] is step and list(step._graphs.values()) == [graph]  # never traced again
     assert pickle.loads(pickle.dumps(head))._lowp_cache is None
 
 
-def test_training_mode_samples_eagerly_and_the_eager_option_drops_the_copy():
+def test_a_head_made_under_inference_mode_follows_loads_into_its_inference_tensors():
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    with torch.inference_mode():  # every weight an inference tensor: no version to bump
+        torch.manual_seed(0)
+        head = CurveFlowHead(**SMALL, inference_graph="traced").eval()
+        head.sample(c, num_steps=2, noise=noise)
+        step = head._solver_network()[0]
+        for seed, into_unet in ((5, False), (6, True)):
+            torch.manual_seed(seed)
+            other = CurveFlowHead(**SMALL)
+            if into_unet:
+                head.unet.load_state_dict(other.unet.state_dict())
+            else:
+                head.load_state_dict(other.state_dict())
+            torch.testing.assert_close(
+                head.sample(c, num_steps=2, noise=noise), other.sample(c, num_steps=2, noise=noise)
+            )
+        assert head._solver_network()[0] is step and step.traced
+
+
+def test_a_new_unet_gets_its_own_traced_step():
+    torch.manual_seed(0)
+    head = CurveFlowHead(**SMALL, inference_graph="traced").eval()
+    c, noise = torch.randn(2, 5), torch.randn(2, 8, 3)
+    head.sample(c, num_steps=2, noise=noise)
+    step = head._solver_network()[0]
+    for widths in ((16, 32), (8, 16)):  # the same structure, then another one
+        torch.manual_seed(1)
+        ref = CurveFlowHead(**dict(SMALL, down_dims=widths))
+        head.unet = copy.deepcopy(ref.unet)
+        torch.testing.assert_close(
+            head.sample(c, num_steps=2, noise=noise), ref.sample(c, num_steps=2, noise=noise)
+        )
+        assert head._solver_network()[0] is not step
+        step = head._solver_network()[0]
+
+
+def test_the_eager_option_drops_the_copy():
     torch.manual_seed(0)
     head = CurveFlowHead(**SMALL, inference_graph="traced")
-    assert head.training and head._solver_network()[0] is head.unet
-    head.eval()
     assert isinstance(head._solver_network()[0], TracedSolverStep)
     head.inference_graph = "eager"
     assert head._solver_network()[0] is head.unet and head._lowp_cache is None
@@ -253,7 +282,7 @@ def test_traced_bfloat16_sampling_is_the_bfloat16_copy():
     torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise), rtol=1e-2, atol=1e-2)
 
 
-def test_a_traced_step_checks_its_inputs_and_keeps_a_few_shapes():
+def test_a_traced_step_checks_its_inputs_and_traces_a_few_shapes(caplog):
     unet = ConditionalUnet1d(input_dim=3, cond_dim=5, down_dims=(16, 32), kernel_size=3, n_groups=4,
                              time_embed_dim=16)  # fmt: skip
     step = TracedSolverStep(low_precision_copy(unet, torch.float32))
@@ -261,12 +290,17 @@ def test_a_traced_step_checks_its_inputs_and_keeps_a_few_shapes():
     with pytest.raises(ValueError, match="horizon 5"):
         step.forward_with_film(torch.randn(1, 5, 3), film)
     assert not step._graphs and not step.traced
-    for batch in range(1, MAX_TRACED_SHAPES + 3):
-        x = torch.randn(batch, 8, 3)
-        film_b = unet.film(torch.full((batch,), 0.5), torch.randn(batch, 5))
-        with torch.no_grad():
-            torch.testing.assert_close(step.forward_with_film(x, film_b), unet.forward_with_film(x, film_b))
-    assert len(step._graphs) == MAX_TRACED_SHAPES
+    with caplog.at_level("WARNING", logger="lerobot_curveflow.flow.lowp"):
+        for batch in range(1, MAX_TRACED_SHAPES + 3):  # further shapes run untraced, with one warning
+            x = torch.randn(batch, 8, 3)
+            film_b = unet.film(torch.full((batch,), 0.5), torch.randn(batch, 5))
+            with torch.no_grad():
+                torch.testing.assert_close(
+                    step.forward_with_film(x, film_b), unet.forward_with_film(x, film_b)
+                )
+    assert len(step._graphs) == MAX_TRACED_SHAPES and step.traced
+    assert caplog.text.count("input shapes traced") == 1
+    assert not step.can_refresh(low_precision_copy(unet, torch.float64))
     with pytest.raises(ValueError, match="same U-Net"):
         step.refresh(low_precision_copy(unet, torch.float64))
     with pytest.raises(ValueError, match="inference_graph"):
@@ -289,5 +323,8 @@ def test_a_step_that_cannot_be_traced_warns_and_samples_untraced(monkeypatch, ca
     assert "could not trace" in caplog.text and "TorchScript is not available" in caplog.text
     assert not head._solver_network()[0].traced
     torch.testing.assert_close(out, ref.sample(c, num_steps=2, noise=noise))
-    with pytest.raises(RuntimeError):  # a bad input raises its own error, not the warning
-        head._solver_network()[0].forward_with_film(torch.randn(2, 8, 4), head.unet.film(torch.ones(2), c))
+    caplog.clear()
+    step = head._solver_network()[0]
+    with pytest.raises(RuntimeError), caplog.at_level("WARNING", logger="lerobot_curveflow.flow.lowp"):
+        step.forward_with_film(torch.randn(2, 8, 4), head.unet.film(torch.ones(2), c))  # a bad input
+    assert "could not trace" not in caplog.text and len(step._graphs) == 1  # its own error, nothing cached

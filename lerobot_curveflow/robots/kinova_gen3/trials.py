@@ -156,6 +156,7 @@ def run_trials(
     timed_pre = _Timed(pre, times["preprocess"])
     timed_post = _Timed(post, times["postprocess"])
     chunk_times: list[float] = []
+    _warm_up(policy)
     select = policy.select_action
 
     def select_action(batch):
@@ -179,7 +180,6 @@ def run_trials(
     )
     period = 1.0 / fps
     results, overruns, steps_total = [], 0, 0
-    _warm_up(policy)
     robot.connect()
     try:
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
@@ -249,7 +249,7 @@ def run_trials(
         "steps": steps_total,
         "num_inference_steps": policy.config.num_inference_steps,
         "inference_graph": policy.config.inference_graph,
-        "solver_step_traced": _is_traced(policy),
+        "solver_step_traced_shapes": _traced_graphs(policy),
         "gripper_levels": config.gripper_levels,
     }
 
@@ -270,10 +270,16 @@ def _warm_up(policy, *, calls: int = 3) -> None:
         logger.warning("warm-up chunk failed with %s: %s", type(e).__name__, e)
 
 
-def _is_traced(policy) -> bool:
-    """Whether the policy's solver step ran a traced graph (``--policy.inference_graph=traced`` on CPU)."""
-    step = policy._inference_model().head._lowp_cache
-    return step is not None and isinstance(step[1], TracedSolverStep) and step[1].traced
+def _traced_graphs(policy) -> int:
+    """How many input shapes the policy's solver step traced (``--policy.inference_graph=traced`` on CPU;
+    0: it ran untraced); the trials sample one shape, traced in the warm-up."""
+    cache = policy._inference_model().head._lowp_cache
+    step = None if cache is None else cache[1]
+    return (
+        sum(isinstance(g, torch.jit.ScriptModule) for g in step._graphs.values())
+        if isinstance(step, TracedSolverStep)
+        else 0
+    )
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -282,7 +288,7 @@ def format_report(report: dict[str, Any]) -> str:
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
         f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, "
-        f"{'traced' if report.get('solver_step_traced') else 'eager'} solver step, gripper levels {report['gripper_levels']})",
+        f"{'traced' if report.get('solver_step_traced_shapes') else 'eager'} solver step, gripper levels {report['gripper_levels']})",
         f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
         "| stage | median ms | p95 ms | max ms | n |",
         "|---|---|---|---|---|",

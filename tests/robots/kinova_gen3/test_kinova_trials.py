@@ -10,7 +10,7 @@ from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
 from lerobot_curveflow.robots.kinova_gen3.trials import (
     STAGES,
-    _is_traced,
+    _traced_graphs,
     _warm_up,
     format_report,
     main,
@@ -55,8 +55,9 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
         progress=False,
     )
     assert one["num_inference_steps"] == 1 and "NFE 1" in format_report(one)
-    assert report["inference_graph"] == "eager" and not report["solver_step_traced"]
-    assert one["inference_graph"] == "traced" and one["solver_step_traced"]
+    assert report["inference_graph"] == "eager" and report["solver_step_traced_shapes"] == 0
+    assert one["inference_graph"] == "traced"
+    assert one["solver_step_traced_shapes"] == 1  # the warm-up traced the one shape the trials sample
     assert "traced solver step" in format_report(one) and "eager solver step" in format_report(report)
 
 
@@ -66,9 +67,9 @@ def test_the_warm_up_traces_the_solver_step_and_touches_no_queue(checkpoint, cap
     policy = CurveFlowPolicy.from_pretrained(str(checkpoint), config=config).eval()
     policy.reset()
     queues = {k: len(v) for k, v in policy._queues.items()}
-    assert not _is_traced(policy)
+    assert _traced_graphs(policy) == 0
     _warm_up(policy)
-    assert _is_traced(policy) and {k: len(v) for k, v in policy._queues.items()} == queues
+    assert _traced_graphs(policy) == 1 and {k: len(v) for k, v in policy._queues.items()} == queues
     policy._inference_model().head.cond_dim += 1  # a warm-up that fails is logged; the trials go on
     _warm_up(policy)
     assert "warm-up chunk failed" in caplog.text
