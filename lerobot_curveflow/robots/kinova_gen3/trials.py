@@ -256,7 +256,7 @@ def run_trials(
 
 def _warm_up(policy, *, calls: int = 3) -> None:
     """Sample a few chunks from a zero condition before the first trial, so that what the first chunk builds
-    (the traced solver step's graph: 0.4-0.9 s; a bfloat16 copy) is outside every trial's clock. It touches
+    (the traced solver step's graph: 0.4-0.7 s here; a bfloat16 copy) is outside every trial's clock. It touches
     neither the twin nor the policy's queues; a failure here is logged and left to the trials."""
     head = policy._inference_model().head
     param = next(head.parameters())
