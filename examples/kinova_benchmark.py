@@ -84,13 +84,15 @@ POLICIES = {
     "cf_vn": [f"--config_path={CONFIG}"],
     "cf_norot": [f"--config_path={CONFIG}", "--policy.use_canonical=false"],
     "cf_tool": [f"--config_path={CONFIG}", "--policy.canonical_network=state"],
+    "cf_vn_base": [f"--config_path={CONFIG}", "--policy.canonical_origin=base"],
     "diffusion": list(DIFFUSION_FLAGS),
 }
-DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool on request (--policies)
+DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool and cf_vn_base on request (--policies)
 LABELS = {
     "cf_vn": "CurveFlow (VN frame)",
     "cf_norot": "CurveFlow, no rotation",
     "cf_tool": "CurveFlow (the gripper's yaw)",
+    "cf_vn_base": "CurveFlow (VN frame about the robot base)",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 EVAL_SEED = 1000
@@ -519,6 +521,7 @@ def plot(table: dict, path: Path) -> None:
         "cf_vn": "tab:blue",
         "cf_norot": "tab:cyan",
         "cf_tool": "tab:purple",
+        "cf_vn_base": "tab:green",
         "diffusion": "tab:orange",
     }
     for i, (n, split) in enumerate(bars):

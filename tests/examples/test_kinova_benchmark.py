@@ -24,6 +24,7 @@ def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_
     assert bench.policy_flags("cf_vn", diffusion_lr="3e-4") == ["--config_path=configs/kinova_gen3_twin.yaml"]
     assert "--policy.use_canonical=false" in bench.policy_flags("cf_norot", diffusion_lr="3e-4")
     assert "--policy.canonical_network=state" in bench.policy_flags("cf_tool", diffusion_lr="3e-4")
+    assert "--policy.canonical_origin=base" in bench.policy_flags("cf_vn_base", diffusion_lr="3e-4")
     flags = bench.policy_flags("diffusion", diffusion_lr="3e-4")
     assert (
         flags[: len(bench.DIFFUSION_FLAGS)] == bench.DIFFUSION_FLAGS
