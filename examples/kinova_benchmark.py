@@ -22,7 +22,7 @@ Per task:
    ``envs/kinova.py``). Doing nothing (the arm held still for an episode's 15 s on the
    same layouts) is the floor.
 
-Policies (``--policies``; by default all but ``cf_tool``):
+Policies (``--policies``; by default all but ``cf_tool`` and ``cf_vn_base``):
 - ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes; the VN frame network, a yaw
   about gravity estimated from the points, at the tool);
 - ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
@@ -30,6 +30,9 @@ Policies (``--policies``; by default all but ``cf_tool``):
 - ``cf_tool``: the same with ``--policy.canonical_network=state``: no frame network, the frame turned with
   the gripper's own yaw (from the state's rotation), the Kinova counterpart of the gripper frame that won on
   Meta-World (there the end-effector -> finger-pad direction);
+- ``cf_vn_base``: the VN frame with ``--policy.canonical_origin=base``: the yaw estimated from the points about
+  the robot base, not about the tool (a static scene gives a static frame: ``benchmarks/frame_stability.py
+  --dataset``), and positions relative to the base;
 - ``diffusion``: LeRobot's diffusion on the robot's state and the privileged object and target poses
   (more than the camera gives; LeRobot leaves ``observation.environment_state`` unnormalised: metres and
   raw yaw angles), with the changes to LeRobot's defaults of ``metaworld_benchmark.py``

@@ -328,7 +328,7 @@ def test_state_direction_frame_is_exact_and_equivariant(encoder_type):
 
 
 @pytest.mark.parametrize("encoder_type", ["equivariant", "dp3"])
-def test_tool_yaw_frame_with_one_position_is_exact_and_equivariant(encoder_type):
+def test_gripper_yaw_frame_with_one_position_is_exact_and_equivariant(encoder_type):
     """canonical_network='state' on a state with one position (Kinova): x axis = the horizontal part of the
     tool rotation's first column, its second column where the first is vertical; equivariant in float64."""
     gen = torch.Generator().manual_seed(12)
