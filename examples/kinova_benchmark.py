@@ -36,7 +36,8 @@ Policies (``--policies``; by default all but ``cf_tool`` and ``cf_vn_base``):
 - ``diffusion``: LeRobot's diffusion on the robot's state and the privileged object and target poses
   (more than the camera gives; LeRobot leaves ``observation.environment_state`` unnormalised: metres and
   raw yaw angles), with the changes to LeRobot's defaults of ``metaworld_benchmark.py``
-  (``DIFFUSION_CHANGES``) and its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World
+  (``DIFFUSION_CHANGES``), the state unscaled too (``DIFFUSION_NORMALIZATION``: LeRobot's min-max turns the
+  all-but-constant rotation entries of some tasks' demonstrations into huge inputs at rollout) and its learning rate at ``--diffusion-lr`` (3e-4, the best of the Meta-World
   sweep; LeRobot's default 1e-4).
 
 ``--steps N`` trains every run of the command for N steps instead of the pilot-timed budget (no pilot): a
@@ -83,12 +84,19 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 CONFIG = "configs/kinova_gen3_twin.yaml"
+# LeRobot's diffusion min-max scales its state per dimension. The Kinova state carries the tool's rotation6d,
+# which some tasks' demonstrations hold all but constant (ring_peg: two entries exactly, the others within
+# 0.003-0.014; LeRobot then divides by 1e-8 or by that range), so the small tilt of a rollout reads as values
+# of hundreds or more. The state (metres, rotation6d entries, gripper opening, joint radians) is already of
+# order 1, so it enters unscaled, as LeRobot leaves the environment state; actions stay min-max.
+DIFFUSION_NORMALIZATION = {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ACTION": "MIN_MAX"}
+KINOVA_DIFFUSION_CHANGES = f"{DIFFUSION_CHANGES}; the state unscaled instead of min-max"
 POLICIES = {
     "cf_vn": [f"--config_path={CONFIG}"],
     "cf_norot": [f"--config_path={CONFIG}", "--policy.use_canonical=false"],
     "cf_tool": [f"--config_path={CONFIG}", "--policy.canonical_network=state"],
     "cf_vn_base": [f"--config_path={CONFIG}", "--policy.canonical_origin=base"],
-    "diffusion": list(DIFFUSION_FLAGS),
+    "diffusion": [*DIFFUSION_FLAGS, f"--policy.normalization_mapping={json.dumps(DIFFUSION_NORMALIZATION)}"],
 }
 DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool and cf_vn_base on request (--policies)
 LABELS = {
@@ -358,7 +366,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         }
     changes = None
     if policy == "diffusion":
-        changes = f"{DIFFUSION_CHANGES}; learning rate {args.diffusion_lr} instead of 1e-4"
+        changes = f"{KINOVA_DIFFUSION_CHANGES}; learning rate {args.diffusion_lr} instead of 1e-4"
     return {
         "task": task,
         "policy": policy,
@@ -514,6 +522,8 @@ def plot(table: dict, path: Path) -> None:
     import numpy as np
 
     tasks, names = _columns(table)
+    if not names:  # only floors so far (runs being trained): nothing to draw
+        return
     runs = {(r["task"], r["name"]): r for r in table["runs"].values()}
     labels = _labels(table, names)
     fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(tasks) + 3), 4.2))

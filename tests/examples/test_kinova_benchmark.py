@@ -30,6 +30,9 @@ def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_
         flags[: len(bench.DIFFUSION_FLAGS)] == bench.DIFFUSION_FLAGS
         and flags[-1] == "--policy.optimizer_lr=0.0003"
     )
+    # the state enters diffusion unscaled (min-max of an all-but-constant rotation entry explodes at rollout)
+    mapping = next(f for f in flags if f.startswith("--policy.normalization_mapping="))
+    assert json.loads(mapping.split("=", 1)[1])["STATE"] == "IDENTITY"
     with pytest.raises(ValueError, match="cf_vn"):
         bench.policy_flags("dp3", diffusion_lr="3e-4")
     assert (SCRIPT.parents[1] / bench.CONFIG).exists()
@@ -164,6 +167,9 @@ def test_table_and_plot(tmp_path):
     assert "changes to LeRobot's defaults: horizon 16" in text
     bench.plot(table, tmp_path / "kinova.png")
     assert (tmp_path / "kinova.png").stat().st_size > 1000
+    # a table with only a floor so far (its runs still training) is saved without a plot, not an error
+    bench.plot({"runs": {}, "floors": table["floors"]}, tmp_path / "empty.png")
+    assert not (tmp_path / "empty.png").exists()
 
 
 def test_a_run_in_the_table_is_not_redone_and_other_settings_are_an_error(tmp_path, monkeypatch):
