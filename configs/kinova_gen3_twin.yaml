@@ -10,12 +10,17 @@ policy:
   # Layouts (state: ee position, 6-D rotation, gripper, 7 joints; action: ee pose target + gripper) come from
   # the dataset, written by the Kinova collector from robots/kinova_gen3/schema.py.
   num_points: 256
+  # No rotation: points, state and actions translated to the tool, never turned. On the twin's four tasks
+  # this learned more than the VN frame from the points (results/README.md, section 9: 75 / 100 / 35 / ..%
+  # against 45 / 95 / 15 / ..% with the training objects at 4000 steps). The VN frame is the paper's;
+  # turn it back on with --policy.use_canonical=true.
+  use_canonical: false
   down_dims: [64, 128, 256]
   encoder_num_layers: 1
   time_embed_dim: 64
   optimizer_lr: 0.001
   scheduler_warmup_steps: 200
-steps: 3000
+steps: 4000
 batch_size: 32
 num_workers: 1
 save_freq: 1000

@@ -23,11 +23,13 @@ Per task:
    same layouts) is the floor.
 
 Policies (``--policies``; by default all but ``cf_tool`` and ``cf_vn_base``):
-- ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes; the VN frame network, a yaw
-  about gravity estimated from the points, at the tool);
-- ``cf_norot``: the same with ``--policy.use_canonical=false`` (points and actions translated to the tool,
-  never turned): the ablation of the paper's claim that the frame makes random-yaw tasks learnable;
-- ``cf_tool``: the same with ``--policy.canonical_network=state``: no frame network, the frame turned with
+- ``cf_vn``: CurveFlow with ``configs/kinova_gen3_twin.yaml`` (the CPU sizes) and ``--policy.use_canonical=true``:
+  the VN frame network, a yaw about gravity estimated from the points, at the tool (the paper's frame; the
+  twin config's default until the runs of results/README.md, section 9, measured no rotation ahead);
+- ``cf_norot``: the same with ``--policy.use_canonical=false``, the twin config's default now (points and
+  actions translated to the tool, never turned): the ablation of the paper's claim that the frame makes
+  random-yaw tasks learnable;
+- ``cf_tool``: the VN run with ``--policy.canonical_network=state``: no frame network, the frame turned with
   the gripper's own yaw (from the state's rotation), the Kinova counterpart of the gripper frame that won on
   Meta-World (there the end-effector -> finger-pad direction);
 - ``cf_vn_base``: the VN frame with ``--policy.canonical_origin=base``: the yaw estimated from the points about
@@ -92,10 +94,15 @@ CONFIG = "configs/kinova_gen3_twin.yaml"
 DIFFUSION_NORMALIZATION = {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ACTION": "MIN_MAX"}
 KINOVA_DIFFUSION_CHANGES = f"{DIFFUSION_CHANGES}; the state unscaled instead of min-max"
 POLICIES = {
-    "cf_vn": [f"--config_path={CONFIG}"],
+    # the twin config has no rotation (its measured best); the frames turn it on
+    "cf_vn": [f"--config_path={CONFIG}", "--policy.use_canonical=true"],
     "cf_norot": [f"--config_path={CONFIG}", "--policy.use_canonical=false"],
-    "cf_tool": [f"--config_path={CONFIG}", "--policy.canonical_network=state"],
-    "cf_vn_base": [f"--config_path={CONFIG}", "--policy.canonical_origin=base"],
+    "cf_tool": [f"--config_path={CONFIG}", "--policy.use_canonical=true", "--policy.canonical_network=state"],
+    "cf_vn_base": [
+        f"--config_path={CONFIG}",
+        "--policy.use_canonical=true",
+        "--policy.canonical_origin=base",
+    ],
     "diffusion": [*DIFFUSION_FLAGS, f"--policy.normalization_mapping={json.dumps(DIFFUSION_NORMALIZATION)}"],
 }
 DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool and cf_vn_base on request (--policies)

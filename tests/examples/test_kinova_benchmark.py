@@ -21,7 +21,12 @@ bench = _load()
 
 
 def test_each_policy_trains_with_its_own_flags_on_its_own_copy_of_the_demos(tmp_path):
-    assert bench.policy_flags("cf_vn", diffusion_lr="3e-4") == ["--config_path=configs/kinova_gen3_twin.yaml"]
+    assert bench.policy_flags("cf_vn", diffusion_lr="3e-4") == [
+        "--config_path=configs/kinova_gen3_twin.yaml",
+        "--policy.use_canonical=true",
+    ]
+    for frame in ("cf_tool", "cf_vn_base"):  # the twin config has no rotation: every frame turns it on
+        assert "--policy.use_canonical=true" in bench.policy_flags(frame, diffusion_lr="3e-4")
     assert "--policy.use_canonical=false" in bench.policy_flags("cf_norot", diffusion_lr="3e-4")
     assert "--policy.canonical_network=state" in bench.policy_flags("cf_tool", diffusion_lr="3e-4")
     assert "--policy.canonical_origin=base" in bench.policy_flags("cf_vn_base", diffusion_lr="3e-4")
