@@ -70,7 +70,7 @@ CONFIGS = {
     ),
 }
 
-# The Kinova twin (state: tool position, its rotation6d, gripper, 7 joints): the twin config's frame, the same
+# The Kinova twin (state: tool position, its rotation6d, gripper, 7 joints): the VN frame at the tool, the same
 # network about the robot base and at the cloud's centroid, and the gripper's own yaw (no network).
 KINOVA_LAYOUT = ["position:3", "rotation6d:6", "scalar:1", "scalar:7"]
 KINOVA_CONFIGS = {
@@ -82,7 +82,7 @@ KINOVA_CONFIGS = {
         canonical_num_points=None,
     )
     for origin, origin_name, note in (
-        ("state", "tool", ": twin config"),
+        ("state", "tool", ": cf_vn"),
         ("base", "robot base", ""),
         ("centroid", "centroid", ""),
     )
