@@ -10,10 +10,11 @@ policy:
   # Layouts (state: ee position, 6-D rotation, gripper, 7 joints; action: ee pose target + gripper) come from
   # the dataset, written by the Kinova collector from robots/kinova_gen3/schema.py.
   num_points: 256
-  # No rotation: points, state and actions translated to the tool, never turned. On the twin's four tasks
-  # this learned more than the VN frame from the points (results/README.md, section 9: 75 / 100 / 35 / ..%
-  # against 45 / 95 / 15 / ..% with the training objects at 4000 steps). The VN frame is the paper's;
-  # turn it back on with --policy.use_canonical=true.
+  # No rotation: points, state and actions translated to the tool, never turned. At 4000 steps on the
+  # twin's tasks (results/README.md, section 9; one training seed, 20 held-out layouts, training objects)
+  # it was ahead of the VN frame from the points on three of four: sort_shapes 75 / 45%, ring_peg 100 / 95%,
+  # tool_container 35 and 25 / 15%; behind on battery_slot, 0 / 15%. The VN frame is the paper's: turn it
+  # back on with --policy.use_canonical=true.
   use_canonical: false
   down_dims: [64, 128, 256]
   encoder_num_layers: 1
