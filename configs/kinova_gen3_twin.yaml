@@ -12,8 +12,9 @@ policy:
   num_points: 256
   # No rotation: points, state and actions translated to the tool, never turned. At 4000 steps on the
   # twin's tasks (results/README.md, section 9; one training seed, 20 held-out layouts, training objects)
-  # it was ahead of the VN frame from the points on three of four: sort_shapes 75 / 45%, ring_peg 100 / 95%,
-  # tool_container 35 and 25 / 15%; behind on battery_slot, 0 / 15%. The VN frame is the paper's: turn it
+  # it was ahead of the VN frame from the points on three of four (no rotation against VN): sort_shapes 75
+  # against 45%, ring_peg 100 against 95%, tool_container 35 and 25 against 15%; behind on battery_slot, 0
+  # against 15%. The VN frame is the paper's: turn it
   # back on with --policy.use_canonical=true.
   use_canonical: false
   down_dims: [64, 128, 256]

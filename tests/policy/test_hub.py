@@ -85,3 +85,10 @@ def test_push_online_uploads_the_folder_with_its_card(tmp_path, monkeypatch):
     assert "user/policy" in (d / "README.md").read_text() and _digest(d) == before | {
         "curveflow_card.json": _digest(d)["curveflow_card.json"]
     }
+
+
+def test_card_says_a_checkpoint_without_rotation_is_equivariant_to_translations_at_most():
+    turned = hub.render_model_card({"type": "curveflow", "use_canonical": True, "canonical_origin": "state"})
+    plain = hub.render_model_card({"type": "curveflow", "use_canonical": False, "canonical_origin": "state"})
+    assert "at most translations" in plain and "no rotation" in plain
+    assert "at most translations" not in turned
