@@ -59,6 +59,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 import time
@@ -103,6 +104,8 @@ POLICIES = {
         "--policy.use_canonical=true",
         "--policy.canonical_origin=base",
     ],
+    # no rotation with twice the points per cloud: is the object's yaw read too coarsely from 256?
+    "cf_norot_512pts": [f"--config_path={CONFIG}", "--policy.use_canonical=false", "--policy.num_points=512"],
     "diffusion": [*DIFFUSION_FLAGS, f"--policy.normalization_mapping={json.dumps(DIFFUSION_NORMALIZATION)}"],
 }
 DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool and cf_vn_base on request (--policies)
@@ -111,6 +114,7 @@ LABELS = {
     "cf_norot": "CurveFlow, no rotation",
     "cf_tool": "CurveFlow (the gripper's yaw)",
     "cf_vn_base": "CurveFlow (VN frame about the robot base)",
+    "cf_norot_512pts": "CurveFlow, no rotation, 512 points",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 EVAL_SEED = 1000
@@ -118,16 +122,17 @@ TRAIN_FLAGS = [
     "--batch_size=32",
     "--num_workers=0",
     "--env_eval_freq=0",
-    "--seed=0",
     "--wandb.enable=false",
     "--policy.push_to_hub=false",
     "--policy.device=cpu",
 ]
 
 
-def run_name(policy: str, *, diffusion_lr: str) -> str:
-    """The run's folder and table key: ``diffusion`` carries its learning rate (``diffusion_lr3e-4``)."""
-    return f"diffusion_lr{diffusion_lr}" if policy == "diffusion" else policy
+def run_name(policy: str, *, diffusion_lr: str, train_seed: int = 0) -> str:
+    """The run's folder and table key: ``diffusion`` carries its learning rate (``diffusion_lr3e-4``), a
+    training seed other than 0 its number (``cf_vn_seed1``)."""
+    name = f"diffusion_lr{diffusion_lr}" if policy == "diffusion" else policy
+    return f"{name}_seed{int(train_seed)}" if train_seed else name
 
 
 def policy_flags(policy: str, *, diffusion_lr: str) -> list[str]:
@@ -163,14 +168,17 @@ def collect(*, task: str, root: Path, state_only: bool, episodes: int, log: Path
     return root
 
 
-def train_command(*, flags: list[str], data: Path, out: Path, steps: int, pilot: bool) -> list[str]:
-    """``lerobot-train`` for a run (``pilot``: the 30 timed steps)."""
+def train_command(
+    *, flags: list[str], data: Path, out: Path, steps: int, pilot: bool, seed: int = 0
+) -> list[str]:
+    """``lerobot-train`` for a run (``pilot``: the 30 timed steps; ``seed``: the training seed)."""
     return [
         _bin("lerobot-train"),
         *flags,
         f"--dataset.repo_id=local/{data.name}",
         f"--dataset.root={data}",
         *TRAIN_FLAGS,
+        f"--seed={int(seed)}",
         f"--steps={steps}",
         f"--save_freq={steps if pilot else steps // 2}",
         f"--output_dir={out}",
@@ -184,7 +192,8 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
 
 
 # What the training depends on ("steps" only where --steps replaced the budget; .get: older runs lack it).
-TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads")
+# "train_seed" only where it is not 0, so that the tables written before it existed still match.
+TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads", "train_seed")
 
 
 def _train_settings(stored: dict) -> dict:
@@ -197,12 +206,14 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
     flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
     config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
     steps = getattr(args, "steps", None)
+    seed = int(getattr(args, "train_seed", 0) or 0)
     return {
         "flags": flags,
         "config_sha256": hashlib.sha256(Path(config).read_bytes()).hexdigest()[:16] if config else None,
         **({"minutes": None, "steps": int(steps)} if steps else {"minutes": float(args.minutes)}),
         "demos": int(args.demos),
         "threads": int(args.threads),
+        **({"train_seed": seed} if seed else {}),
         **eval_settings(args, levels=levels),
     }
 
@@ -284,7 +295,8 @@ def eval_command(
 
 
 def one_run(args, *, task: str, policy: str) -> dict:
-    name = run_name(policy, diffusion_lr=args.diffusion_lr)
+    seed = int(getattr(args, "train_seed", 0) or 0)
+    name = run_name(policy, diffusion_lr=args.diffusion_lr, train_seed=seed)
     run_dir = args.output / task / name
     run_dir.mkdir(parents=True, exist_ok=True)
     env = {"CURVEFLOW_FAST_READER": "1", "OMP_NUM_THREADS": str(args.threads)}
@@ -322,7 +334,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         else:
             pilot = run_dir / "pilot"
             shutil.rmtree(pilot, ignore_errors=True)
-            cmd = train_command(flags=flags, data=data, out=pilot, steps=PILOT_STEPS, pilot=True)
+            cmd = train_command(flags=flags, data=data, out=pilot, steps=PILOT_STEPS, pilot=True, seed=seed)
             _run(cmd, log=run_dir / "pilot.log", env=env)
             shutil.rmtree(pilot, ignore_errors=True)
             step_s = step_seconds((run_dir / "pilot.log").read_text())
@@ -335,7 +347,9 @@ def one_run(args, *, task: str, policy: str) -> dict:
             "settings": {k: v for k, v in wanted.items() if k in TRAIN_SETTINGS},
         }
         plan_path.write_text(json.dumps(plan))
-        cmd = train_command(flags=flags, data=data, out=run_dir / "train", steps=steps, pilot=False)
+        cmd = train_command(
+            flags=flags, data=data, out=run_dir / "train", steps=steps, pilot=False, seed=seed
+        )
         trained = {"train_wall_s": _run(cmd, log=run_dir / "train.log", env=env)}
         done_path.write_text(json.dumps(trained))
     steps = plan["steps"]
@@ -432,13 +446,25 @@ def _columns(table: dict) -> tuple[list[str], list[str]]:
     runs = list(table["runs"].values())
     tasks = list(dict.fromkeys(r["task"] for r in runs))
     order = {p: i for i, p in enumerate(POLICIES)}
-    names = sorted(dict.fromkeys(r["name"] for r in runs), key=lambda n: (order.get(n.split("_lr")[0], 9), n))
+    names = sorted(dict.fromkeys(r["name"] for r in runs), key=lambda n: (order.get(_name_parts(n)[0], 9), n))
     return tasks, names
 
 
+def _name_parts(name: str) -> tuple[str, str | None, int]:
+    """A run name's (policy, learning rate or None, training seed): ``diffusion_lr3e-4_seed1`` ->
+    ``("diffusion", "3e-4", 1)`` (the inverse of ``run_name``)."""
+    seed = 0
+    if (m := re.fullmatch(r"(.*)_seed(\d+)", name)) is not None:
+        name, seed = m.group(1), int(m.group(2))
+    policy, _, lr = name.partition("_lr")
+    return policy, lr or None, seed
+
+
 def _label(run: dict) -> str:
+    _, lr, seed = _name_parts(run["name"])
     label = LABELS.get(run["policy"], run["policy"])
-    return f"{label}, lr {run['name'].split('_lr')[1]}" if "_lr" in run["name"] else label
+    label = f"{label}, lr {lr}" if lr else label
+    return f"{label}, training seed {seed}" if seed else label
 
 
 def _labels(table: dict, names: list[str]) -> dict[str, str]:
@@ -552,7 +578,7 @@ def plot(table: dict, path: Path) -> None:
             vals,
             width,
             label=f"{labels[n]} ({split} objects)",
-            color=colours.get(n.split("_lr")[0], "tab:gray"),
+            color=colours.get(_name_parts(n)[0], "tab:gray"),
             alpha=1.0 if split == "train" else 0.55,
             hatch=None if split == "train" else "//",
         )
@@ -623,6 +649,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=20, help="evaluation layouts per object split")
     p.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each process")
     p.add_argument(
+        "--train-seed",
+        type=int,
+        default=0,
+        help="lerobot-train's --seed (the demos and evaluation layouts stay the same); runs other than 0 "
+        "are kept as <policy>_seed<N>",
+    )
+    p.add_argument(
         "--diffusion-lr", type=_learning_rate, default="3e-4", help="diffusion's (LeRobot's default: 1e-4)"
     )
     p.add_argument(
@@ -642,7 +675,7 @@ def main(argv: list[str] | None = None) -> None:
             floor = {s: zero_action_success(task=task, split=s, episodes=args.episodes) for s in SPLITS}
             save_floor(args.results, task, floor)
         for policy in args.policies:
-            name = run_name(policy, diffusion_lr=args.diffusion_lr)
+            name = run_name(policy, diffusion_lr=args.diffusion_lr, train_seed=args.train_seed)
             key = f"{task}|{name}"
             stored = load_table(args.results)["runs"].get(key)
             if stored is not None:

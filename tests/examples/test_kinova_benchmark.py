@@ -321,3 +321,47 @@ def test_given_steps_replace_the_pilot_and_the_budget(tmp_path, monkeypatch):
 
 def test_doing_nothing_solves_no_layout():
     assert bench.zero_action_success(task="battery_slot", split="train", episodes=2) == 0.0
+
+
+def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path, monkeypatch):
+    """``--train-seed N``: lerobot-train's --seed, a run folder and table key of its own, its own label;
+    seed 0 keeps the names and settings of the tables written before the flag existed."""
+    calls = []
+
+    def fake_run(cmd, *, log, env=None):
+        calls.append(cmd)
+        flag = {c.split("=", 1)[0]: c.split("=", 1)[1] for c in cmd[1:] if "=" in c}
+        if cmd[0].endswith("lerobot-train"):
+            out = Path(flag["--output_dir"]) / "checkpoints" / f"{int(flag['--steps']):06d}"
+            (out / "pretrained_model").mkdir(parents=True)
+        else:
+            out = Path(flag["--output_dir"])
+            out.mkdir(parents=True)
+            metrics = {"successes": [True, False], "max_rewards": [1.0, 0.0]}
+            (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+        log.write_text("done\n")
+        return 1.0
+
+    data = _demos(tmp_path / "data", [1.0, 0.0])
+    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "collect", lambda **kw: data)
+    args = _args(tmp_path)
+    args.steps, args.episodes = 200, 2
+    assert "train_seed" not in bench.settings(args, policy="cf_vn", levels=None)  # seed 0: as before
+    args.train_seed = 1
+    assert bench.settings(args, policy="cf_vn", levels=None)["train_seed"] == 1
+    run = bench.one_run(args, task="battery_slot", policy="cf_vn")
+    train = calls[0]
+    assert train[0].endswith("lerobot-train") and "--seed=1" in train and "--seed=0" not in train
+    assert f"--dataset.root={data}" in train  # the same demonstrations as seed 0
+    assert run["name"] == "cf_vn_seed1" and (args.output / "battery_slot" / "cf_vn_seed1" / "train").is_dir()
+    assert bench.run_name("diffusion", diffusion_lr="3e-4", train_seed=2) == "diffusion_lr3e-4_seed2"
+    assert bench._name_parts("diffusion_lr3e-4_seed2") == ("diffusion", "3e-4", 2)
+    assert bench._name_parts("cf_norot_512pts") == ("cf_norot_512pts", None, 0)
+    seed0 = _run("battery_slot", "cf_vn", "cf_vn", 15.0, 0.0)
+    table = {"runs": {"battery_slot|cf_vn_seed1": run, "battery_slot|cf_vn": seed0}, "floors": {}}
+    assert bench._columns(table)[1] == ["cf_vn", "cf_vn_seed1"]  # the seeds side by side, 0 first
+    md = tmp_path / "seeds.md"
+    bench.write_markdown(table, md)
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| task"))
+    assert "| CurveFlow (VN frame) | CurveFlow (VN frame), training seed 1 |" in header
