@@ -104,8 +104,6 @@ POLICIES = {
         "--policy.use_canonical=true",
         "--policy.canonical_origin=base",
     ],
-    # no rotation with twice the points per cloud: is the object's yaw read too coarsely from 256?
-    "cf_norot_512pts": [f"--config_path={CONFIG}", "--policy.use_canonical=false", "--policy.num_points=512"],
     "diffusion": [*DIFFUSION_FLAGS, f"--policy.normalization_mapping={json.dumps(DIFFUSION_NORMALIZATION)}"],
 }
 DEFAULT_POLICIES = ("cf_vn", "cf_norot", "diffusion")  # cf_tool and cf_vn_base on request (--policies)
@@ -114,7 +112,6 @@ LABELS = {
     "cf_norot": "CurveFlow, no rotation",
     "cf_tool": "CurveFlow (the gripper's yaw)",
     "cf_vn_base": "CurveFlow (VN frame about the robot base)",
-    "cf_norot_512pts": "CurveFlow, no rotation, 512 points",
     "diffusion": "LeRobot diffusion (state + object and target poses)",
 }
 EVAL_SEED = 1000

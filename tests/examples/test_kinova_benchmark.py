@@ -357,7 +357,7 @@ def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path,
     assert run["name"] == "cf_vn_seed1" and (args.output / "battery_slot" / "cf_vn_seed1" / "train").is_dir()
     assert bench.run_name("diffusion", diffusion_lr="3e-4", train_seed=2) == "diffusion_lr3e-4_seed2"
     assert bench._name_parts("diffusion_lr3e-4_seed2") == ("diffusion", "3e-4", 2)
-    assert bench._name_parts("cf_norot_512pts") == ("cf_norot_512pts", None, 0)
+    assert bench._name_parts("cf_vn_base") == ("cf_vn_base", None, 0)
     seed0 = _run("battery_slot", "cf_vn", "cf_vn", 15.0, 0.0)
     table = {"runs": {"battery_slot|cf_vn_seed1": run, "battery_slot|cf_vn": seed0}, "floors": {}}
     assert bench._columns(table)[1] == ["cf_vn", "cf_vn_seed1"]  # the seeds side by side, 0 first
