@@ -43,10 +43,12 @@ Policies (``--policies``; by default all but ``cf_tool`` and ``cf_vn_base``):
   sweep; LeRobot's default 1e-4).
 
 ``--steps N`` trains every run of the command for N steps instead of the pilot-timed budget (no pilot): a
-comparison at equal steps with a run trained before, on a CPU that other jobs share.
+comparison at equal steps with a run trained before, on a CPU that other jobs share. ``--train-seed N``
+trains with ``lerobot-train --seed=N`` on the same demonstrations and evaluates on the same layouts; a seed
+other than 0 is a run of its own (``cf_vn_seed1``, ``diffusion_lr3e-4_seed1``), beside seed 0 in the table.
 
 A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
-threads, flags, the YAML config's text) differ from the command's is an error, not a reuse; a trained run
+threads, flags, the YAML config's text, the training seed) differ from the command's is an error, not a reuse; a trained run
 whose evaluations had other settings (episodes, gripper levels, progress stages) keeps its training and is
 evaluated again.
 Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
@@ -443,7 +445,12 @@ def _columns(table: dict) -> tuple[list[str], list[str]]:
     runs = list(table["runs"].values())
     tasks = list(dict.fromkeys(r["task"] for r in runs))
     order = {p: i for i, p in enumerate(POLICIES)}
-    names = sorted(dict.fromkeys(r["name"] for r in runs), key=lambda n: (order.get(_name_parts(n)[0], 9), n))
+
+    def key(name: str) -> tuple:
+        policy, lr, seed = _name_parts(name)
+        return order.get(policy, 9), policy, lr or "", seed
+
+    names = sorted(dict.fromkeys(r["name"] for r in runs), key=key)
     return tasks, names
 
 
@@ -485,7 +492,7 @@ def write_markdown(table: dict, path: Path) -> None:
         "training objects / with unseen objects on held-out layouts (twin seeds 1000..), then the "
         "run's mean progress stage per split (0-3: the object held and lifted, carried over the target, success), "
         "evaluation episodes per split, demonstrations, steps and training minutes. Every policy of a "
-        "task trains on the same demonstrations (seeds 0..) and is evaluated with its gripper commands "
+        "task trains on the same demonstrations (twin seeds 0..) and is evaluated with its gripper commands "
         "rounded to the run's gripper levels (below; by default the openings its demonstrations "
         "commanded). Doing nothing: the arm held still for an episode on the same layouts.",
         "",
@@ -577,7 +584,8 @@ def plot(table: dict, path: Path) -> None:
             label=f"{labels[n]} ({split} objects)",
             color=colours.get(_name_parts(n)[0], "tab:gray"),
             alpha=1.0 if split == "train" else 0.55,
-            hatch=None if split == "train" else "//",
+            hatch=("//" if split != "train" else "") + ("." * min(_name_parts(n)[2], 3)) or None,
+            edgecolor="black" if _name_parts(n)[2] else None,
         )
     ax.set_xticks(x, tasks)
     ax.set_ylabel("success (%), held-out layouts")
@@ -620,6 +628,16 @@ def _steps(text: str) -> int:
     return steps
 
 
+def _seed(text: str) -> int:
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if seed < 0:
+        raise argparse.ArgumentTypeError(f"a training seed is an integer >= 0, got '{text}'")
+    return seed
+
+
 def _learning_rate(text: str) -> str:
     try:
         if float(text) > 0:
@@ -647,10 +665,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each process")
     p.add_argument(
         "--train-seed",
-        type=int,
+        type=_seed,
         default=0,
-        help="lerobot-train's --seed (the demos and evaluation layouts stay the same); runs other than 0 "
-        "are kept as <policy>_seed<N>",
+        help="lerobot-train's --seed (the demos and evaluation layouts stay the same); a seed other than 0 is "
+        "a run of its own, <run name>_seed<N> (cf_vn_seed1, diffusion_lr3e-4_seed1)",
     )
     p.add_argument(
         "--diffusion-lr", type=_learning_rate, default="3e-4", help="diffusion's (LeRobot's default: 1e-4)"

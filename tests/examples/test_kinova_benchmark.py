@@ -361,7 +361,15 @@ def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path,
     seed0 = _run("battery_slot", "cf_vn", "cf_vn", 15.0, 0.0)
     table = {"runs": {"battery_slot|cf_vn_seed1": run, "battery_slot|cf_vn": seed0}, "floors": {}}
     assert bench._columns(table)[1] == ["cf_vn", "cf_vn_seed1"]  # the seeds side by side, 0 first
+    tens = {f"battery_slot|cf_vn_seed{n}": dict(seed0, name=f"cf_vn_seed{n}") for n in (10, 2)}
+    assert bench._columns({"runs": tens})[1] == ["cf_vn_seed2", "cf_vn_seed10"]  # by number, not text
+    assert bench._seed("3") == 3
+    for bad in ("-1", "one"):
+        with pytest.raises(argparse.ArgumentTypeError, match="integer >= 0"):
+            bench._seed(bad)
     md = tmp_path / "seeds.md"
     bench.write_markdown(table, md)
     header = next(line for line in md.read_text().splitlines() if line.startswith("| task"))
     assert "| CurveFlow (VN frame) | CurveFlow (VN frame), training seed 1 |" in header
+    bench.plot(table, tmp_path / "seeds.png")
+    assert (tmp_path / "seeds.png").stat().st_size > 1000

@@ -29,12 +29,14 @@ import logging
 import tempfile
 import time
 from collections.abc import Callable
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from lerobot_curveflow import __version__ as curveflow_version
 from lerobot_curveflow.flow.lowp import INFERENCE_GRAPHS, TracedSolverStep
 
 logger = logging.getLogger(__name__)
@@ -122,6 +124,7 @@ def run_trials(
 
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    started = datetime.now(UTC).isoformat(timespec="seconds")
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 
     config = CurveFlowConfig.from_pretrained(str(policy_path))
@@ -251,6 +254,11 @@ def run_trials(
         "inference_graph": policy.config.inference_graph,
         "solver_step_traced_shapes": _traced_graphs(policy),
         "gripper_levels": config.gripper_levels,
+        # what the latencies depend on besides the machine: torch's CPU threads, the package, when it ran
+        "torch_threads": torch.get_num_threads(),
+        "curveflow_version": curveflow_version,
+        "started_utc": started,
+        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
 
@@ -288,7 +296,8 @@ def format_report(report: dict[str, Any]) -> str:
         f"success {100 * report['success_rate']:.1f}% over {len(report['trials'])} trials "
         f"(seeds {report['seeds'][0]}-{report['seeds'][1]}, {'real time' if report['realtime'] else 'synchronous'}"
         f" at {report['fps']} Hz, NFE {report['num_inference_steps']}, "
-        f"{'traced' if report.get('solver_step_traced_shapes') else 'eager'} solver step, gripper levels {report['gripper_levels']})",
+        f"{'traced' if report.get('solver_step_traced_shapes') else 'eager'} solver step, "
+        f"{report.get('torch_threads', '?')} torch thread(s), gripper levels {report['gripper_levels']})",
         f"steps over the {1000 / report['fps']:.0f} ms period: {report['steps_over_period']} of {report['steps']}",
         "| stage | median ms | p95 ms | max ms | n |",
         "|---|---|---|---|---|",

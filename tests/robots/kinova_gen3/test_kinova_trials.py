@@ -4,6 +4,7 @@ import json
 import time
 
 import pytest
+import torch
 
 from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
 from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
@@ -45,6 +46,8 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
     assert lat["chunk"]["n"] == 2 * 5  # a new chunk every n_action_steps = 4 steps
     assert "success 0.0% over 2 trials" in format_report(report)
     assert report["num_inference_steps"] == 2  # the checkpoint's
+    assert report["torch_threads"] == torch.get_num_threads() and report["curveflow_version"]
+    assert report["started_utc"] <= report["finished_utc"]
     one = run_trials(
         policy_path=checkpoint,
         trials=1,
