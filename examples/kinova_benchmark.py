@@ -594,7 +594,7 @@ def plot(table: dict, path: Path) -> None:
     ax.set_title(f"Kinova twin, the same demonstrations for every policy ({'; '.join(machines)})", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legend sits below the axes
     plt.close(fig)
 
 
