@@ -13,9 +13,10 @@ policy:
   # No rotation: points, state and actions translated to the tool, never turned. At 4000 steps on the
   # twin's tasks (results/README.md, section 9; 20 held-out layouts, training objects; no rotation against
   # the VN frame from the points) it was ahead where yaw does not decide (sort_shapes 75 against 45%,
-  # ring_peg 100 against 95%; one training seed each) and level where yaw decides (means over two training
-  # seeds: tool_container 20 against 20%, battery_slot 2.5 against 7.5%). The VN frame is the paper's: turn
-  # it back on with --policy.use_canonical=true.
+  # ring_peg 100 against 95%; one training seed each) and not told apart from it where yaw decides (means
+  # over two training seeds: tool_container 20 against 20%, no rotation's two seed-0 runs averaged first;
+  # battery_slot 2.5 against 7.5%, 1 against 3 insertions of 40). The VN frame is the paper's: turn it back
+  # on with --policy.use_canonical=true.
   use_canonical: false
   down_dims: [64, 128, 256]
   encoder_num_layers: 1
