@@ -127,6 +127,11 @@ TRAIN_FLAGS = [
 ]
 
 
+def _train_seed(args) -> int:
+    """The command's ``--train-seed`` (0 for namespaces built before the flag existed)."""
+    return int(getattr(args, "train_seed", 0) or 0)
+
+
 def run_name(policy: str, *, diffusion_lr: str, train_seed: int = 0) -> str:
     """The run's folder and table key: ``diffusion`` carries its learning rate (``diffusion_lr3e-4``), a
     training seed other than 0 its number (``cf_vn_seed1``)."""
@@ -205,7 +210,7 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
     flags = policy_flags(policy, diffusion_lr=args.diffusion_lr)
     config = next((f.split("=", 1)[1] for f in flags if f.startswith("--config_path=")), None)
     steps = getattr(args, "steps", None)
-    seed = int(getattr(args, "train_seed", 0) or 0)
+    seed = _train_seed(args)
     return {
         "flags": flags,
         "config_sha256": hashlib.sha256(Path(config).read_bytes()).hexdigest()[:16] if config else None,
@@ -294,7 +299,7 @@ def eval_command(
 
 
 def one_run(args, *, task: str, policy: str) -> dict:
-    seed = int(getattr(args, "train_seed", 0) or 0)
+    seed = _train_seed(args)
     name = run_name(policy, diffusion_lr=args.diffusion_lr, train_seed=seed)
     run_dir = args.output / task / name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -575,6 +580,7 @@ def plot(table: dict, path: Path) -> None:
         "diffusion": "tab:orange",
     }
     for i, (n, split) in enumerate(bars):
+        policy, _, seed = _name_parts(n)
         # a run not made yet is a gap, not a 0% bar
         vals = [runs[(t, n)]["success"][split]["success"] if (t, n) in runs else np.nan for t in tasks]
         ax.bar(
@@ -582,10 +588,10 @@ def plot(table: dict, path: Path) -> None:
             vals,
             width,
             label=f"{labels[n]} ({split} objects)",
-            color=colours.get(_name_parts(n)[0], "tab:gray"),
+            color=colours.get(policy, "tab:gray"),
             alpha=1.0 if split == "train" else 0.55,
-            hatch=("//" if split != "train" else "") + ("." * min(_name_parts(n)[2], 3)) or None,
-            edgecolor="black" if _name_parts(n)[2] else None,
+            hatch=("//" if split != "train" else "") + ("." * min(seed, 3)) or None,
+            edgecolor="black" if seed else None,
         )
     ax.set_xticks(x, tasks)
     ax.set_ylabel("success (%), held-out layouts")

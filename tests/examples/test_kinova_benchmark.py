@@ -275,29 +275,33 @@ def test_one_run_trains_once_for_its_budget_and_evaluates_both_object_splits(tmp
         bench.one_run(args, task="battery_slot", policy="cf_norot")
 
 
-def test_given_steps_replace_the_pilot_and_the_budget(tmp_path, monkeypatch):
-    """``--steps``: no pilot, the run trains exactly those steps, and they are part of its settings (a run
-    trained for a budget is not reused for them, nor the other way round)."""
-    calls = []
+def _fake_commands(calls: list, *, wall_s: float):
+    """A stand-in for the benchmark's ``_run``: records each command; lerobot-train leaves the final
+    checkpoint's folder, lerobot-eval an ``eval_info.json`` with one success in two episodes."""
 
     def fake_run(cmd, *, log, env=None):
         calls.append(cmd)
         flag = {c.split("=", 1)[0]: c.split("=", 1)[1] for c in cmd[1:] if "=" in c}
         if cmd[0].endswith("lerobot-train"):
-            steps = int(flag["--steps"])
-            (Path(flag["--output_dir"]) / "checkpoints" / f"{steps:06d}" / "pretrained_model").mkdir(
-                parents=True
-            )
+            out = Path(flag["--output_dir"]) / "checkpoints" / f"{int(flag['--steps']):06d}"
+            (out / "pretrained_model").mkdir(parents=True)
         else:
             out = Path(flag["--output_dir"])
             out.mkdir(parents=True)
             metrics = {"successes": [True, False], "max_rewards": [1.0, 0.0]}
             (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
         log.write_text("done\n")
-        return 30.0
+        return wall_s
 
+    return fake_run
+
+
+def test_given_steps_replace_the_pilot_and_the_budget(tmp_path, monkeypatch):
+    """``--steps``: no pilot, the run trains exactly those steps, and they are part of its settings (a run
+    trained for a budget is not reused for them, nor the other way round)."""
+    calls = []
     data = _demos(tmp_path / "data", [1.0, 0.0])
-    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=30.0))
     monkeypatch.setattr(bench, "collect", lambda **kw: data)
     args = _args(tmp_path)
     args.steps = 1900
@@ -327,23 +331,8 @@ def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path,
     """``--train-seed N``: lerobot-train's --seed, a run folder and table key of its own, its own label;
     seed 0 keeps the names and settings of the tables written before the flag existed."""
     calls = []
-
-    def fake_run(cmd, *, log, env=None):
-        calls.append(cmd)
-        flag = {c.split("=", 1)[0]: c.split("=", 1)[1] for c in cmd[1:] if "=" in c}
-        if cmd[0].endswith("lerobot-train"):
-            out = Path(flag["--output_dir"]) / "checkpoints" / f"{int(flag['--steps']):06d}"
-            (out / "pretrained_model").mkdir(parents=True)
-        else:
-            out = Path(flag["--output_dir"])
-            out.mkdir(parents=True)
-            metrics = {"successes": [True, False], "max_rewards": [1.0, 0.0]}
-            (out / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
-        log.write_text("done\n")
-        return 1.0
-
     data = _demos(tmp_path / "data", [1.0, 0.0])
-    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
     monkeypatch.setattr(bench, "collect", lambda **kw: data)
     args = _args(tmp_path)
     args.steps, args.episodes = 200, 2
