@@ -47,6 +47,10 @@ comparison at equal steps with a run trained before, on a CPU that other jobs sh
 trains with ``lerobot-train --seed=N`` on the same demonstrations and evaluates on the same layouts; a seed
 other than 0 is a run of its own (``cf_vn_seed1``, ``diffusion_lr3e-4_seed1``), beside seed 0 in the table.
 
+``--camera 640x480`` collects, trains and evaluates with the twin camera's depth stream at that size instead of
+the robot's 160 x 120 (the same field of view and pose: finer pixels on the same scene); give it its own
+``--output``, as its demonstrations are its own.
+
 A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
 threads, flags, the YAML config's text, the training seed) differ from the command's is an error, not a reuse; a trained run
 whose evaluations had other settings (episodes, gripper levels, progress stages) keeps its training and is
@@ -156,18 +160,57 @@ def _episodes_in(root: Path) -> int:
     return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
 
 
-def collect(*, task: str, root: Path, state_only: bool, episodes: int, log: Path) -> Path:
-    """The task's demonstrations (twin seeds 0..), collected once and reused; returns the dataset root."""
+def _camera(args) -> list[int] | None:
+    """The command's ``--camera`` as [width, height] (None: the robot camera's default size)."""
+    return getattr(args, "camera", None)
+
+
+def camera_flags(camera: list[int] | None, *, env: bool) -> list[str]:
+    """The camera size for ``lerobot-eval``'s env (``env``) or for the collector; none for the default."""
+    if camera is None:
+        return []
+    w, h = camera
+    return (
+        [f"--env.camera_width={w}", f"--env.camera_height={h}"]
+        if env
+        else [f"--camera-width={w}", f"--camera-height={h}"]
+    )
+
+
+def collected_camera(root: Path) -> list[int] | None:
+    """[width, height] of the depth camera the demonstrations at ``root`` were collected with."""
+    from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+
+    step = depth_to_points_step_from_dataset_meta(root)
+    return None if step is None else [int(step.cameras[0]["width"]), int(step.cameras[0]["height"])]
+
+
+def collect(
+    *, task: str, root: Path, state_only: bool, episodes: int, log: Path, camera: list[int] | None = None
+) -> Path:
+    """The task's demonstrations (twin seeds 0..), collected once and reused; returns the dataset root.
+    ``camera``: [width, height] of the twin camera (None: the default); a state-only copy has no camera."""
+    from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
+
     if (root / "meta" / "curveflow_pointcloud.json").exists():
         if (held := _episodes_in(root)) != episodes:
             raise SystemExit(
                 f"{root} holds {held} demonstrations, not --demos {episodes}: "
                 "delete it to collect again, or pass its number"
             )
+        default = KinovaGen3CameraConfig()
+        wanted = camera or [default.width, default.height]
+        if not state_only and (have := collected_camera(root)) != wanted:
+            raise SystemExit(
+                f"{root} was collected with a {have[0]}x{have[1]} camera, not --camera {wanted[0]}x{wanted[1]}: "
+                "give another --output, or delete it to collect again"
+            )
         return root
     cmd = [_bin("curveflow-kinova-collect"), f"--task={task}", f"--episodes={episodes}", f"--root={root}"]
     if state_only:
         cmd.append("--layout=state_only")
+    else:
+        cmd += camera_flags(camera, env=False)
     _run([*cmd, "--overwrite"], log=log)
     return root
 
@@ -197,7 +240,8 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
 
 # What the training depends on ("steps" only where --steps replaced the budget; .get: older runs lack it).
 # "train_seed" only where it is not 0, so that the tables written before it existed still match.
-TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads", "train_seed")
+# "camera" only where --camera is not the robot's default size, for the same reason.
+TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads", "train_seed", "camera")
 
 
 def _train_settings(stored: dict) -> dict:
@@ -218,6 +262,7 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
         "demos": int(args.demos),
         "threads": int(args.threads),
         **({"train_seed": seed} if seed else {}),
+        **({"camera": _camera(args)} if _camera(args) else {}),
         **eval_settings(args, levels=levels),
     }
 
@@ -278,7 +323,14 @@ def zero_action_success(*, task: str, split: str, episodes: int) -> float:
 
 
 def eval_command(
-    *, checkpoint: Path, task: str, split: str, episodes: int, out: Path, gripper_levels: list[float] | None
+    *,
+    checkpoint: Path,
+    task: str,
+    split: str,
+    episodes: int,
+    out: Path,
+    gripper_levels: list[float] | None,
+    camera: list[int] | None = None,
 ) -> list[str]:
     levels = (
         [] if gripper_levels is None else [f"--env.gripper_levels=[{','.join(map(str, gripper_levels))}]"]
@@ -295,6 +347,7 @@ def eval_command(
         "--policy.device=cpu",
         f"--output_dir={out}",
         *levels,
+        *camera_flags(camera, env=True),
     ]
 
 
@@ -311,6 +364,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         state_only=state_only,
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
+        camera=_camera(args),
     )
     # the run's own copy of the demos, complete once collect() returns (a second command may still be
     # writing the other copy)
@@ -376,6 +430,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
                 episodes=args.episodes,
                 out=out,
                 gripper_levels=levels,
+                camera=_camera(args),
             )
             commit = _git_commit()  # the code the evaluation starts with
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})
@@ -547,6 +602,7 @@ def write_markdown(table: dict, path: Path) -> None:
             )
             + f", {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
             f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
+            + (f"; camera {cam[0]}x{cam[1]}" if (cam := r["settings"].get("camera")) else "")
             + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
                 if r["changes_to_defaults"]
@@ -644,6 +700,20 @@ def _seed(text: str) -> int:
     return seed
 
 
+def _camera_size(text: str) -> list[int] | None:
+    """``640x480`` -> [640, 480]; the robot camera's default size -> None (recorded as no --camera)."""
+    from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
+
+    m = re.fullmatch(r"(\d+)x(\d+)", text.strip())
+    if m is None or min(int(m.group(1)), int(m.group(2))) < 1:
+        raise argparse.ArgumentTypeError(
+            f"a camera size is WIDTHxHEIGHT in pixels, e.g. 640x480, got '{text}'"
+        )
+    size = [int(m.group(1)), int(m.group(2))]
+    default = KinovaGen3CameraConfig()
+    return None if size == [default.width, default.height] else size
+
+
 def _learning_rate(text: str) -> str:
     try:
         if float(text) > 0:
@@ -685,6 +755,13 @@ def main(argv: list[str] | None = None) -> None:
         default="demos",
         help="openings every policy's gripper commands are rounded to in evaluation: demos (the default: "
         "the distinct openings the task's demonstrations commanded), a list such as 0,0.5,1, or none",
+    )
+    p.add_argument(
+        "--camera",
+        type=_camera_size,
+        default=None,
+        help="the twin camera's depth stream, WIDTHxHEIGHT (default: the robot's 160x120); demonstrations, "
+        "training and evaluation at that size (give it its own --output)",
     )
     p.add_argument("--output", type=Path, default=Path("outputs/kinova"))
     p.add_argument("--results", type=Path, default=Path("results/kinova"))

@@ -184,7 +184,9 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     ``--env.control=joint``: joint-angle state (8,) and actions (8,) instead of the tool pose (envs/kinova.py).
     ``--env.gripper_levels=[0.0,0.5,1.0]``: each gripper command rounded to the nearest of these openings
     before it is sent (the robot's ``gripper_levels``: the openings the demonstrations commanded).
-    ``observation.state`` (17,) and ``observation.images.front_depth`` (1, 120, 160) in millimetres, as the
+    ``--env.camera_width=640 --env.camera_height=480``: the twin camera's size, as the demonstrations were
+    collected (``curveflow-kinova-collect --camera-width``; default 160 x 120).
+    ``observation.state`` (17,) and ``observation.images.front_depth`` (1, H, W) in millimetres, as the
     collector's dataset gives them; ``observation.environment_state`` (8,) is privileged (object and target
     positions and yaws), for state-based reference policies only.
     """
@@ -196,12 +198,14 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     episode_length: int = 300
     settle_periods: int = 10
     gripper_levels: list[float] | None = None  # the robot's: gripper commands rounded to these openings
+    camera_width: int = 160  # the twin camera's depth stream, as the demonstrations were collected
+    camera_height: int = 120
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+        from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
         from lerobot_curveflow.robots.kinova_gen3.schema import (
             ACTION_KEYS,
             JOINT_ACTION_KEYS,
@@ -226,7 +230,11 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
         levels = self.gripper_levels
         if levels is not None and (not levels or not all(0.0 <= float(v) <= 1.0 for v in levels)):
             raise ValueError(f"--env.gripper_levels must be openings in [0, 1], got {levels}")
-        cam = KinovaGen3Config().camera
+        if self.camera_width < 1 or self.camera_height < 1:
+            raise ValueError(
+                f"--env.camera_width / --env.camera_height must be >= 1, got {self.camera_width} x {self.camera_height}"
+            )
+        cam = KinovaGen3CameraConfig(width=self.camera_width, height=self.camera_height)
         depth = f"images.{cam.name}_depth"
         self.features = {
             "action": PolicyFeature(type=FeatureType.ACTION, shape=(len(action_keys),)),
@@ -249,6 +257,8 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
             "control": self.control,
             "settle_periods": self.settle_periods,
             "gripper_levels": self.gripper_levels,
+            "camera_width": self.camera_width,
+            "camera_height": self.camera_height,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
         }

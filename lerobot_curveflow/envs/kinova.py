@@ -5,7 +5,8 @@ one 50 ms control period per step, the safety layer and the watchdog on every ac
 robot gives, in the form LeRobot's dataset reader gives the recorded frames:
 
 - ``agent_pos`` (17,) -> ``observation.state`` (the robot's ``STATE_KEYS``);
-- ``images.<cam>_depth`` (1, H, W) float32 millimetres -> ``observation.images.<cam>_depth`` (a checkpoint
+- ``images.<cam>_depth`` (1, H, W) float32 millimetres (H x W: ``camera_height`` x ``camera_width``, by default
+  the robot camera's 120 x 160; a checkpoint's camera must match it, as its preprocessor checks) -> ``observation.images.<cam>_depth`` (a checkpoint
   trained on the collector's or a ``lerobot-record`` dataset turns it into points in its own preprocessor);
 - ``environment_state`` (8,): the object's position and yaw, the target fixture's (bin, peg, slot, box)
   position and yaw, privileged, for state-based reference policies only.
@@ -74,8 +75,11 @@ class KinovaTwinEnv(gym.Env):
         robot_config: Any = None,
         control: str = "pose",
         gripper_levels: list[float] | None = None,
+        camera_width: int | None = None,
+        camera_height: int | None = None,
     ):
         from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3, KinovaGen3Config
+        from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
         from lerobot_curveflow.robots.kinova_gen3.schema import (
             ACTION_KEYS,
             JOINT_ACTION_KEYS,
@@ -93,8 +97,22 @@ class KinovaTwinEnv(gym.Env):
         self.task_description = get_task(task).description  # the collector's dataset task string
         self.render_mode = render_mode
         self.settle_periods = int(settle_periods)
-        if robot_config is not None and gripper_levels is not None:
-            raise ValueError("give gripper_levels on robot_config, not beside it")
+        beside = [
+            name
+            for name, v in [
+                ("gripper_levels", gripper_levels),
+                ("camera_width", camera_width),
+                ("camera_height", camera_height),
+            ]
+            if v is not None
+        ]
+        if robot_config is not None and beside:
+            raise ValueError(f"give {beside} on robot_config, not beside it")
+        default_cam = KinovaGen3CameraConfig()
+        width = default_cam.width if camera_width is None else int(camera_width)
+        height = default_cam.height if camera_height is None else int(camera_height)
+        if width < 1 or height < 1:
+            raise ValueError(f"the camera needs at least 1 x 1 pixels, got {width} x {height}")
         config = robot_config or KinovaGen3Config(
             twin_realtime=False,
             calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
@@ -102,6 +120,7 @@ class KinovaTwinEnv(gym.Env):
             task=task,
             task_split=task_split,
             gripper_levels=gripper_levels,
+            camera=KinovaGen3CameraConfig(width=width, height=height),
         )
         if config.task != task:
             raise ValueError(f"robot_config.task={config.task!r} differs from task={task!r}")

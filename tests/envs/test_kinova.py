@@ -5,6 +5,7 @@ import pytest
 
 from lerobot_curveflow.envs.configs import CurveFlowKinovaEnvConfig
 from lerobot_curveflow.envs.kinova import KinovaTwinEnv
+from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
 from lerobot_curveflow.robots.kinova_gen3.expert import SortExpert
 from lerobot_curveflow.robots.kinova_gen3.safety import rotation_from_6d, rotation_to_6d
 from lerobot_curveflow.robots.kinova_gen3.schema import ACTION_KEYS, STATE_KEYS
@@ -160,6 +161,25 @@ def test_gripper_levels_reach_the_robot():
 
     with pytest.raises(ValueError, match="robot_config"):
         KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=False), gripper_levels=[0.0, 1.0])
+
+
+def test_the_camera_size_reaches_the_twin_and_the_features():
+    cfg = CurveFlowKinovaEnvConfig(camera_width=80, camera_height=60)
+    assert cfg.features["images.front_depth"].shape == (1, 60, 80)
+    e = cfg.make_env()
+    try:
+        obs, _ = e.reset(seed=0)
+        assert obs["images.front_depth"].shape == (1, 60, 80) and e.observation_space.contains(obs)
+        cam = e.unwrapped.robot.config.camera
+        # the same field of view at half the pixels: half the focal length in pixels
+        assert cam.fy == pytest.approx(0.5 * KinovaGen3Config().camera.fy)
+        assert 400 < np.median(obs["images.front_depth"][obs["images.front_depth"] > 0]) < 3000
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="camera_width"):
+        CurveFlowKinovaEnvConfig(camera_width=0)
+    with pytest.raises(ValueError, match="camera_width"):
+        KinovaTwinEnv(robot_config=KinovaGen3Config(twin_realtime=False), camera_width=80)
 
 
 @pytest.mark.parametrize("task", ["battery_slot", "tool_container"])

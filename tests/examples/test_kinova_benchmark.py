@@ -362,3 +362,70 @@ def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path,
     assert "| CurveFlow (VN frame) | CurveFlow (VN frame), training seed 1 |" in header
     bench.plot(table, tmp_path / "seeds.png")
     assert (tmp_path / "seeds.png").stat().st_size > 1000
+
+
+def test_a_camera_size_reaches_the_collector_the_env_and_the_table(tmp_path, monkeypatch):
+    """``--camera WxH``: the demonstrations collected, and every evaluation run, at that size; part of the
+    training settings only where it is not the robot's default (older tables still match)."""
+    from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+
+    assert bench._camera_size("640x480") == [640, 480]
+    assert bench._camera_size("160x120") is None  # the default, recorded as no --camera
+    for bad in ("640", "0x480", "axb"):
+        with pytest.raises(argparse.ArgumentTypeError, match="WIDTHxHEIGHT"):
+            bench._camera_size(bad)
+    calls, seen = [], []
+    data = _demos(tmp_path / "data", [1.0, 0.0])
+    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
+    monkeypatch.setattr(bench, "collect", lambda **kw: seen.append(kw) or data)
+    args = _args(tmp_path)
+    args.steps, args.episodes = 200, 2
+    assert "camera" not in bench.settings(args, policy="cf_vn", levels=None)
+    args.camera = [640, 480]
+    run = bench.one_run(args, task="battery_slot", policy="cf_vn")
+    assert seen[0]["camera"] == [640, 480] and run["settings"]["camera"] == [640, 480]
+    evals = [c for c in calls if c[0].endswith("lerobot-eval")]
+    assert len(evals) == 2 and all(
+        "--env.camera_width=640" in c and "--env.camera_height=480" in c for c in evals
+    )
+    assert not any(
+        flag.startswith(("--camera", "--env.camera")) for flag in calls[0]
+    )  # training reads the demonstrations' own camera
+    bench.write_markdown({"runs": {"battery_slot|cf_vn": run}, "floors": {}}, tmp_path / "cam.md")
+    assert "camera 640x480" in (tmp_path / "cam.md").read_text()
+    args.camera = None  # the same folder at the default size: other settings
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(args, task="battery_slot", policy="cf_vn")
+
+    # the real collect(): the flags on a new collection, and demonstrations of another size refused
+    monkeypatch.undo()
+    monkeypatch.setattr(bench, "_run", lambda cmd, *, log, env=None: calls.append(cmd))
+    root = tmp_path / "new"
+    bench.collect(
+        task="battery_slot",
+        root=root,
+        state_only=False,
+        episodes=2,
+        log=tmp_path / "c.log",
+        camera=[640, 480],
+    )
+    assert calls[-1][0].endswith("curveflow-kinova-collect") and "--camera-width=640" in calls[-1]
+    assert "--camera-height=480" in calls[-1]
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2}))
+    spec = KinovaGen3Config().camera.depth_to_points_spec()  # collected at the default 160 x 120
+    write_pointcloud_meta(root=root, step=DepthToPointsStep(cameras=[spec]))
+    with pytest.raises(SystemExit, match="160x120 camera, not --camera 640x480"):
+        bench.collect(
+            task="battery_slot",
+            root=root,
+            state_only=False,
+            episodes=2,
+            log=tmp_path / "c.log",
+            camera=[640, 480],
+        )
+    assert (
+        bench.collect(task="battery_slot", root=root, state_only=False, episodes=2, log=tmp_path / "c.log")
+        == root
+    )

@@ -55,7 +55,7 @@ from lerobot_curveflow.data.collect import (
     mask_depth_outside,
 )
 
-from .config_kinova_gen3 import KinovaGen3Config
+from .config_kinova_gen3 import KinovaGen3CameraConfig, KinovaGen3Config
 from .kinova_gen3 import KinovaGen3
 from .safety import rotation_from_6d, rotation_to_6d
 from .schema import ACTION_KEYS, ACTION_LAYOUT, ENV_STATE_KEYS, STATE_KEYS, STATE_LAYOUT
@@ -158,6 +158,24 @@ def run_expert_episode(
     return twin.is_success()
 
 
+def twin_collect_config(
+    *, camera_width: int | None = None, camera_height: int | None = None
+) -> KinovaGen3Config:
+    """The synchronous twin the collector steps, its camera ``camera_width`` x ``camera_height`` pixels (None:
+    the camera config's default; the intrinsics follow from the size and the twin's field of view)."""
+    default = KinovaGen3CameraConfig()
+    camera = KinovaGen3CameraConfig(
+        width=default.width if camera_width is None else int(camera_width),
+        height=default.height if camera_height is None else int(camera_height),
+    )
+    return KinovaGen3Config(
+        twin_realtime=False,
+        calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
+        write_camera_file=False,
+        camera=camera,
+    )
+
+
 def collect(
     *,
     episodes: int = 50,
@@ -196,11 +214,7 @@ def collect(
             raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
         shutil.rmtree(root)
     # the caller's config is left as given: task, split, camera_failure and use_rgb are set on a copy
-    config = copy.deepcopy(config) or KinovaGen3Config(
-        twin_realtime=False,
-        calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
-        write_camera_file=False,
-    )
+    config = copy.deepcopy(config) or twin_collect_config()
     if config.backend != "twin" or config.twin_realtime:
         raise ValueError("the collector needs backend='twin' with twin_realtime=False")
     if task is not None:
@@ -332,8 +346,15 @@ def main(argv: list[str] | None = None) -> None:
         default=True,
         help="store depth outside the crop box as 0 (same points, faster video decoding)",
     )
+    cam = KinovaGen3CameraConfig()
+    p.add_argument(
+        "--camera-width", type=int, default=cam.width, help="the twin camera's depth stream (pixels)"
+    )
+    p.add_argument("--camera-height", type=int, default=cam.height)
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
+    if a.camera_width < 1 or a.camera_height < 1:
+        p.error(f"--camera-width and --camera-height must be >= 1, got {a.camera_width}x{a.camera_height}")
     ds = collect(
         episodes=a.episodes,
         root=a.root,
@@ -348,6 +369,7 @@ def main(argv: list[str] | None = None) -> None:
         layout=a.layout,
         depth_video_gop=a.depth_video_gop,
         mask_depth=a.mask_depth,
+        config=twin_collect_config(camera_width=a.camera_width, camera_height=a.camera_height),
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
 

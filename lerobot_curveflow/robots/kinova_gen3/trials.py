@@ -75,6 +75,18 @@ def summarize_ms(samples: list[float]) -> dict[str, float] | None:
     }
 
 
+def checkpoint_camera(preprocessor, *, name: str = "front") -> dict[str, int] | None:
+    """``{"width", "height"}`` of the robot camera ``name`` in a checkpoint's depth-to-points step (the camera
+    its demonstrations were collected with), so that the twin renders that size; None when the preprocessor
+    has no such camera (a checkpoint trained on points: the robot's default camera)."""
+    key = f"observation.images.{name}_depth"
+    for step in getattr(preprocessor, "steps", []):
+        for spec in getattr(step, "cameras", None) or []:
+            if isinstance(spec, dict) and spec.get("key") == key:
+                return {"width": int(spec["width"]), "height": int(spec["height"])}
+    return None
+
+
 def _recover(robot) -> None:
     """After a failed trial: a fault cleared, a lost connection reconnected (a failure here is logged; the next
     trial then fails with its own error)."""
@@ -118,7 +130,7 @@ def run_trials(
 
     from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
 
-    from .config_kinova_gen3 import KinovaGen3Config
+    from .config_kinova_gen3 import KinovaGen3CameraConfig, KinovaGen3Config
     from .kinova_gen3 import KinovaGen3
     from .schema import ACTION_KEYS
 
@@ -141,7 +153,9 @@ def run_trials(
         pretrained_path=str(policy_path),
         preprocessor_overrides={"device_processor": {"device": device}},
     )
+    camera = checkpoint_camera(pre)
     config = KinovaGen3Config(
+        camera=KinovaGen3CameraConfig() if camera is None else KinovaGen3CameraConfig(**camera),
         fps=fps,
         twin_realtime=realtime,
         calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
@@ -223,6 +237,11 @@ def run_trials(
                 logger.warning("trial %d (seed %d) failed with %s", i, s, error)
                 _recover(robot)
             steps_total += steps
+            try:
+                end = robot.backend.placement_error()
+            except Exception as e:  # a trial that failed before its layout was laid out
+                logger.warning("trial %d (seed %d): no placement error (%s: %s)", i, s, type(e).__name__, e)
+                end = {"offset_mm": None, "yaw_error_deg": None}
             results.append(
                 {
                     "seed": s,
@@ -230,6 +249,9 @@ def run_trials(
                     "steps": steps,
                     "seconds": time.perf_counter() - start,
                     "error": error,
+                    # where the object ended against its target (twin.placement_error)
+                    "final_offset_mm": end["offset_mm"],
+                    "final_yaw_error_deg": end["yaw_error_deg"],
                 }
             )
     finally:
@@ -254,6 +276,7 @@ def run_trials(
         "inference_graph": policy.config.inference_graph,
         "solver_step_traced_shapes": _traced_graphs(policy),
         "gripper_levels": config.gripper_levels,
+        "camera": {"width": config.camera.width, "height": config.camera.height},
         # what the latencies depend on besides the machine: torch's CPU threads, the package, when it ran
         "torch_threads": torch.get_num_threads(),
         "curveflow_version": curveflow_version,
@@ -305,6 +328,14 @@ def format_report(report: dict[str, Any]) -> str:
     for stage, s in report["latency_ms"].items():
         if s is not None:
             lines.append(f"| {stage} | {s['median']:.1f} | {s['p95']:.1f} | {s['max']:.1f} | {s['n']} |")
+    failed = [r for r in report["trials"] if not r["success"] and r.get("final_offset_mm") is not None]
+    if failed:
+        yaws = [r["final_yaw_error_deg"] for r in failed if r.get("final_yaw_error_deg") is not None]
+        yaw = f", yaw off by {np.median(yaws):.1f} deg" if yaws else ""
+        lines.append(
+            f"{len(failed)} failed trial(s) ended with the object, median, "
+            f"{np.median([r['final_offset_mm'] for r in failed]):.1f} mm from its target's centre{yaw}"
+        )
     errors = [r for r in report["trials"] if r["error"]]
     if errors:
         lines.append(

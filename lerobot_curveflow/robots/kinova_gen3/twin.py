@@ -26,7 +26,7 @@ from .backend import ArmConnectionError, ArmFaultError, ArmState, SimulatedArmBa
 from .config_kinova_gen3 import KinovaGen3Config
 from .safety import axis_angle_matrix, cartesian_servo_twist, limit_position_step, limit_rotation_step
 from .tasks import SceneState, TaskLayout, get_task
-from .tasks.base import quat_yaw
+from .tasks.base import fold_yaw, quat_yaw
 from .twin_model import (
     FINGER_JOINTS,
     FINGER_TRAVEL,
@@ -206,6 +206,21 @@ class KinovaTwin(SimulatedArmBackend):
         target, target_yaw = self.target_pose()
         yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
         return np.array([*pos, yaw, *target, target_yaw], dtype=np.float32)
+
+    def placement_error(self) -> dict[str, float | None]:
+        """How far the object is from its target fixture now: ``offset_mm``, the horizontal distance between
+        their centres, and ``yaw_error_deg``, the object's yaw against the fixture's folded by the object's
+        symmetry (None for a round object). What a failed trial's end says about why it failed."""
+        pos, rot = self.part_pose()
+        target, target_yaw = self.target_pose()
+        period = next(v.symmetry for v in self.task.objects(split=self.split) if v.name == self.layout.object)
+        yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        return {
+            "offset_mm": float(1000.0 * np.linalg.norm(pos[:2] - target[:2])),
+            "yaw_error_deg": None
+            if period <= 0
+            else abs(float(np.degrees(fold_yaw(yaw - target_yaw, period)))),
+        }
 
     def bin_position(self) -> np.ndarray:
         """The target fixture's position (3,)."""

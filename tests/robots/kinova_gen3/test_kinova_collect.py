@@ -212,3 +212,29 @@ def test_kinova_dataset_gives_its_layouts_and_a_wrong_one_is_named(twin_datasets
     with pytest.raises(ValueError, match="action_layout") as err:
         make_policy(CurveFlowConfig(**TINY, action_layout=wrong), ds_meta=meta)
     assert str(wrong) in str(err.value) and str(list(ACTION_LAYOUT)) in str(err.value)
+
+
+def test_the_collectors_camera_size_reaches_the_dataset_and_its_camera_spec(tmp_path):
+    from lerobot_curveflow.robots.kinova_gen3.collect import main
+
+    root = tmp_path / "small_camera"
+    main(
+        [
+            "--episodes=1",
+            f"--root={root}",
+            "--seed=5",
+            "--num-points=64",
+            "--camera-width=80",
+            "--camera-height=60",
+        ]
+    )
+    ds = LeRobotDataset(REPO, root=root)
+    assert tuple(ds.meta.features[DEPTH]["shape"][:2]) == (60, 80)
+    (cam,) = json.loads((root / "meta" / "curveflow_pointcloud.json").read_text())["config"]["cameras"]
+    default = KinovaGen3Config().camera
+    assert (cam["width"], cam["height"]) == (80, 60)
+    assert cam["fy"] == pytest.approx(0.5 * default.fy) and cam["cx"] == pytest.approx(39.5)
+    item = ds[0]
+    assert item[DEPTH].shape[-2:] == (60, 80)
+    with pytest.raises(SystemExit):
+        main(["--episodes=1", f"--root={tmp_path / 'x'}", "--camera-width=0"])

@@ -24,8 +24,10 @@ def test_forward_kinematics_is_the_twins_tool(robot):
     fk_pos, fk_rot = twin.ik.forward(q)
     now_pos, now_rot = twin.measured_pose()
     assert np.linalg.norm(now_pos - pos) > 0.02
-    # the twin's pose is from the last physics substep's kinematics, its joints one 2 ms integration later
-    np.testing.assert_allclose(fk_pos, now_pos, atol=1e-5)
+    # the twin's pose is from the last physics substep's kinematics, its joints one integration step later:
+    # they differ by what the tool moves in that step (the watchdog may have stopped the arm, or not)
+    moved_in_a_step = twin.ee_speed() * twin.model.opt.timestep
+    np.testing.assert_allclose(fk_pos, now_pos, atol=1e-5 + 2.0 * moved_in_a_step)
     np.testing.assert_allclose(fk_rot, now_rot, atol=1e-4)
 
 

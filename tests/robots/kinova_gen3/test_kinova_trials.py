@@ -45,6 +45,9 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
     assert lat["preprocess"]["n"] == lat["postprocess"]["n"] == 40
     assert lat["chunk"]["n"] == 2 * 5  # a new chunk every n_action_steps = 4 steps
     assert "success 0.0% over 2 trials" in format_report(report)
+    assert all(t["final_offset_mm"] > 10.0 for t in report["trials"])  # the cube still on the table
+    assert "2 failed trial(s) ended with the object, median" in format_report(report)
+    assert report["camera"] == {"width": 160, "height": 120}  # the checkpoint's camera
     assert report["num_inference_steps"] == 2  # the checkpoint's
     assert report["torch_threads"] == torch.get_num_threads() and report["curveflow_version"]
     assert report["started_utc"] <= report["finished_utc"]
@@ -122,3 +125,22 @@ def test_a_trial_that_raises_is_a_failure_and_the_run_goes_on(checkpoint, monkey
     assert first["error"] == "RuntimeError: injected" and not first["success"] and first["steps"] == 0
     assert second["error"] is None and second["steps"] == 4
     assert "1 trial(s) ended with an error" in format_report(report)
+
+
+def test_the_twin_renders_the_checkpoints_camera_size(tmp_path, tiny_depth_policy):
+    from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
+    from lerobot_curveflow.robots.kinova_gen3.trials import checkpoint_camera
+
+    camera = KinovaGen3CameraConfig(width=80, height=60)
+    robot = KinovaGen3(
+        KinovaGen3Config(twin_realtime=False, calibration_dir=tmp_path / "calib", camera=camera)
+    )
+    policy, pre, post = tiny_depth_policy(robot, tmp_path)
+    assert checkpoint_camera(pre) == {"width": 80, "height": 60}
+    assert checkpoint_camera(pre, name="wrist") is None
+    out = tmp_path / "pretrained_model"
+    for part in (policy, pre, post):
+        part.save_pretrained(out)
+    report = run_trials(policy_path=out, trials=1, realtime=False, max_seconds=0.2, progress=False)
+    assert report["camera"] == {"width": 80, "height": 60}
+    assert report["trials"][0]["error"] is None and report["trials"][0]["steps"] == 4

@@ -1,6 +1,7 @@
 """The twin's camera agrees with the config's intrinsics/extrinsic (through the depth-to-points maths)."""
 
 import numpy as np
+import pytest
 import torch
 
 from lerobot_curveflow.pointcloud.depth import CameraSpec, backproject
@@ -136,3 +137,25 @@ def test_a_blocked_tool_does_not_wind_the_setpoint_up():
         leads.append(float(np.linalg.norm(twin._servo_pos - measured)))
     assert max(leads[60:]) <= MAX_SETPOINT_LEAD_M + 1e-9
     twin.close()
+
+
+def test_placement_error_is_the_offset_and_the_folded_yaw(make_twin_robot):
+    import mujoco
+
+    from lerobot_curveflow.robots.kinova_gen3.tasks.base import quat_yaw
+
+    twin = make_twin_robot(task="battery_slot").backend
+    twin.reset(seed=3)
+    target, target_yaw = twin.target_pose()
+    q = twin._object_q[twin.layout.object]
+    # the block 3 mm and 4 mm off the slot's centre, turned 180 + 10 deg: the same block seen 10 deg off
+    twin.data.qpos[q : q + 3] = [target[0] + 0.003, target[1] - 0.004, 0.2]
+    twin.data.qpos[q + 3 : q + 7] = quat_yaw(target_yaw + np.pi + np.radians(10.0))
+    mujoco.mj_forward(twin.model, twin.data)
+    err = twin.placement_error()
+    assert err["offset_mm"] == pytest.approx(5.0, abs=1e-6)
+    assert err["yaw_error_deg"] == pytest.approx(10.0, abs=1e-6)
+    ring = make_twin_robot(task="ring_peg").backend
+    ring.reset(seed=3)
+    assert ring.placement_error()["yaw_error_deg"] is None  # a round ring has no yaw to be off by
+    assert ring.placement_error()["offset_mm"] > 10.0  # it starts away from the peg
