@@ -5,9 +5,10 @@ one 50 ms control period per step, the safety layer and the watchdog on every ac
 robot gives, in the form LeRobot's dataset reader gives the recorded frames:
 
 - ``agent_pos`` (17,) -> ``observation.state`` (the robot's ``STATE_KEYS``);
-- ``images.<cam>_depth`` (1, H, W) float32 millimetres (H x W: ``camera_height`` x ``camera_width``, by default
-  the robot camera's 120 x 160; a checkpoint's camera must match it, as its preprocessor checks) -> ``observation.images.<cam>_depth`` (a checkpoint
-  trained on the collector's or a ``lerobot-record`` dataset turns it into points in its own preprocessor);
+- ``images.<cam>_depth`` (1, H, W) float32 millimetres -> ``observation.images.<cam>_depth`` (a checkpoint
+  trained on the collector's or a ``lerobot-record`` dataset turns it into points in its own preprocessor;
+  H x W is ``camera_height`` x ``camera_width``, by default the robot camera's 120 x 160, and must be the
+  size the checkpoint's demonstrations were collected at, which its preprocessor checks);
 - ``environment_state`` (8,): the object's position and yaw, the target fixture's (bin, peg, slot, box)
   position and yaw, privileged, for state-based reference policies only.
 

@@ -3,7 +3,10 @@
     python -m lerobot_curveflow.robots.kinova_gen3.collect --episodes 50 --root <dir> [--task sort_shapes]
 
 ``--task``: one of the twin's tasks (``tasks/``: sort, sort_shapes, ring_peg, battery_slot,
-tool_container; default sort), ``--split unseen`` for its held-out objects.
+tool_container; default sort), ``--split unseen`` for its held-out objects. ``--camera-width 640
+--camera-height 480``: the twin camera's depth stream at that size (default 160 x 120; the same field of view
+and pose, so finer pixels on the same scene); evaluate such a checkpoint with ``--env.camera_width`` /
+``--env.camera_height`` (``curveflow-kinova-trials`` reads the size from the checkpoint).
 
 Layouts (``--layout``), those of the Fetch collector (``lerobot_curveflow.data.collect``, whose functions
 this one uses):
