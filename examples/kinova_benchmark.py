@@ -49,10 +49,11 @@ other than 0 is a run of its own (``cf_vn_seed1``, ``diffusion_lr3e-4_seed1``), 
 
 ``--camera 640x480`` collects, trains and evaluates with the twin camera's depth stream at that size instead of
 the robot's 160 x 120 (the same field of view and pose: finer pixels on the same scene); give it its own
-``--output``, as its demonstrations are its own.
+``--output`` and ``--results``, as its demonstrations and runs are its own (the run names do not carry the
+camera). ``diffusion``, which reads no camera, trains on its state-only copy and is evaluated as without it.
 
 A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
-threads, flags, the YAML config's text, the training seed) differ from the command's is an error, not a reuse; a trained run
+threads, flags, the YAML config's text, the training seed, the camera) differ from the command's is an error, not a reuse; a trained run
 whose evaluations had other settings (episodes, gripper levels, progress stages) keeps its training and is
 evaluated again.
 Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
@@ -262,7 +263,8 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
         "demos": int(args.demos),
         "threads": int(args.threads),
         **({"train_seed": seed} if seed else {}),
-        **({"camera": _camera(args)} if _camera(args) else {}),
+        # a camera only for the runs that read one (diffusion trains on the state-only copy)
+        **({"camera": _camera(args)} if _camera(args) and policy != "diffusion" else {}),
         **eval_settings(args, levels=levels),
     }
 
@@ -364,7 +366,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         state_only=state_only,
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
-        camera=_camera(args),
+        camera=None if state_only else _camera(args),
     )
     # the run's own copy of the demos, complete once collect() returns (a second command may still be
     # writing the other copy)
@@ -430,7 +432,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
                 episodes=args.episodes,
                 out=out,
                 gripper_levels=levels,
-                camera=_camera(args),
+                camera=None if state_only else _camera(args),  # diffusion reads no camera
             )
             commit = _git_commit()  # the code the evaluation starts with
             _run(cmd, log=run_dir / f"eval_{split}.log", env={"OMP_NUM_THREADS": str(args.threads)})

@@ -108,7 +108,10 @@ class KinovaTwinEnv(gym.Env):
             if v is not None
         ]
         if robot_config is not None and beside:
-            raise ValueError(f"give {beside} on robot_config, not beside it")
+            raise ValueError(
+                f"{', '.join(beside)} given beside robot_config: set them on it instead "
+                "(robot_config.gripper_levels, robot_config.camera.width / .height)"
+            )
         default_cam = KinovaGen3CameraConfig()
         width = default_cam.width if camera_width is None else int(camera_width)
         height = default_cam.height if camera_height is None else int(camera_height)

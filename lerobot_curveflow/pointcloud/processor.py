@@ -137,7 +137,8 @@ class DepthToPointsStep(ObservationProcessorStep):
             if d.ndim < 2 or tuple(d.shape[-2:]) != (spec.height, spec.width):
                 raise ValueError(
                     f"'{spec.key}': expected depth of shape (B, [m,] 1, {spec.height}, {spec.width}), "
-                    f"got {tuple(torch.as_tensor(depths[spec.key]).shape)}"
+                    f"got {tuple(torch.as_tensor(depths[spec.key]).shape)}: the camera must stream at the size "
+                    "its spec (the dataset's camera) has (the Kinova twin: --env.camera_width / --env.camera_height)"
                 )
             this_lead = tuple(d.shape[:-2])
             if lead is None:

@@ -394,6 +394,9 @@ def test_a_camera_size_reaches_the_collector_the_env_and_the_table(tmp_path, mon
     )  # training reads the demonstrations' own camera
     bench.write_markdown({"runs": {"battery_slot|cf_vn": run}, "floors": {}}, tmp_path / "cam.md")
     assert "camera 640x480" in (tmp_path / "cam.md").read_text()
+    diffusion = bench.one_run(args, task="battery_slot", policy="diffusion")  # it reads no camera
+    assert seen[-1]["camera"] is None and "camera" not in diffusion["settings"]
+    assert not any(flag.startswith("--env.camera") for flag in calls[-1])
     args.camera = None  # the same folder at the default size: other settings
     with pytest.raises(SystemExit, match="other settings"):
         bench.one_run(args, task="battery_slot", policy="cf_vn")

@@ -494,6 +494,14 @@ class KinovaGen3(Robot):
             self._ensure_ok()
             return self.backend.reset(seed=seed)
 
+    def placement_error(self) -> dict[str, float | None]:
+        """Twin only: where the object is against its target (``KinovaTwin.placement_error``), read under the
+        adapter's lock, as the real-time twin's supervisor thread may be stepping it."""
+        if self.config.backend != "twin":
+            raise KinovaGen3Error("placement_error() needs backend='twin'")
+        with self._lock:
+            return self.backend.placement_error()
+
     def advance_twin(self, periods: int) -> None:
         """Synchronous twin: let ``periods`` control periods pass without a command (watchdog included)."""
         if self.config.backend != "twin" or self.config.twin_realtime:

@@ -18,7 +18,10 @@ per step instead (the same success, no timing pressure).
         --seed 1000 --output results/kinova_trials.json
 
 A trial that raises (a fault, a stop for lack of view) is a failure with its error kept; the run goes on
-(a fault is cleared, a lost connection reconnected, before the next trial).
+(a fault is cleared, a lost connection reconnected, before the next trial). Each trial also records where the
+object ended against its target (``final_offset_mm``, ``final_yaw_error_deg``: ``KinovaTwin.placement_error``).
+The twin renders the camera of the checkpoint's depth-to-points step (its size; a checkpoint whose intrinsics
+or extrinsic are not the twin's at that size, one from a real camera, is refused).
 """
 
 from __future__ import annotations
@@ -75,16 +78,37 @@ def summarize_ms(samples: list[float]) -> dict[str, float] | None:
     }
 
 
-def checkpoint_camera(preprocessor, *, name: str = "front") -> dict[str, int] | None:
-    """``{"width", "height"}`` of the robot camera ``name`` in a checkpoint's depth-to-points step (the camera
-    its demonstrations were collected with), so that the twin renders that size; None when the preprocessor
-    has no such camera (a checkpoint trained on points: the robot's default camera)."""
+def checkpoint_camera(preprocessor, *, name: str = "front") -> dict[str, Any] | None:
+    """The camera spec of the robot camera ``name`` in a checkpoint's depth-to-points step (the camera its
+    demonstrations were collected with: size, intrinsics, extrinsic), so that the twin renders that size;
+    None when the preprocessor has no such camera (a checkpoint trained on points: the robot's default)."""
     key = f"observation.images.{name}_depth"
     for step in getattr(preprocessor, "steps", []):
         for spec in getattr(step, "cameras", None) or []:
             if isinstance(spec, dict) and spec.get("key") == key:
-                return {"width": int(spec["width"]), "height": int(spec["height"])}
+                return dict(spec)
     return None
+
+
+def _size(spec: dict[str, Any]) -> dict[str, int]:
+    return {"width": int(spec["width"]), "height": int(spec["height"])}
+
+
+def check_twin_renders(checkpoint: dict[str, Any], twin: dict[str, Any], *, tol: float = 1e-4) -> None:
+    """Raise unless the twin's camera at the checkpoint's size is the checkpoint's camera: the same
+    intrinsics and camera-to-base extrinsic (a checkpoint of another camera, a real RealSense's, would get
+    its points in the wrong place)."""
+    names = ("fx", "fy", "cx", "cy")
+    ours = np.array([float(twin[k]) for k in names] + list(np.ravel(twin["extrinsic"])))
+    theirs = np.array([float(checkpoint[k]) for k in names] + list(np.ravel(checkpoint["extrinsic"])))
+    if ours.shape != theirs.shape or not np.allclose(ours, theirs, atol=tol, rtol=tol):
+        size = _size(checkpoint)
+        raise ValueError(
+            f"the checkpoint's camera is not the twin's at its size ({size['width']}x{size['height']}): "
+            f"checkpoint {dict(zip(names, theirs[:4].round(3).tolist()))}, "
+            f"twin {dict(zip(names, ours[:4].round(3).tolist()))} (fx, fy, cx, cy; the extrinsics compared "
+            "too): run the trials with a checkpoint trained on demonstrations collected in the twin"
+        )
 
 
 def _recover(robot) -> None:
@@ -155,7 +179,7 @@ def run_trials(
     )
     camera = checkpoint_camera(pre)
     config = KinovaGen3Config(
-        camera=KinovaGen3CameraConfig() if camera is None else KinovaGen3CameraConfig(**camera),
+        camera=KinovaGen3CameraConfig() if camera is None else KinovaGen3CameraConfig(**_size(camera)),
         fps=fps,
         twin_realtime=realtime,
         calibration_dir=Path(tempfile.gettempdir()) / "kinova_gen3_calib",
@@ -164,6 +188,8 @@ def run_trials(
         task_split=task_split,
         gripper_levels=gripper_levels,
     )
+    if camera is not None:
+        check_twin_renders(camera, config.camera.depth_to_points_spec())
     robot = KinovaGen3(config)
     features = combine_feature_dicts(
         hw_to_dataset_features(robot.action_features, "action"),
@@ -201,9 +227,10 @@ def run_trials(
     try:
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
             s = seed + i
-            start, steps, success, error = time.perf_counter(), 0, False, None
+            start, steps, success, error, laid_out = time.perf_counter(), 0, False, None, False
             try:
                 robot.reset_twin(seed=s)
+                laid_out = True  # the twin holds this trial's layout
                 engine.reset()
                 policy.reset()
                 twin = robot.backend
@@ -237,11 +264,14 @@ def run_trials(
                 logger.warning("trial %d (seed %d) failed with %s", i, s, error)
                 _recover(robot)
             steps_total += steps
-            try:
-                end = robot.backend.placement_error()
-            except Exception as e:  # a trial that failed before its layout was laid out
-                logger.warning("trial %d (seed %d): no placement error (%s: %s)", i, s, type(e).__name__, e)
-                end = {"offset_mm": None, "yaw_error_deg": None}
+            end = {"offset_mm": None, "yaw_error_deg": None}  # a trial that failed before its layout
+            if laid_out:
+                try:
+                    end = robot.placement_error()
+                except Exception as e:
+                    logger.warning(
+                        "trial %d (seed %d): no placement error (%s: %s)", i, s, type(e).__name__, e
+                    )
             results.append(
                 {
                     "seed": s,

@@ -210,17 +210,16 @@ class KinovaTwin(SimulatedArmBackend):
     def placement_error(self) -> dict[str, float | None]:
         """How far the object is from its target fixture now: ``offset_mm``, the horizontal distance between
         their centres, and ``yaw_error_deg``, the object's yaw against the fixture's folded by the object's
-        symmetry (None for a round object). What a failed trial's end says about why it failed."""
+        symmetry, only on the tasks whose success tests the yaw (``orientation_matters``; None on the others
+        and for a round object). What a failed trial's end says about why it failed."""
         pos, rot = self.part_pose()
         target, target_yaw = self.target_pose()
-        period = next(v.symmetry for v in self.task.objects(split=self.split) if v.name == self.layout.object)
+        period = self.task.variant(self.layout.object, split=self.split).symmetry
         yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
-        return {
-            "offset_mm": float(1000.0 * np.linalg.norm(pos[:2] - target[:2])),
-            "yaw_error_deg": None
-            if period <= 0
-            else abs(float(np.degrees(fold_yaw(yaw - target_yaw, period)))),
-        }
+        yaw_error = None
+        if self.task.orientation_matters and period > 0:
+            yaw_error = abs(float(np.degrees(fold_yaw(yaw - target_yaw, period))))
+        return {"offset_mm": float(1000.0 * np.linalg.norm(pos[:2] - target[:2])), "yaw_error_deg": yaw_error}
 
     def bin_position(self) -> np.ndarray:
         """The target fixture's position (3,)."""

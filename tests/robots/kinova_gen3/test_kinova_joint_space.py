@@ -1,6 +1,7 @@
 """The Kinova's frames in joint space: forward kinematics agree with the twin, and a joint target puts the
 tool where the pose target it was solved for is."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -22,13 +23,15 @@ def test_forward_kinematics_is_the_twins_tool(robot):
     twin.advance(15)  # somewhere else, with the arm's own joint angles
     q = twin.read_state().joints
     fk_pos, fk_rot = twin.ik.forward(q)
-    now_pos, now_rot = twin.measured_pose()
-    assert np.linalg.norm(now_pos - pos) > 0.02
     # the twin's pose is from the last physics substep's kinematics, its joints one integration step later:
-    # they differ by what the tool moves in that step (the watchdog may have stopped the arm, or not)
-    moved_in_a_step = twin.ee_speed() * twin.model.opt.timestep
-    np.testing.assert_allclose(fk_pos, now_pos, atol=1e-5 + 2.0 * moved_in_a_step)
-    np.testing.assert_allclose(fk_rot, now_rot, atol=1e-4)
+    # the kinematics of the joints now, on a copy of the simulation's state
+    data = mujoco.MjData(twin.model)
+    data.qpos[:] = twin.data.qpos
+    mujoco.mj_kinematics(twin.model, data)
+    now_pos, now_rot = data.site_xpos[twin._site], data.site_xmat[twin._site].reshape(3, 3)
+    assert np.linalg.norm(now_pos - pos) > 0.02
+    np.testing.assert_allclose(fk_pos, now_pos, atol=1e-9)
+    np.testing.assert_allclose(fk_rot, now_rot, atol=1e-9)
 
 
 def test_joint_targets_put_the_tool_at_the_pose_target(robot):

@@ -3,6 +3,7 @@
 import json
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -123,21 +124,33 @@ def test_a_trial_that_raises_is_a_failure_and_the_run_goes_on(checkpoint, monkey
     report = run_trials(policy_path=checkpoint, trials=2, realtime=False, max_seconds=0.2, progress=False)
     first, second = report["trials"]
     assert first["error"] == "RuntimeError: injected" and not first["success"] and first["steps"] == 0
+    assert first["final_offset_mm"] is None  # no layout of its own: not the previous trial's end
+    assert second["final_offset_mm"] > 10.0
     assert second["error"] is None and second["steps"] == 4
     assert "1 trial(s) ended with an error" in format_report(report)
 
 
 def test_the_twin_renders_the_checkpoints_camera_size(tmp_path, tiny_depth_policy):
     from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
-    from lerobot_curveflow.robots.kinova_gen3.trials import checkpoint_camera
+    from lerobot_curveflow.robots.kinova_gen3.trials import check_twin_renders, checkpoint_camera
 
     camera = KinovaGen3CameraConfig(width=80, height=60)
     robot = KinovaGen3(
         KinovaGen3Config(twin_realtime=False, calibration_dir=tmp_path / "calib", camera=camera)
     )
     policy, pre, post = tiny_depth_policy(robot, tmp_path)
-    assert checkpoint_camera(pre) == {"width": 80, "height": 60}
+    spec = checkpoint_camera(pre)
+    assert (spec["width"], spec["height"]) == (80, 60) and spec["fy"] == pytest.approx(camera.fy)
     assert checkpoint_camera(pre, name="wrist") is None
+    check_twin_renders(spec, camera.depth_to_points_spec())  # the twin's own camera: no error
+    real = {**spec, "fx": 385.2, "fy": 385.2}  # a RealSense's at this size: the twin cannot stand in for it
+    with pytest.raises(ValueError, match="not the twin's at its size"):
+        check_twin_renders(real, camera.depth_to_points_spec())
+    extrinsic = np.array(spec["extrinsic"])
+    extrinsic[0, 3] += 0.05  # the camera 5 cm to the side
+    moved = {**spec, "extrinsic": extrinsic.tolist()}
+    with pytest.raises(ValueError, match="extrinsics compared"):
+        check_twin_renders(moved, camera.depth_to_points_spec())
     out = tmp_path / "pretrained_model"
     for part in (policy, pre, post):
         part.save_pretrained(out)

@@ -155,6 +155,9 @@ def test_placement_error_is_the_offset_and_the_folded_yaw(make_twin_robot):
     err = twin.placement_error()
     assert err["offset_mm"] == pytest.approx(5.0, abs=1e-6)
     assert err["yaw_error_deg"] == pytest.approx(10.0, abs=1e-6)
+    shapes = make_twin_robot(task="sort_shapes").backend
+    shapes.reset(seed=3)
+    assert shapes.placement_error()["yaw_error_deg"] is None  # a bin does not care how the part is turned
     ring = make_twin_robot(task="ring_peg").backend
     ring.reset(seed=3)
     assert ring.placement_error()["yaw_error_deg"] is None  # a round ring has no yaw to be off by
