@@ -217,8 +217,20 @@ def main(argv: list[str] | None = None) -> None:
     if a.dataset:
         from pathlib import Path
 
+        from lerobot_curveflow.data.layouts import dataset_layouts
+
+        layout = dataset_layouts(a.dataset)["state_layout"]  # what its collector wrote
+        if layout is None:
+            raise SystemExit(
+                f"{a.dataset}: no state layout in meta/curveflow_pointcloud.json (not a collector's)"
+            )
+        if [e.replace(" ", "") for e in layout] != KINOVA_LAYOUT:
+            raise SystemExit(
+                f"{a.dataset}: state layout {layout}, not the Kinova twin's {KINOVA_LAYOUT}; the frames of "
+                "--dataset are the Kinova ones (without --dataset: the Fetch episodes)"
+            )
         data = {Path(a.dataset).name: read_dataset(a.dataset, a.episodes, a.num_points)}
-        configs, layout = KINOVA_CONFIGS, KINOVA_LAYOUT
+        configs = KINOVA_CONFIGS
     else:
         data = {task: record(task, a.episodes) for task in ("push", "pick_and_place")}
         configs, layout = CONFIGS, None

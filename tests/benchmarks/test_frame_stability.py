@@ -98,3 +98,18 @@ def test_kinova_base_frame_stays_when_only_the_tool_moves():
     )
     assert base["drift"] == pytest.approx(0.0, abs=1e-6)
     assert at_tool["drift"] > 1.0
+
+
+def test_a_dataset_is_read_with_its_own_state_layout_and_only_the_kinova_twins(tmp_path):
+    import json
+
+    (tmp_path / "fetch" / "meta").mkdir(parents=True)
+    fetch = ["position:3", "position:3", "scalar:2"]
+    (tmp_path / "fetch" / "meta" / "curveflow_pointcloud.json").write_text(
+        json.dumps({"state_layout": fetch})
+    )
+    with pytest.raises(SystemExit, match="not the Kinova twin's"):
+        fs.main(["--dataset", str(tmp_path / "fetch")])
+    (tmp_path / "other" / "meta").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="no state layout"):
+        fs.main(["--dataset", str(tmp_path / "other")])
