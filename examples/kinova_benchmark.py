@@ -67,6 +67,7 @@ import json
 import os
 import platform
 import re
+import shlex
 import shutil
 import sys
 import time
@@ -602,7 +603,7 @@ def write_markdown(table: dict, path: Path) -> None:
                 if r.get("pilot_step_s") is not None
                 else f"no pilot ({r['steps']} steps given)"
             )
-            + f", {r['threads']} thread(s); flags `{' '.join(r['flags'])}`; "
+            + f", {r['threads']} thread(s); flags `{shlex.join(r['flags'])}`; "
             f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
             + (f"; camera {cam[0]}x{cam[1]}" if (cam := r["settings"].get("camera")) else "")
             + (

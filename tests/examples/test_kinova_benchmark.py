@@ -170,6 +170,8 @@ def test_table_and_plot(tmp_path):
     assert battery.count(" - ") == 1  # no-rotation not run on this task
     assert ring.startswith("| ring_peg | - |")  # no floor measured
     assert "changes to LeRobot's defaults: horizon 16" in text
+    # the flags as a shell takes them: diffusion's JSON mapping quoted
+    assert """ '--policy.normalization_mapping={"VISUAL": "MEAN_STD", """ in text
     bench.plot(table, tmp_path / "kinova.png")
     assert (tmp_path / "kinova.png").stat().st_size > 1000
     # a table with only a floor so far (its runs still training) is saved without a plot, not an error
