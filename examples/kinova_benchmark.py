@@ -203,8 +203,9 @@ def collect(
         default = KinovaGen3CameraConfig()
         wanted = camera or [default.width, default.height]
         if not state_only and (have := collected_camera(root)) != wanted:
+            seen = "no depth camera" if have is None else f"a {have[0]}x{have[1]} camera"
             raise SystemExit(
-                f"{root} was collected with a {have[0]}x{have[1]} camera, not --camera {wanted[0]}x{wanted[1]}: "
+                f"{root} was collected with {seen}, not --camera {wanted[0]}x{wanted[1]}: "
                 "give another --output, or delete it to collect again"
             )
         return root

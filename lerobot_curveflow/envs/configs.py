@@ -174,6 +174,12 @@ class CurveFlowMetaWorldEnvConfig(EnvConfig):
 KINOVA_ENV_TYPE = "curveflow_kinova"
 
 
+def _kinova_camera():
+    from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
+
+    return KinovaGen3CameraConfig()
+
+
 @EnvConfig.register_subclass(KINOVA_ENV_TYPE)
 @dataclass
 class CurveFlowKinovaEnvConfig(EnvConfig):
@@ -198,8 +204,9 @@ class CurveFlowKinovaEnvConfig(EnvConfig):
     episode_length: int = 300
     settle_periods: int = 10
     gripper_levels: list[float] | None = None  # the robot's: gripper commands rounded to these openings
-    camera_width: int = 160  # the twin camera's depth stream, as the demonstrations were collected
-    camera_height: int = 120
+    # the twin camera's depth stream, as the demonstrations were collected (the robot camera's default size)
+    camera_width: int = field(default_factory=lambda: _kinova_camera().width)
+    camera_height: int = field(default_factory=lambda: _kinova_camera().height)
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)

@@ -111,6 +111,18 @@ def check_twin_renders(checkpoint: dict[str, Any], twin: dict[str, Any], *, tol:
         )
 
 
+NO_PLACEMENT = {"offset_mm": None, "yaw_error_deg": None}
+
+
+def _placement(robot, *, trial: int, seed: int) -> dict[str, float | None]:
+    """The trial's final placement (``KinovaGen3.placement_error``); ``NO_PLACEMENT`` when it cannot be read."""
+    try:
+        return robot.placement_error()
+    except Exception as e:
+        logger.warning("trial %d (seed %d): no placement error (%s: %s)", trial, seed, type(e).__name__, e)
+        return dict(NO_PLACEMENT)
+
+
 def _recover(robot) -> None:
     """After a failed trial: a fault cleared, a lost connection reconnected (a failure here is logged; the next
     trial then fails with its own error)."""
@@ -228,6 +240,7 @@ def run_trials(
         for i in tqdm(range(trials), desc="kinova trials", disable=not progress):
             s = seed + i
             start, steps, success, error, laid_out = time.perf_counter(), 0, False, None, False
+            end = dict(NO_PLACEMENT)  # a trial that failed before its layout was laid out
             try:
                 robot.reset_twin(seed=s)
                 laid_out = True  # the twin holds this trial's layout
@@ -259,19 +272,14 @@ def run_trials(
                             break
                     if realtime:
                         time.sleep(max(0.0, period - (time.perf_counter() - t0)))
+                end = _placement(robot, trial=i, seed=s)
             except Exception as e:  # one bad trial must not end the run
                 error = f"{type(e).__name__}: {e}"
                 logger.warning("trial %d (seed %d) failed with %s", i, s, error)
+                if laid_out:  # where it was left, before the recovery moves on
+                    end = _placement(robot, trial=i, seed=s)
                 _recover(robot)
             steps_total += steps
-            end = {"offset_mm": None, "yaw_error_deg": None}  # a trial that failed before its layout
-            if laid_out:
-                try:
-                    end = robot.placement_error()
-                except Exception as e:
-                    logger.warning(
-                        "trial %d (seed %d): no placement error (%s: %s)", i, s, type(e).__name__, e
-                    )
             results.append(
                 {
                     "seed": s,

@@ -32,6 +32,8 @@ def test_forward_kinematics_is_the_twins_tool(robot):
     assert np.linalg.norm(now_pos - pos) > 0.02
     np.testing.assert_allclose(fk_pos, now_pos, atol=1e-9)
     np.testing.assert_allclose(fk_rot, now_rot, atol=1e-9)
+    # and the pose the robot reports is that of one physics step earlier: under a millimetre at the arm's speeds
+    np.testing.assert_allclose(twin.measured_pose()[0], now_pos, atol=1e-3)
 
 
 def test_joint_targets_put_the_tool_at_the_pose_target(robot):
