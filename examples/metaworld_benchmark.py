@@ -49,7 +49,6 @@ import os
 import platform
 import re
 import shutil
-import subprocess
 import sys
 import time
 from datetime import UTC, datetime
@@ -113,24 +112,11 @@ DIFFUSION_CHANGES = (
 
 
 def _git_commit(checkout: Path | None = None) -> str:
-    """The short commit of ``checkout`` (this file's), "+dirty" when a file other than ``results/`` differs:
-    the benchmark writes its own table there while it runs, which says nothing about the code measured."""
-    here = checkout or Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", ":(top)", ":(top,exclude)results"],
-            cwd=here,
-            capture_output=True,
-            text=True,
-        )
-    except OSError:
-        return "unknown"
-    if head.returncode != 0:
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    """The short commit of ``checkout`` (this file's), "+dirty" when a file other than ``results/`` differs
+    (``lerobot_curveflow.provenance.git_commit``)."""
+    from lerobot_curveflow.provenance import git_commit
+
+    return git_commit(checkout or Path(__file__).resolve().parent)
 
 
 @contextlib.contextmanager

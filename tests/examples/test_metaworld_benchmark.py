@@ -373,32 +373,10 @@ def test_ablations_are_paired_with_the_default_on_the_same_seeds(tmp_path):
     assert "Ablations seed by seed" not in (tmp_path / "u.md").read_text()
 
 
-def test_commit_mark_ignores_the_results_the_benchmark_writes(tmp_path):
-    import subprocess
+def test_the_benchmarks_commit_is_its_own_checkouts():
+    from lerobot_curveflow.provenance import git_commit
 
-    def git(*args):
-        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
-
-    git("init", "-q")
-    git("config", "user.email", "t@example.com")
-    git("config", "user.name", "t")
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "table.md").write_text("old\n")
-    (tmp_path / "code.py").write_text("x = 1\n")
-    git("add", ".")
-    git("commit", "-q", "-m", "init")
-    clean = bench._git_commit(tmp_path)
-    assert clean and not clean.endswith("+dirty") and clean != "unknown"
-    (tmp_path / "results" / "table.md").write_text("new\n")  # what a run writes
-    (tmp_path / "results" / "new.json").write_text("{}\n")
-    assert bench._git_commit(tmp_path) == clean
-    (tmp_path / "code.py").write_text("x = 2\n")  # the code measured changed
-    assert bench._git_commit(tmp_path) == clean + "+dirty"
-    git("checkout", "code.py")
-    (tmp_path / "examples").mkdir()
-    (tmp_path / "examples" / "new.py").write_text("y = 1\n")  # an untracked file counts too
-    assert bench._git_commit(tmp_path / "examples") == clean + "+dirty"
-    assert bench._git_commit(tmp_path.parent / "no-such-dir") == "unknown"
+    assert bench._git_commit() == git_commit(SCRIPT.parent)  # the examples' checkout, results/ left out
 
 
 def test_column_labels_name_the_frame_and_the_tag():

@@ -41,6 +41,7 @@ import torch
 
 from lerobot_curveflow import __version__ as curveflow_version
 from lerobot_curveflow.flow.lowp import INFERENCE_GRAPHS, TracedSolverStep
+from lerobot_curveflow.provenance import git_commit
 
 logger = logging.getLogger(__name__)
 
@@ -318,6 +319,7 @@ def run_trials(
         # what the latencies depend on besides the machine: torch's CPU threads, the package, when it ran
         "torch_threads": torch.get_num_threads(),
         "curveflow_version": curveflow_version,
+        "git_commit": git_commit(Path(__file__).resolve().parent),  # "unknown" outside a checkout
         "started_utc": started,
         "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
     }

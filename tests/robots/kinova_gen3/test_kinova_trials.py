@@ -2,6 +2,7 @@
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,6 +53,9 @@ def test_synchronous_trials_report_success_and_every_stage(checkpoint):
     assert report["num_inference_steps"] == 2  # the checkpoint's
     assert report["torch_threads"] == torch.get_num_threads() and report["curveflow_version"]
     assert report["started_utc"] <= report["finished_utc"]
+    from lerobot_curveflow.provenance import git_commit
+
+    assert report["git_commit"] == git_commit(Path(run_trials.__code__.co_filename).parent)
     one = run_trials(
         policy_path=checkpoint,
         trials=1,
