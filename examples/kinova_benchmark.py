@@ -51,9 +51,12 @@ other than 0 is a run of its own (``cf_vn_seed1``, ``diffusion_lr3e-4_seed1``), 
 the robot's 160 x 120 (the same field of view and pose: finer pixels on the same scene); give it its own
 ``--output`` and ``--results``, as its demonstrations and runs are its own (the run names do not carry the
 camera). ``diffusion``, which reads no camera, trains on its state-only copy and is evaluated as without it.
+``--self-filter-margin 0.01`` collects the demonstrations with the arm's own points dropped by their depth ->
+points step (``curveflow-kinova-collect --self-filter-margin``): the points go to the scene; like ``--camera``,
+give it its own ``--output`` and ``--results``.
 
 A finished run is never redone (the table is resumed); a run whose training settings (minutes, demos,
-threads, flags, the YAML config's text, the training seed, the camera) differ from the command's is an error, not a reuse; a trained run
+threads, flags, the YAML config's text, the training seed, the camera, the self filter) differ from the command's is an error, not a reuse; a trained run
 whose evaluations had other settings (episodes, gripper levels, progress stages) keeps its training and is
 evaluated again.
 Results go to ``--results``.json / .md / .png. Run it from the repository root (``configs/`` is relative).
@@ -179,6 +182,19 @@ def camera_flags(camera: list[int] | None, *, env: bool) -> list[str]:
     )
 
 
+def _self_filter(args) -> float | None:
+    """The command's ``--self-filter-margin`` in metres (None: the arm's points kept)."""
+    return getattr(args, "self_filter_margin", None)
+
+
+def collected_self_filter(root: Path) -> float | None:
+    """The margin of the self filter the demonstrations at ``root`` were collected with (None: none)."""
+    from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+
+    step = depth_to_points_step_from_dataset_meta(root)
+    return None if step is None or step.self_filter is None else float(step.self_filter["margin"])
+
+
 def collected_camera(root: Path) -> list[int] | None:
     """[width, height] of the depth camera the demonstrations at ``root`` were collected with."""
     from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
@@ -188,10 +204,18 @@ def collected_camera(root: Path) -> list[int] | None:
 
 
 def collect(
-    *, task: str, root: Path, state_only: bool, episodes: int, log: Path, camera: list[int] | None = None
+    *,
+    task: str,
+    root: Path,
+    state_only: bool,
+    episodes: int,
+    log: Path,
+    camera: list[int] | None = None,
+    self_filter: float | None = None,
 ) -> Path:
     """The task's demonstrations (twin seeds 0..), collected once and reused; returns the dataset root.
-    ``camera``: [width, height] of the twin camera (None: the default); a state-only copy has no camera."""
+    ``camera``: [width, height] of the twin camera (None: the default); a state-only copy has no camera.
+    ``self_filter``: the margin (m) of the self filter their depth -> points step gets (None: none)."""
     from lerobot_curveflow.robots.kinova_gen3.config_kinova_gen3 import KinovaGen3CameraConfig
 
     if (root / "meta" / "curveflow_pointcloud.json").exists():
@@ -208,12 +232,21 @@ def collect(
                 f"{root} was collected with {seen}, not --camera {wanted[0]}x{wanted[1]}: "
                 "give another --output, or delete it to collect again"
             )
+        if not state_only and (have := collected_self_filter(root)) != self_filter:
+            said = "no self filter" if have is None else f"--self-filter-margin {have}"
+            asked = "no self filter" if self_filter is None else f"--self-filter-margin {self_filter}"
+            raise SystemExit(
+                f"{root} was collected with {said}, not {asked}: give another --output, or delete it to "
+                "collect again"
+            )
         return root
     cmd = [_bin("curveflow-kinova-collect"), f"--task={task}", f"--episodes={episodes}", f"--root={root}"]
     if state_only:
         cmd.append("--layout=state_only")
     else:
         cmd += camera_flags(camera, env=False)
+        if self_filter is not None:
+            cmd.append(f"--self-filter-margin={self_filter}")
     _run([*cmd, "--overwrite"], log=log)
     return root
 
@@ -243,8 +276,10 @@ def budget_steps(*, minutes: float, step_s: float) -> int:
 
 # What the training depends on ("steps" only where --steps replaced the budget; .get: older runs lack it).
 # "train_seed" only where it is not 0, so that the tables written before it existed still match.
-# "camera" only where --camera is not the robot's default size, for the same reason.
-TRAIN_SETTINGS = ("flags", "config_sha256", "minutes", "steps", "demos", "threads", "train_seed", "camera")
+# "camera" only where --camera is not the robot's default size, "self_filter" only where one is given.
+TRAIN_SETTINGS = (
+    "flags", "config_sha256", "minutes", "steps", "demos", "threads", "train_seed", "camera", "self_filter",
+)  # fmt: skip
 
 
 def _train_settings(stored: dict) -> dict:
@@ -267,6 +302,11 @@ def settings(args, *, policy: str, levels: list[float] | None) -> dict:
         **({"train_seed": seed} if seed else {}),
         # a camera only for the runs that read one (diffusion trains on the state-only copy)
         **({"camera": _camera(args)} if _camera(args) and policy != "diffusion" else {}),
+        **(
+            {"self_filter": _self_filter(args)}
+            if _self_filter(args) is not None and policy != "diffusion"
+            else {}
+        ),
         **eval_settings(args, levels=levels),
     }
 
@@ -369,6 +409,7 @@ def one_run(args, *, task: str, policy: str) -> dict:
         episodes=args.demos,
         log=args.output / task / ("collect_state.log" if state_only else "collect.log"),
         camera=None if state_only else _camera(args),
+        self_filter=None if state_only else _self_filter(args),
     )
     # the run's own copy of the demos, complete once collect() returns (a second command may still be
     # writing the other copy)
@@ -608,6 +649,11 @@ def write_markdown(table: dict, path: Path) -> None:
             f"gripper levels {_levels_text(r['settings'].get('gripper_levels'))}"
             + (f"; camera {cam[0]}x{cam[1]}" if (cam := r["settings"].get("camera")) else "")
             + (
+                f"; the arm's points dropped (self filter, margin {m} m)"
+                if (m := r["settings"].get("self_filter")) is not None
+                else ""
+            )
+            + (
                 f"; changes to LeRobot's defaults: {r['changes_to_defaults']}"
                 if r["changes_to_defaults"]
                 else ""
@@ -718,6 +764,18 @@ def _camera_size(text: str) -> list[int] | None:
     return None if size == [default.width, default.height] else size
 
 
+def _margin(text: str) -> float:
+    from lerobot_curveflow.pointcloud.self_filter import MAX_MARGIN_M
+
+    try:
+        margin = float(text)
+    except ValueError:
+        margin = -1.0
+    if not 0.0 <= margin <= MAX_MARGIN_M:
+        raise argparse.ArgumentTypeError(f"a margin in metres, between 0 and {MAX_MARGIN_M}, got '{text}'")
+    return margin
+
+
 def _learning_rate(text: str) -> str:
     try:
         if float(text) > 0:
@@ -766,6 +824,14 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="the twin camera's depth stream, WIDTHxHEIGHT (default: the robot's 160x120); demonstrations, "
         "training and evaluation at that size (give it its own --output)",
+    )
+    p.add_argument(
+        "--self-filter-margin",
+        type=_margin,
+        default=None,
+        metavar="M",
+        help="collect the demonstrations with the arm's points within M metres of its links dropped by their "
+        "depth -> points step (give it its own --output)",
     )
     p.add_argument("--output", type=Path, default=Path("outputs/kinova"))
     p.add_argument("--results", type=Path, default=Path("results/kinova"))

@@ -104,14 +104,21 @@ class _ReaderCache:
         bar = tqdm(episodes, desc=f"curveflow: clouds of {reader.root.name} (pid {pid})", leave=False)
         pixels = sum(c["height"] * c["width"] for c in step.cameras)
         decode_frames, step_frames = max(1, DECODE_PIXELS // pixels), max(1, STEP_PIXELS // pixels)
+        state_key = step.state_key  # the self filter's joint angles, when the step has one
+        if state_key is not None and state_key not in self.columns:
+            raise KeyError(
+                f"{reader.root}: the depth -> points step's self filter needs '{state_key}', not a column here"
+            )
         for ep_idx in bar:
             rows = torch.nonzero(episode == ep_idx).flatten()
             for chunk in rows.split(decode_frames):
                 ts = stamps[chunk].tolist()
                 depth = reader._query_videos({k: ts for k in self.depth_keys}, int(ep_idx))
                 for start in range(0, len(chunk), step_frames):
+                    these = chunk[start : start + step_frames]
                     part = {k: v[start : start + step_frames] for k, v in depth.items()}
-                    out[chunk[start : start + step_frames]] = step.points_from_depth(part)
+                    state = None if state_key is None else self.columns[state_key][these]
+                    out[these] = step.points_from_depth(part, state=state)
         bar.close()
         logger.info(
             "curveflow: fast reader cached %d clouds of %d points for %s (pid %d)",

@@ -143,7 +143,8 @@ def load_episode(
         source = points_key
     else:
         depths = {k: torch.stack([f[k] for f in frames]) for k in step.camera_keys}
-        pts = step.points_from_depth(depths)
+        joints_state = torch.stack([f[step.state_key] for f in frames]) if step.state_key else None
+        pts = step.points_from_depth(depths, state=joints_state)
         source = f"{', '.join(step.camera_keys)} -> {step.num_points} points"
     check_finite(pts, points_key or OBS_POINTS, context=f"episode {episode}, clouds from {source}")
     return EpisodeClouds(

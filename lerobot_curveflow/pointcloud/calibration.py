@@ -515,7 +515,7 @@ def _summary(root: Path, *, num_points: int = 512) -> str:
         video_backend.install()
         item = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=[0])[0]
         depths = {k: item[k] for k in step.camera_keys}
-        pts, empty = step.points_and_empty(depths)
+        pts, empty = step.points_and_empty(depths, state=item.get(step.state_key) if step.state_key else None)
         pts = pts.reshape(-1, 3)
         lo, hi = pts.min(0).values.tolist(), pts.max(0).values.tolist()
         lines.append(

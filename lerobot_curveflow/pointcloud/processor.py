@@ -3,7 +3,7 @@
 One code path for simulation, datasets and deployment: depth images of one or more cameras (intrinsics,
 camera-to-base extrinsics and units in the step's config, saved in `policy_preprocessor.json`) are
 back-projected into the robot base frame, fused, cropped to a workspace box, the support plane removed,
-and reduced to N points by farthest point sampling (cyclic padding when fewer survive, see sampling.py).
+optionally the robot's own links removed (``self_filter.py``, placed by the frame's joint angles), and reduced to N points by farthest point sampling (cyclic padding when fewer survive, see sampling.py).
 
 Datasets written by `lerobot_curveflow.data.collect` carry the step's config in
 `<root>/meta/curveflow_pointcloud.json`; `depth_to_points_step_from_dataset_meta(meta)` rebuilds the
@@ -29,6 +29,7 @@ from lerobot_curveflow.validation import check_finite
 
 from .depth import CameraSpec, backproject, backproject_valid, crop_mask, depth_unit_check
 from .sampling import sample_fixed, sample_fixed_ragged
+from .self_filter import SelfFilter
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +53,9 @@ class DepthToPointsStep(ObservationProcessorStep):
     cameras: list of `CameraSpec` dicts (key, height, width, fx, fy, cx, cy, extrinsic, depth_scale,
         min_depth, max_depth). crop_min / crop_max: the workspace box corners in the base frame (closed box).
     plane_z: support-plane height; points with z <= plane_z are removed (None: keep).
+    self_filter: ``{"robot": <a key of self_filter.ROBOTS>, "margin": m}`` removes the points within ``margin``
+        of the robot's link capsules, placed by each frame's joint angles from its state (the robot's
+        ``state_key``, which must then be in the observation beside the depth); None: keep them.
     If no camera key is in the observation but `points_key` is, the observation passes through unchanged.
     drop_depth: remove the depth keys from the observation after conversion.
     Depth that cannot be in a camera's unit (``depth.depth_unit_mismatch``: millimetres read as metres or the
@@ -73,6 +77,7 @@ class DepthToPointsStep(ObservationProcessorStep):
     points_key: str = OBS_POINTS
     drop_depth: bool = True
     on_empty: str = "mark"
+    self_filter: dict[str, Any] | None = None
 
     def __post_init__(self):
         if not self.cameras:
@@ -85,6 +90,10 @@ class DepthToPointsStep(ObservationProcessorStep):
         if self.on_empty not in ON_EMPTY:
             raise ValueError(f"{STEP_NAME}: on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
         self._warned_padding = False
+        self._self_filter = SelfFilter.from_config(
+            None if self.self_filter is None else dict(self.self_filter)
+        )
+        self.self_filter = None if self._self_filter is None else self._self_filter.to_config()
         self._units_confirmed: set[str] = set()  # cameras with a live frame past the unit check
         self.reset()
         for name in ("crop_min", "crop_max"):
@@ -98,8 +107,17 @@ class DepthToPointsStep(ObservationProcessorStep):
     def camera_keys(self) -> list[str]:
         return [s.key for s in self._specs]
 
-    def points_from_depth(self, depths: dict[str, torch.Tensor]) -> torch.Tensor:
+    @property
+    def state_key(self) -> str | None:
+        """The state the self filter reads the joint angles from (None: no self filter)."""
+        return None if self._self_filter is None else self._self_filter.state_key
+
+    def points_from_depth(
+        self, depths: dict[str, torch.Tensor], *, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Fuse cameras' depth (*lead, 1, H, W) or (*lead, H, W) into points (*lead, N, 3) float32.
+
+        ``state`` (*lead, S): the frames' states, needed (and only read) with a self filter.
 
         On the CPU only the valid pixels are back-projected and cropped (ragged, with each point's cloud
         index); on a GPU the dense images go to the vectorised FPS. Both crop the same points; the FPS start
@@ -107,19 +125,26 @@ class DepthToPointsStep(ObservationProcessorStep):
         Raises :class:`EmptyPointCloudError` (naming the camera keys) when a cloud has no point and
         ValueError on NaN/inf depth: what collection and training want.
         """
-        points, _ = self._fuse_and_sample(depths, allow_empty=False, nonfinite="error")
+        points, _ = self._fuse_and_sample(depths, state=state, allow_empty=False, nonfinite="error")
         return points
 
-    def points_and_empty(self, depths: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def points_and_empty(
+        self, depths: dict[str, torch.Tensor], *, state: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Like `points_from_depth`, for live frames: (points (*lead, N, 3), empty (*lead,) bool).
 
         A cloud with no point after the depth range and crop is all zeros with ``empty`` True instead of an
         error; NaN/inf depth pixels count as holes.
         """
-        return self._fuse_and_sample(depths, allow_empty=True, nonfinite="invalid")
+        return self._fuse_and_sample(depths, state=state, allow_empty=True, nonfinite="invalid")
 
     def _fuse_and_sample(
-        self, depths: dict[str, torch.Tensor], *, allow_empty: bool, nonfinite: str
+        self,
+        depths: dict[str, torch.Tensor],
+        *,
+        state: torch.Tensor | None,
+        allow_empty: bool,
+        nonfinite: str,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         lead: tuple[int, ...] | None = None
         device: torch.device | None = None
@@ -178,14 +203,27 @@ class DepthToPointsStep(ObservationProcessorStep):
         self._units_confirmed.update(passed)
         key = ",".join(self.camera_keys)
         num_clouds = math.prod(lead)
+        joints = None
+        if self._self_filter is not None:
+            if state is None:
+                raise KeyError(
+                    f"{STEP_NAME}: the self filter ({self._self_filter.robot}) needs '{self.state_key}' (the "
+                    "joint angles) beside the depth"
+                )
+            joints = self._self_filter.joints(state, num_clouds=num_clouds)
         if device.type == "cpu":
             pts, cloud = torch.cat(all_pts), torch.cat(all_index)
             if len(all_pts) > 1:  # one cloud's points together, each camera's in its own order (stable)
                 order = torch.sort(cloud, stable=True).indices
                 pts, cloud = pts[order], cloud[order]
+            if joints is not None:
+                off_robot = self._self_filter.keep(points=pts, cloud=cloud, joints=joints)
+                pts, cloud = pts[off_robot], cloud[off_robot]
             empty = torch.bincount(cloud, minlength=num_clouds) == 0
         else:
             pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_index, dim=1)
+            if joints is not None:
+                valid = valid & self._self_filter.keep_dense(points=pts, joints=joints)
             empty = ~valid.any(dim=1)
         # Without allow_empty every cloud goes to the sampler, which raises (naming the keys) on an empty one.
         rows = ~empty if allow_empty else torch.ones_like(empty)
@@ -225,11 +263,19 @@ class DepthToPointsStep(ObservationProcessorStep):
         observation = dict(observation)
         depths = {k: observation[k] for k in present}
         device = torch.as_tensor(observation[present[0]]).device
+        state = None
+        if self.state_key is not None:
+            if self.state_key not in observation:
+                raise KeyError(
+                    f"{STEP_NAME}: the self filter ({self._self_filter.robot}) needs '{self.state_key}' (the "
+                    f"joint angles) beside the depth (keys: {sorted(observation)})"
+                )
+            state = torch.as_tensor(observation[self.state_key])
         if self.on_empty == "error" or self._is_dataset_sample():
-            points = self.points_from_depth(depths)
+            points = self.points_from_depth(depths, state=state)
             empty = torch.zeros(points.shape[:-2], dtype=torch.bool)
         else:
-            points, empty = self.points_and_empty(depths)
+            points, empty = self.points_and_empty(depths, state=state)
             points = self._fill_empty(points, empty)
         observation[self.points_key] = points.to(device)
         observation[POINTS_EMPTY_KEY] = empty.to(device)
@@ -299,6 +345,7 @@ class DepthToPointsStep(ObservationProcessorStep):
             "points_key": self.points_key,
             "drop_depth": self.drop_depth,
             "on_empty": self.on_empty,
+            **({} if self.self_filter is None else {"self_filter": dict(self.self_filter)}),
         }
 
     def transform_features(

@@ -7,6 +7,9 @@ tool_container; default sort), ``--split unseen`` for its held-out objects. ``--
 --camera-height 480``: the twin camera's depth stream at that size (default 160 x 120; the same field of view
 and pose, so finer pixels on the same scene); evaluate such a checkpoint with ``--env.camera_width`` /
 ``--env.camera_height`` (``curveflow-kinova-trials`` reads the size from the checkpoint).
+``--self-filter-margin 0.01``: the dataset's depth -> points step (and so that of every policy trained on it)
+drops the points within 1 cm of the arm's link capsules, placed by each frame's joint angles
+(``pointcloud/self_filter.py``); the stored depth is the same either way.
 
 Layouts (``--layout``), those of the Fetch collector (``lerobot_curveflow.data.collect``, whose functions
 this one uses):
@@ -197,6 +200,7 @@ def collect(
     layout: str = DEFAULT_LAYOUT,
     depth_video_gop: int = DEPTH_VIDEO_GOP,
     mask_depth: bool = True,
+    self_filter_margin: float | None = None,
 ):
     """Write ``episodes`` successful expert episodes to a LeRobotDataset v3 at ``root``; returns it.
 
@@ -204,6 +208,7 @@ def collect(
     ``train``); the frames' task string is the task's description. ``max_steps`` None: the task's.
     ``layout``: ``depth_video`` (default), ``depth`` or ``state_only`` (module docstring); ``mask_depth``
     stores 0 for the pixels outside the crop box (grown by 1 mm), which the step's crop drops anyway.
+    ``self_filter_margin`` (m): the step drops the arm's own points (module docstring); None: it keeps them.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -211,6 +216,12 @@ def collect(
 
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got '{layout}'")
+    if self_filter_margin is not None:
+        if layout == "state_only":
+            raise ValueError("a self filter needs a depth layout: the state_only layout has no points")
+        from lerobot_curveflow.pointcloud.self_filter import SelfFilter
+
+        SelfFilter(robot="kinova_gen3", margin=self_filter_margin)  # a bad margin fails before the episodes
     root = Path(root)
     if root.exists():
         if not overwrite:
@@ -294,6 +305,9 @@ def collect(
         crop_max=list(CROP_MAX),
         plane_z=PLANE_Z,
         num_points=num_points,
+        self_filter=None
+        if self_filter_margin is None
+        else {"robot": "kinova_gen3", "margin": float(self_filter_margin)},
     )
     meta_path = write_pointcloud_meta(root=root, step=step)
     payload = json.loads(meta_path.read_text())
@@ -354,6 +368,14 @@ def main(argv: list[str] | None = None) -> None:
         "--camera-width", type=int, default=cam.width, help="the twin camera's depth stream (pixels)"
     )
     p.add_argument("--camera-height", type=int, default=cam.height)
+    p.add_argument(
+        "--self-filter-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help="the points within M metres of the arm's links are dropped by the dataset's depth -> points step "
+        "(default: kept)",
+    )
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
     if a.camera_width < 1 or a.camera_height < 1:
@@ -372,6 +394,7 @@ def main(argv: list[str] | None = None) -> None:
         layout=a.layout,
         depth_video_gop=a.depth_video_gop,
         mask_depth=a.mask_depth,
+        self_filter_margin=a.self_filter_margin,
         config=twin_collect_config(camera_width=a.camera_width, camera_height=a.camera_height),
     )
     print(f"wrote {ds.meta.total_episodes} episodes, {ds.meta.total_frames} frames to {a.root}")
