@@ -20,6 +20,8 @@ A calibration (a dict, or a JSON file of one) holds:
   ``--dataset.depth_output_unit=mm``, and a RealSense's uint16 live frames) or ``"m"``;
 - ``stride``: back-project every stride-th pixel of every stride-th row (1: all; see ``CameraSpec``);
 - optionally ``min_depth`` / ``max_depth`` (metres): the camera's valid range, within the video's clamps;
+- optionally ``self_filter``: ``{"robot": "kinova_gen3", "margin": 0.01}`` drops the robot's own points,
+  placed by each frame's joint angles (``self_filter.py``; ``curveflow-camera --self-filter kinova_gen3``);
 - optionally ``num_points``: the points per cloud of the dataset's clouds (the fast reader caches them at
   this size; default 512, the policy's default: a policy with more points would see padded clouds).
 
@@ -59,7 +61,7 @@ INFO_KEY = "curveflow.camera"
 INTRINSICS_PREFIX = "observation.intrinsics."
 DEPTH_UNITS = {"mm": 1e-3, "m": 1.0}
 _INTRINSIC_NAMES = ("fx", "fy", "cx", "cy")
-_WORKSPACE_NAMES = ("crop_min", "crop_max", "plane_z")
+_WORKSPACE_NAMES = ("crop_min", "crop_max", "plane_z", "self_filter")
 _KNOWN = {
     *_INTRINSIC_NAMES,
     "K",
@@ -189,6 +191,18 @@ def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str,
     if n_pts is not None and (isinstance(n_pts, bool) or int(n_pts) != n_pts or int(n_pts) < 1):
         raise ValueError(f"camera '{key}': num_points must be an integer >= 1, got {n_pts!r}")
     out["num_points"] = None if n_pts is None else int(n_pts)
+    if calib.get("self_filter") is not None:  # stored only where given: older calibrations stay as they were
+        from .self_filter import SelfFilter
+
+        given = calib["self_filter"]
+        if not isinstance(given, dict):
+            raise ValueError(
+                f"camera '{key}': self_filter must be {{'robot': ..., 'margin': m}}, got {given!r}"
+            )
+        try:
+            out["self_filter"] = SelfFilter(**given).to_config()
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"camera '{key}': {e}") from None
     for n in ("min_depth", "max_depth"):
         v = calib.get(n)
         if v is not None and not (math.isfinite(float(v)) and float(v) >= 0):
@@ -321,6 +335,7 @@ def write_collector_info(
             "min_depth": cam["min_depth"],
             "max_depth": cam["max_depth"],
             "num_points": step.num_points,
+            **({} if step.self_filter is None else {"self_filter": dict(step.self_filter)}),
         }
         feature = info["features"][cam["key"]]
         feature["info"] = {
@@ -468,7 +483,8 @@ def points_step_config_from_info(root: str | Path, *, num_points: int | None = N
     }
     if len(workspaces) > 1:
         raise ValueError(
-            f"{root}: the cameras' crop_min / crop_max / plane_z / num_points differ; give all cameras the same"
+            f"{root}: the cameras' crop_min / crop_max / plane_z / self_filter / num_points differ; give all "
+            "cameras the same"
         )
     first = next(iter(calibs.values()))
     no_extrinsic = [k for k, c in calibs.items() if c["extrinsic"] is None]
@@ -488,6 +504,7 @@ def points_step_config_from_info(root: str | Path, *, num_points: int | None = N
         "crop_max": first["crop_max"],
         "plane_z": first["plane_z"],
         "num_points": int(num_points or first.get("num_points") or DEFAULT_NUM_POINTS),
+        "self_filter": first.get("self_filter"),
     }
 
 
@@ -507,6 +524,10 @@ def _summary(root: Path, *, num_points: int = 512) -> str:
             f"({c['min_depth'] * 1e3:.2f}, {c['max_depth'] * 1e3:.0f}) mm, points in the {frame} frame"
         )
     lines.append(f"  crop {step.crop_min} .. {step.crop_max}, plane_z {step.plane_z}")
+    if step.self_filter is not None:
+        lines.append(
+            f"  the robot's own points dropped: {step.self_filter['robot']}, margin {step.self_filter['margin']} m"
+        )
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -563,6 +584,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--crop-min", type=float, nargs=3, metavar="M", help="workspace box corner (metres)")
     p.add_argument("--crop-max", type=float, nargs=3, metavar="M")
     p.add_argument("--plane-z", type=float, help="remove points at or below this height (the table)")
+    p.add_argument(
+        "--self-filter",
+        metavar="ROBOT",
+        help="drop the robot's own points, placed by each frame's joint angles in observation.state "
+        "(robots: kinova_gen3)",
+    )
+    p.add_argument(
+        "--self-filter-margin", type=float, default=0.01, help="metres around the links (with --self-filter)"
+    )
     p.add_argument(
         "--depth-unit", choices=sorted(DEPTH_UNITS), help="unit of the depth given to the policy (mm)"
     )
@@ -635,6 +665,9 @@ def main(argv: list[str] | None = None) -> None:
         "crop_min": args.crop_min, "crop_max": args.crop_max, "plane_z": args.plane_z,
         "depth_unit": args.depth_unit, "stride": args.stride, "min_depth": args.min_depth,
         "max_depth": args.max_depth, "num_points": args.num_points,
+        "self_filter": None
+        if args.self_filter is None
+        else {"robot": args.self_filter, "margin": args.self_filter_margin},
     }  # fmt: skip
     given = {k: v for k, v in flags.items() if v is not None}
     if ("xyz" in given) != ("quaternion_xyzw" in given):

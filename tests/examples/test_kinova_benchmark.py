@@ -434,3 +434,53 @@ def test_a_camera_size_reaches_the_collector_the_env_and_the_table(tmp_path, mon
         bench.collect(task="battery_slot", root=root, state_only=False, episodes=2, log=tmp_path / "c.log")
         == root
     )
+
+
+def test_a_self_filter_reaches_the_collector_and_the_table(tmp_path, monkeypatch):
+    """``--self-filter-margin M``: the demonstrations collected with it, part of the training settings only
+    where it is given (older tables still match) and never for diffusion (no points); demonstrations
+    collected without it (or with another margin) are refused."""
+    from lerobot_curveflow.pointcloud.processor import DepthToPointsStep, write_pointcloud_meta
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+
+    assert bench._margin("0.01") == 0.01
+    for bad in ("10", "-0.01", "cm"):
+        with pytest.raises(argparse.ArgumentTypeError, match="in metres"):
+            bench._margin(bad)
+    calls, seen = [], []
+    data = _demos(tmp_path / "data", [1.0, 0.0])
+    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
+    monkeypatch.setattr(bench, "collect", lambda **kw: seen.append(kw) or data)
+    args = _args(tmp_path)
+    args.steps, args.episodes = 200, 2
+    assert "self_filter" not in bench.settings(args, policy="cf_vn", levels=None)
+    args.self_filter_margin = 0.01
+    run = bench.one_run(args, task="tool_container", policy="cf_vn")
+    assert seen[0]["self_filter"] == 0.01 and run["settings"]["self_filter"] == 0.01
+    bench.write_markdown({"runs": {"tool_container|cf_vn": run}, "floors": {}}, tmp_path / "sf.md")
+    assert "the arm's points dropped (self filter, margin 0.01 m)" in (tmp_path / "sf.md").read_text()
+    diffusion = bench.one_run(args, task="tool_container", policy="diffusion")
+    assert seen[-1]["self_filter"] is None and "self_filter" not in diffusion["settings"]
+    args.self_filter_margin = None  # the same folder without it: other settings
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.one_run(args, task="tool_container", policy="cf_vn")
+
+    monkeypatch.undo()
+    monkeypatch.setattr(bench, "_run", lambda cmd, *, log, env=None: calls.append(cmd))
+    root = tmp_path / "new"
+    kw = dict(task="tool_container", root=root, state_only=False, episodes=2, log=tmp_path / "c.log")
+    bench.collect(**kw, self_filter=0.01)
+    assert calls[-1][0].endswith("curveflow-kinova-collect") and "--self-filter-margin=0.01" in calls[-1]
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2}))
+    spec = KinovaGen3Config().camera.depth_to_points_spec()
+    write_pointcloud_meta(root=root, step=DepthToPointsStep(cameras=[spec]))  # collected without it
+    with pytest.raises(SystemExit, match="with no self filter, not --self-filter-margin 0.01"):
+        bench.collect(**kw, self_filter=0.01)
+    assert bench.collect(**kw) == root
+    step = DepthToPointsStep(cameras=[spec], self_filter={"robot": "kinova_gen3", "margin": 0.02})
+    write_pointcloud_meta(root=root, step=step)
+    with pytest.raises(SystemExit, match="with --self-filter-margin 0.02, not --self-filter-margin 0.01"):
+        bench.collect(**kw, self_filter=0.01)
+    with pytest.raises(SystemExit, match="with --self-filter-margin 0.02, not no self filter"):
+        bench.collect(**kw)

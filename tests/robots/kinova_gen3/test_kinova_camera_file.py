@@ -156,3 +156,37 @@ def test_a_camera_file_that_cannot_be_written_does_not_stop_connect(make_twin_ro
     assert robot.is_connected and "could not write the camera file" in caplog.text
     quiet = make_twin_robot(calibration_dir=tmp_path / "quiet", write_camera_file=False)
     assert quiet.is_connected and not quiet.camera_file.exists()
+
+
+def test_a_recorded_dataset_can_drop_the_arms_points(robot, tmp_path, capsys):
+    """``curveflow-camera --self-filter kinova_gen3``: the recorded dataset's step drops the arm's points by
+    each frame's joints, as the collector's does; a robot it does not know is refused and changes nothing."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.pointcloud.processor import (
+        DepthToPointsStep,
+        depth_to_points_step_from_dataset_meta,
+    )
+
+    root = tmp_path / "recorded"
+    _record(robot, root, frames=2)
+    with pytest.raises(SystemExit, match="unknown robot 'so100'"):
+        curveflow_camera(
+            ["--root", str(root), "--calibration", str(robot.camera_file), "--self-filter", "so100"]
+        )
+    assert points_step_config_from_info(root) is None
+    curveflow_camera(
+        ["--root", str(root), "--calibration", str(robot.camera_file), "--self-filter", "kinova_gen3",
+         "--self-filter-margin", "0.02", "--num-points", "128"]
+    )  # fmt: skip
+    assert "the robot's own points dropped: kinova_gen3, margin 0.02 m" in capsys.readouterr().out
+    step = depth_to_points_step_from_dataset_meta(root)
+    assert step.self_filter == {"robot": "kinova_gen3", "margin": 0.02}
+    item = LeRobotDataset("local/kinova_recorded", root=root)[0]
+    key = step.camera_keys[0]
+    depth, state = item[key][None], item["observation.state"][None]
+    plain = DepthToPointsStep(**{k: v for k, v in step.get_config().items() if k != "self_filter"})
+    kept = step.points_from_depth({key: depth}, state=state)
+    full = plain.points_from_depth({key: depth})
+    # the arm is the tallest thing in the box: without it the cloud ends lower
+    assert float(kept[0, :, 2].max()) < float(full[0, :, 2].max()) - 0.1

@@ -238,3 +238,45 @@ def test_the_collectors_camera_size_reaches_the_dataset_and_its_camera_spec(tmp_
     assert item[DEPTH].shape[-2:] == (60, 80)
     with pytest.raises(SystemExit):
         main(["--episodes=1", f"--root={tmp_path / 'x'}", "--camera-width=0"])
+
+
+def test_a_self_filtered_collection_gives_every_reader_the_arm_free_clouds(tmp_path):
+    """``--self-filter-margin``: the dataset's step drops the arm's points; the fast reader's cached clouds
+    are the step's on each frame's depth and state (the joint angles of that frame), with no point on the arm."""
+    from lerobot_curveflow.data import fast_reader
+    from lerobot_curveflow.pointcloud.self_filter import outside_capsules
+    from lerobot_curveflow.robots.kinova_gen3.collect import main
+    from lerobot_curveflow.robots.kinova_gen3.link_capsules import link_capsules
+
+    root = tmp_path / "filtered"
+    main(["--episodes=1", f"--root={root}", "--seed=5", "--num-points=64", "--self-filter-margin=0.01"])
+    step = depth_to_points_step_from_dataset_meta(root)
+    assert step.self_filter == {"robot": "kinova_gen3", "margin": 0.01}
+    stock = LeRobotDataset(REPO, root=root)
+    frames = [0, len(stock) // 2, len(stock) - 1]
+    want = {
+        i: step.points_from_depth({DEPTH: stock[i][DEPTH][None]}, state=stock[i]["observation.state"][None])[
+            0
+        ]
+        for i in frames
+    }
+    try:
+        assert fast_reader.install()
+        fast = LeRobotDataset(REPO, root=root)
+        for i in frames:
+            item = fast[i]
+            assert torch.equal(item["observation.points"], want[i]), i
+            starts, ends, radii = link_capsules(item["observation.state"][10:17].double())
+            pts = item["observation.points"].double()
+            on_arm = ~outside_capsules(
+                points=pts, cloud=torch.zeros(len(pts), dtype=torch.long), starts=starts[None],
+                ends=ends[None], radii=radii + 0.01,
+            )  # fmt: skip
+            assert not bool(on_arm.any()), i
+    finally:
+        fast_reader.uninstall()
+    with pytest.raises(ValueError, match="needs a depth layout"):
+        collect(episodes=1, root=tmp_path / "s", layout="state_only", self_filter_margin=0.01, progress=False)
+    with pytest.raises(ValueError, match="in metres"):
+        collect(episodes=1, root=tmp_path / "m", self_filter_margin=10.0, progress=False)
+    assert not (tmp_path / "m").exists()  # refused before any episode
