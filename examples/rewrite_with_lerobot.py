@@ -58,6 +58,7 @@ def calibration_of(src: Path) -> dict:
         "crop_max": step.crop_max,
         "plane_z": step.plane_z,
         "depth_unit": "mm",
+        **({} if step.self_filter is None else {"self_filter": dict(step.self_filter)}),
     }
 
 
@@ -93,6 +94,10 @@ def rewrite(*, src: Path, dst: Path, joint_space: bool = False) -> Path:
             raise SystemExit(
                 f"--joint-space needs a Kinova twin dataset; {src} is {source.meta.robot_type!r}"
             )
+        if (
+            calib.get("self_filter") is not None
+        ):  # the same arm, its joints where the joint-space state has them
+            calib["self_filter"] = {**calib["self_filter"], "robot": "kinova_gen3_joint_space"}
         to_joints = JointSpaceFrames()
         for name, keys in (("observation.state", JOINT_STATE_KEYS), ("action", JOINT_ACTION_KEYS)):
             features[name] = {"dtype": "float32", "shape": (len(keys),), "names": list(keys)}

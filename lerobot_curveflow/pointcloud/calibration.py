@@ -194,14 +194,9 @@ def normalize_calibration(calib: dict[str, Any], *, key: str = "?") -> dict[str,
     if calib.get("self_filter") is not None:  # stored only where given: older calibrations stay as they were
         from .self_filter import SelfFilter
 
-        given = calib["self_filter"]
-        if not isinstance(given, dict):
-            raise ValueError(
-                f"camera '{key}': self_filter must be {{'robot': ..., 'margin': m}}, got {given!r}"
-            )
         try:
-            out["self_filter"] = SelfFilter(**given).to_config()
-        except (TypeError, ValueError) as e:
+            out["self_filter"] = SelfFilter.from_config(calib["self_filter"]).to_config()
+        except ValueError as e:
             raise ValueError(f"camera '{key}': {e}") from None
     for n in ("min_depth", "max_depth"):
         v = calib.get(n)
@@ -591,7 +586,9 @@ def main(argv: list[str] | None = None) -> None:
         "(robots: kinova_gen3)",
     )
     p.add_argument(
-        "--self-filter-margin", type=float, default=0.01, help="metres around the links (with --self-filter)"
+        "--self-filter-margin",
+        type=float,
+        help="metres around the links, with --self-filter (default: the stored one, else 0.01)",
     )
     p.add_argument(
         "--depth-unit", choices=sorted(DEPTH_UNITS), help="unit of the depth given to the policy (mm)"
@@ -667,9 +664,24 @@ def main(argv: list[str] | None = None) -> None:
         "max_depth": args.max_depth, "num_points": args.num_points,
         "self_filter": None
         if args.self_filter is None
-        else {"robot": args.self_filter, "margin": args.self_filter_margin},
+        else {"robot": args.self_filter}
+        | ({} if args.self_filter_margin is None else {"margin": args.self_filter_margin}),
     }  # fmt: skip
     given = {k: v for k, v in flags.items() if v is not None}
+    if args.self_filter_margin is not None and args.self_filter is None:
+        raise SystemExit("curveflow-camera: --self-filter-margin goes with --self-filter ROBOT")
+    if args.self_filter is not None:  # the dataset's state must be that robot's (checked before any write)
+        from .self_filter import SelfFilter
+
+        try:
+            robot = SelfFilter.from_config(given["self_filter"])
+            feature = info["features"].get(robot.state_key) or {}
+            names = feature.get("names")
+            if isinstance(names, dict):  # LeRobot's {"motors": [...]} form
+                names = next((v for v in names.values() if isinstance(v, list)), None)
+            robot.check_state_names(names, where=str(root))
+        except ValueError as e:
+            raise SystemExit(f"curveflow-camera: {e}") from None
     if ("xyz" in given) != ("quaternion_xyzw" in given):
         raise SystemExit("curveflow-camera: --xyz and --quaternion-xyzw go together (or give --extrinsic)")
     if layouts:  # checked before anything is written, so that a bad file changes nothing
@@ -701,6 +713,17 @@ def main(argv: list[str] | None = None) -> None:
                 calib = {k: v for k, v in calib.items() if k not in ("xyz", "quaternion_xyzw")}
             if "xyz" in layer or "quaternion_xyzw" in layer:
                 calib.pop("extrinsic", None)
+            new, old = layer.get("self_filter"), calib.get("self_filter") or {}
+            if (
+                new is not None
+                and "margin" not in new
+                and "margin" in old
+                and old.get("robot") == new["robot"]
+            ):
+                layer = {
+                    **layer,
+                    "self_filter": {**new, "margin": old["margin"]},
+                }  # the same robot: its margin stays
             calib.update(layer)
         try:
             write_dataset_camera(root=root, key=key, calibration=calib)

@@ -3,7 +3,8 @@
 One code path for simulation, datasets and deployment: depth images of one or more cameras (intrinsics,
 camera-to-base extrinsics and units in the step's config, saved in `policy_preprocessor.json`) are
 back-projected into the robot base frame, fused, cropped to a workspace box, the support plane removed,
-optionally the robot's own links removed (``self_filter.py``, placed by the frame's joint angles), and reduced to N points by farthest point sampling (cyclic padding when fewer survive, see sampling.py).
+optionally the robot's own links removed (``self_filter.py``, placed by the frame's joint angles), and
+reduced to N points by farthest point sampling (cyclic padding when fewer survive, see sampling.py).
 
 Datasets written by `lerobot_curveflow.data.collect` carry the step's config in
 `<root>/meta/curveflow_pointcloud.json`; `depth_to_points_step_from_dataset_meta(meta)` rebuilds the
@@ -90,9 +91,8 @@ class DepthToPointsStep(ObservationProcessorStep):
         if self.on_empty not in ON_EMPTY:
             raise ValueError(f"{STEP_NAME}: on_empty must be one of {ON_EMPTY}, got {self.on_empty!r}")
         self._warned_padding = False
-        self._self_filter = SelfFilter.from_config(
-            None if self.self_filter is None else dict(self.self_filter)
-        )
+        self._warned_joints = False
+        self._self_filter = SelfFilter.from_config(self.self_filter)
         self.self_filter = None if self._self_filter is None else self._self_filter.to_config()
         self._units_confirmed: set[str] = set()  # cameras with a live frame past the unit check
         self.reset()
@@ -117,7 +117,8 @@ class DepthToPointsStep(ObservationProcessorStep):
     ) -> torch.Tensor:
         """Fuse cameras' depth (*lead, 1, H, W) or (*lead, H, W) into points (*lead, N, 3) float32.
 
-        ``state`` (*lead, S): the frames' states, needed (and only read) with a self filter.
+        ``state`` (*lead, S): the frames' states, needed (and only read) with a self filter; its lead dims
+        must be the depth's, and a frame with non-finite joint angles raises.
 
         On the CPU only the valid pixels are back-projected and cropped (ragged, with each point's cloud
         index); on a GPU the dense images go to the vectorised FPS. Both crop the same points; the FPS start
@@ -134,7 +135,8 @@ class DepthToPointsStep(ObservationProcessorStep):
         """Like `points_from_depth`, for live frames: (points (*lead, N, 3), empty (*lead,) bool).
 
         A cloud with no point after the depth range and crop is all zeros with ``empty`` True instead of an
-        error; NaN/inf depth pixels count as holes.
+        error; NaN/inf depth pixels count as holes, and so does every pixel of a frame whose joint angles
+        (with a self filter) are not finite. A missing or misshapen ``state`` still raises.
         """
         return self._fuse_and_sample(depths, state=state, allow_empty=True, nonfinite="invalid")
 
@@ -203,14 +205,9 @@ class DepthToPointsStep(ObservationProcessorStep):
         self._units_confirmed.update(passed)
         key = ",".join(self.camera_keys)
         num_clouds = math.prod(lead)
-        joints = None
+        joints = placed = None  # the self filter's joint angles (K, J) and which frames have finite ones (K,)
         if self._self_filter is not None:
-            if state is None:
-                raise KeyError(
-                    f"{STEP_NAME}: the self filter ({self._self_filter.robot}) needs '{self.state_key}' (the "
-                    "joint angles) beside the depth"
-                )
-            joints = self._self_filter.joints(state, num_clouds=num_clouds)
+            joints, placed = self._place_robot(state, lead=lead, allow_empty=allow_empty)
         if device.type == "cpu":
             pts, cloud = torch.cat(all_pts), torch.cat(all_index)
             if len(all_pts) > 1:  # one cloud's points together, each camera's in its own order (stable)
@@ -218,12 +215,14 @@ class DepthToPointsStep(ObservationProcessorStep):
                 pts, cloud = pts[order], cloud[order]
             if joints is not None:
                 off_robot = self._self_filter.keep(points=pts, cloud=cloud, joints=joints)
+                off_robot &= placed.to(cloud.device)[cloud]  # a frame without joints: no point (it holds)
                 pts, cloud = pts[off_robot], cloud[off_robot]
             empty = torch.bincount(cloud, minlength=num_clouds) == 0
         else:
             pts, valid = torch.cat(all_pts, dim=1), torch.cat(all_index, dim=1)
             if joints is not None:
                 valid = valid & self._self_filter.keep_dense(points=pts, joints=joints)
+                valid &= placed.to(valid.device)[:, None]
             empty = ~valid.any(dim=1)
         # Without allow_empty every cloud goes to the sampler, which raises (naming the keys) on an empty one.
         rows = ~empty if allow_empty else torch.ones_like(empty)
@@ -243,6 +242,37 @@ class DepthToPointsStep(ObservationProcessorStep):
             out.to(torch.float32).reshape(*lead, self.num_points, 3),
             empty.to(device).reshape(lead),
         )
+
+    def _place_robot(
+        self, state: torch.Tensor | None, *, lead: tuple[int, ...], allow_empty: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The self filter's joint angles (K, J) and which of the K frames have finite ones.
+
+        Training and collection raise on a frame without finite joints; a live frame's cloud is then empty
+        (marked, so the policy holds), with one warning per step.
+        """
+        if state is None:
+            raise KeyError(
+                f"{STEP_NAME}: the self filter ({self._self_filter.robot}) needs '{self.state_key}' (the joint "
+                "angles) beside the depth"
+            )
+        joints, placed = self._self_filter.joints(state, lead=lead)
+        if not bool(placed.all()):
+            bad = int((~placed).sum())
+            if not allow_empty:
+                raise ValueError(
+                    f"{STEP_NAME}: {bad} of {len(placed)} frame(s) have non-finite joint angles in "
+                    f"'{self.state_key}': the self filter cannot place the arm"
+                )
+            if not self._warned_joints:
+                self._warned_joints = True
+                logger.warning(
+                    "curveflow: a live frame's joint angles in '%s' are not finite: its cloud counts as "
+                    "empty (the policy holds); further such frames are not logged",
+                    self.state_key,
+                )
+            joints = torch.where(placed[:, None], joints, torch.zeros_like(joints))
+        return joints, placed
 
     def reset(self) -> None:
         """Forget the last valid clouds (a new episode or rollout)."""

@@ -27,10 +27,12 @@ MAX_MARGIN_M = 0.2
 
 @dataclass(frozen=True)
 class RobotLinks:
-    """Where a robot's joint angles are in its state, and its link capsules as a function of them."""
+    """Where a robot's joint angles are in its state (their indices, and the state's feature names there),
+    and its link capsules as a function of them."""
 
     state_key: str
     joint_indices: tuple[int, ...]
+    joint_names: tuple[str, ...]
     capsules: str  # "module:function", (K, J) joint angles (rad) -> (starts, ends, radii), imported lazily
 
     def capsules_fn(self) -> Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]:
@@ -43,6 +45,15 @@ ROBOTS: dict[str, RobotLinks] = {
     "kinova_gen3": RobotLinks(
         state_key="observation.state",
         joint_indices=tuple(range(10, 17)),
+        joint_names=tuple(f"joint_{i + 1}.pos" for i in range(7)),
+        capsules="lerobot_curveflow.robots.kinova_gen3.link_capsules:link_capsules",
+    ),
+    # the same arm in joint space (--env.control=joint, rewrite_with_lerobot.py --joint-space):
+    # observation.state (8,) = joint angles (7, rad), gripper (1)
+    "kinova_gen3_joint_space": RobotLinks(
+        state_key="observation.state",
+        joint_indices=tuple(range(7)),
+        joint_names=tuple(f"joint_{i + 1}.pos" for i in range(7)),
         capsules="lerobot_curveflow.robots.kinova_gen3.link_capsules:link_capsules",
     ),
 }
@@ -52,17 +63,20 @@ def outside_capsules(*, points: Tensor, cloud: Tensor, starts: Tensor, ends: Ten
     """Which points are farther than every capsule's radius from its segment: (M,) bool.
 
     points (M, 3) with their cloud index (M,); starts, ends (K, C, 3): each cloud's capsules; radii (C,).
-    A point on a capsule's surface (distance == radius) counts as inside.
+    A point on a capsule's surface (distance == radius) counts as inside. One pass over (M, 3) per capsule
+    (one cloud's capsule broadcast, several clouds' gathered per point).
     """
     keep = torch.ones(points.shape[0], dtype=torch.bool, device=points.device)
+    single = starts.shape[0] == 1
+    axes = ends - starts  # (K, C, 3)
+    radii2 = (radii.double() ** 2).tolist()  # one host read, not one per capsule
     for c in range(starts.shape[-2]):
-        a = starts[cloud, c]
-        axis = ends[cloud, c] - a
+        a, axis = (starts[0, c], axes[0, c]) if single else (starts[cloud, c], axes[cloud, c])
         rel = points - a
         length2 = (axis * axis).sum(-1).clamp_min(1e-12)
         t = ((rel * axis).sum(-1) / length2).clamp(0.0, 1.0)
-        gap = rel - t[:, None] * axis
-        keep &= (gap * gap).sum(-1) > float(radii[c]) ** 2
+        gap = rel - t[..., None] * axis
+        keep &= (gap * gap).sum(-1) > radii2[c]
     return keep
 
 
@@ -85,7 +99,15 @@ class SelfFilter:
 
     @classmethod
     def from_config(cls, config: dict[str, Any] | None) -> SelfFilter | None:
-        return None if config is None else cls(**config)
+        """``{"robot": ..., "margin": m}`` (margin optional) -> a filter; None -> None."""
+        if config is None:
+            return None
+        if not isinstance(config, dict) or "robot" not in config or set(config) - {"robot", "margin"}:
+            raise ValueError(f"self_filter must be {{'robot': <name>, 'margin': <metres>}}, got {config!r}")
+        margin = config.get("margin", 0.01)
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)):
+            raise ValueError(f"self_filter: margin must be a number of metres, got {margin!r}")
+        return cls(robot=config["robot"], margin=margin)
 
     def to_config(self) -> dict[str, Any]:
         return {"robot": self.robot, "margin": self.margin}
@@ -94,22 +116,33 @@ class SelfFilter:
     def state_key(self) -> str:
         return self.links.state_key
 
-    def joints(self, state: Tensor, *, num_clouds: int) -> Tensor:
-        """The joint angles (num_clouds, J) float64 of a state (*lead, S) whose lead dims hold num_clouds."""
+    def joints(self, state: Tensor, *, lead: tuple[int, ...]) -> tuple[Tensor, Tensor]:
+        """The joint angles (K, J) float64 of a state (*lead, S), K = prod(lead), and which are finite (K,).
+
+        The state's lead dims must be the depth's (one state per cloud, in the same order). A frame whose
+        joints are not finite has no capsules to place: the caller decides (a live frame holds, training
+        raises).
+        """
         state = torch.as_tensor(state)
         need = max(self.links.joint_indices) + 1
-        if state.ndim == 0 or state.shape[-1] < need or state[..., 0].numel() != num_clouds:
+        if state.ndim == 0 or tuple(state.shape[:-1]) != tuple(lead) or state.shape[-1] < need:
             raise ValueError(
-                f"self_filter ({self.robot}): '{self.state_key}' of shape {tuple(state.shape)} does not give "
-                f"{num_clouds} frame(s) of at least {need} values (the joint angles are values "
-                f"{self.links.joint_indices[0]}-{self.links.joint_indices[-1]})"
+                f"self_filter ({self.robot}): '{self.state_key}' has shape {tuple(state.shape)}; expected "
+                f"(*{tuple(lead)}, >= {need}): the depth's batch/window dims, then a state with the joint "
+                f"angles at {self.links.joint_indices[0]}-{self.links.joint_indices[-1]}"
             )
-        joints = state.reshape(num_clouds, -1)[:, list(self.links.joint_indices)].to(torch.float64)
-        if not bool(torch.isfinite(joints).all()):
+        joints = state.reshape(-1, state.shape[-1])[:, list(self.links.joint_indices)].to(torch.float64)
+        return joints, torch.isfinite(joints).all(-1)
+
+    def check_state_names(self, names: list[str] | None, *, where: str) -> None:
+        """A dataset's state names must have the robot's joints at their indices (ValueError naming both)."""
+        idx = list(self.links.joint_indices)
+        have = None if names is None or len(names) <= max(idx) else [names[i] for i in idx]
+        if have != list(self.links.joint_names):
             raise ValueError(
-                f"self_filter ({self.robot}): the joint angles in '{self.state_key}' are not finite"
+                f"self_filter ({self.robot}): the '{self.state_key}' of {where} is named {names}, without "
+                f"{list(self.links.joint_names)} at {idx[0]}-{idx[-1]}: not this robot's state"
             )
-        return joints
 
     def keep(self, *, points: Tensor, cloud: Tensor, joints: Tensor) -> Tensor:
         """points (M, 3) with their cloud index (M,) into joints (K, J) -> (M,) bool: off the robot."""

@@ -94,3 +94,42 @@ def test_joint_space_rewrite_of_a_kinova_dataset(tmp_path, make_tiny_dataset):
     make_tiny_dataset(fetch, task="push", episodes=1, max_steps=4, num_points=64, image_size=64)
     with pytest.raises(SystemExit, match="Kinova"):
         script.rewrite(src=fetch, dst=tmp_path / "x", joint_space=True)
+
+
+def test_a_self_filtered_kinova_dataset_keeps_its_filter_in_both_rewrites(tmp_path):
+    """The rewrite carries the self filter; in joint space it reads the same joints at their new indices, so
+    both copies give the source's arm-free clouds."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_curveflow.pointcloud.processor import depth_to_points_step_from_dataset_meta
+    from lerobot_curveflow.robots.kinova_gen3 import KinovaGen3Config
+    from lerobot_curveflow.robots.kinova_gen3.collect import collect
+
+    src = tmp_path / "kinova_sort"
+    config = KinovaGen3Config(twin_realtime=False, calibration_dir=tmp_path / "calib")
+    collect(
+        episodes=1, root=src, seed=5, progress=False, config=config, num_points=128, self_filter_margin=0.01
+    )
+    script = _script()
+    source = LeRobotDataset("local/kinova_sort", root=src)
+    want_step = depth_to_points_step_from_dataset_meta(src)
+    (key,) = want_step.camera_keys
+    for joint_space, robot in ((False, "kinova_gen3"), (True, "kinova_gen3_joint_space")):
+        dst = script.rewrite(
+            src=src, dst=tmp_path / "lerobot" / f"copy_{joint_space}", joint_space=joint_space
+        )
+        step = depth_to_points_step_from_dataset_meta(dst)
+        assert step.self_filter == {"robot": robot, "margin": 0.01}
+        copy = LeRobotDataset("local/copy", root=dst)
+        for i in (0, len(source) - 1):
+            a, b = source[i], copy[i]
+            # the copy's filter places the arm by the same joint angles as the source's
+            want, _ = want_step._self_filter.joints(a["observation.state"][None], lead=(1,))
+            got, _ = step._self_filter.joints(b["observation.state"][None], lead=(1,))
+            torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+            kept = step.points_from_depth({key: b[key][None]}, state=b["observation.state"][None])[0]
+            full = type(step)(**{k: v for k, v in step.get_config().items() if k != "self_filter"})
+            assert (
+                float(kept[:, 2].max())
+                < float(full.points_from_depth({key: b[key][None]})[0, :, 2].max()) - 0.1
+            )

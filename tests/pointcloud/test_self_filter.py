@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 import torch
+from lerobot.processor.pipeline import DataProcessorPipeline
 
 from lerobot_curveflow.pointcloud.processor import (
+    POINTS_EMPTY_KEY,
     DepthToPointsStep,
     depth_to_points_step_from_dataset_meta,
     write_pointcloud_meta,
@@ -36,6 +38,17 @@ def test_capsule_distance_exact_values():
     assert _one([(0.0, 0.0, 0.24), (0.0, 0.26, 0.0)], a, a, r) == [False, True]
 
 
+def test_the_dense_path_keeps_what_the_ragged_path_keeps():
+    f = SelfFilter(robot="kinova_gen3", margin=0.01)
+    joints = torch.tensor(np.random.default_rng(4).uniform(-2, 2, (3, 7)))
+    starts, _, _ = link_capsules(joints)
+    # points scattered around each cloud's own arm, so that both sides of the surfaces are hit
+    pts = starts.repeat_interleave(40, dim=1) + 0.08 * torch.randn(3, 320, 3, dtype=torch.float64)
+    dense = f.keep_dense(points=pts, joints=joints)
+    ragged = f.keep(points=pts.reshape(-1, 3), cloud=torch.arange(3).repeat_interleave(320), joints=joints)
+    assert torch.equal(dense.reshape(-1), ragged) and 0.1 < float(dense.double().mean()) < 0.9
+
+
 def test_each_cloud_is_filtered_by_its_own_capsules():
     starts = torch.tensor([[[0.0, 0, 0]], [[5.0, 0, 0]]], dtype=torch.float64)
     ends = starts + torch.tensor([0.0, 0, 1])
@@ -51,15 +64,25 @@ def test_config_errors_name_the_problem():
         SelfFilter(robot="ur5")
     with pytest.raises(ValueError, match="in metres"):
         SelfFilter(robot="kinova_gen3", margin=10.0)
+    for bad, words in (
+        ({"robot": "kinova_gen3", "margin_m": 0.01}, "must be"),
+        ({"robot": "kinova_gen3", "margin": None}, "number of metres"),
+        ("kinova_gen3", "must be"),
+    ):
+        with pytest.raises(ValueError, match=words):
+            SelfFilter.from_config(bad)
     f = SelfFilter(robot="kinova_gen3", margin=0.02)
-    with pytest.raises(ValueError, match="joint angles are values 10-16"):
-        f.joints(torch.zeros(3, 10), num_clouds=3)
-    with pytest.raises(ValueError, match="does not give 2 frame"):
-        f.joints(torch.zeros(3, 17), num_clouds=2)
-    bad = torch.zeros(1, 17)
-    bad[0, 12] = float("nan")
-    with pytest.raises(ValueError, match="not finite"):
-        f.joints(bad, num_clouds=1)
+    with pytest.raises(ValueError, match="joint angles at 10-16"):
+        f.joints(torch.zeros(3, 10), lead=(3,))
+    with pytest.raises(ValueError, match=r"expected \(\*\(2, 3\), >= 17\)"):
+        f.joints(torch.zeros(3, 2, 17), lead=(2, 3))  # as many frames, in another order: refused
+    bad = torch.zeros(2, 17)
+    bad[1, 12] = float("nan")
+    joints, placed = f.joints(bad, lead=(2,))
+    assert joints.shape == (2, 7) and placed.tolist() == [True, False]
+    with pytest.raises(ValueError, match="not this robot's state"):
+        f.check_state_names([f"joint_{i}.pos" for i in range(8)], where="a joint-space dataset")
+    f.check_state_names([*"x" * 10, *(f"joint_{i + 1}.pos" for i in range(7))], where="the Kinova's")
 
 
 @pytest.fixture(scope="module")
@@ -120,10 +143,14 @@ def test_the_step_reads_the_state_beside_the_depth(twin_frames):
     depth, state, config = twin_frames
     key = config["cameras"][0]["key"]
     step = DepthToPointsStep(**config, num_points=128, self_filter={"robot": "kinova_gen3"})
-    out = step({"observation": {key: depth[None], "observation.state": state[None]}})  # (B=1, T=2)
+    # (B=2, T=2): each row's window with its own states (the second row's frames swapped)
+    batch_depth, batch_state = torch.stack([depth, depth.flip(0)]), torch.stack([state, state.flip(0)])
+    out = step({"observation": {key: batch_depth, "observation.state": batch_state}})
+    points = out["observation"]["observation.points"]
+    assert points.shape == (2, 2, 128, 3)
     want = step.points_from_depth({key: depth}, state=state)
-    assert torch.equal(out["observation"]["observation.points"][0], want)
-    assert torch.equal(out["observation"]["observation.state"][0], state)
+    assert torch.equal(points[0], want) and torch.equal(points[1], want.flip(0))
+    assert torch.equal(out["observation"]["observation.state"], batch_state)
     with pytest.raises(KeyError, match="needs 'observation.state'"):
         step({"observation": {key: depth}})
     with pytest.raises(KeyError, match="needs 'observation.state'"):
@@ -141,3 +168,29 @@ def test_the_filter_travels_with_the_dataset_meta(tmp_path, twin_frames):
     )
     plain = DepthToPointsStep(**config, num_points=64)
     assert "self_filter" not in plain.get_config() and plain.state_key is None
+
+
+def test_a_live_frame_without_finite_joints_holds_and_training_raises(twin_frames):
+    """A live frame whose joint angles are NaN cannot place the arm: its cloud is marked empty (the policy
+    holds) and the other frames are filtered as usual; a dataset sample raises, naming the state."""
+    depth, state, config = twin_frames
+    key = config["cameras"][0]["key"]
+    step = DepthToPointsStep(**config, num_points=64, self_filter={"robot": "kinova_gen3"})
+    good = step({"observation": {key: depth[:1], "observation.state": state[:1]}})["observation"]
+    bad_state = state[1:].clone()
+    bad_state[0, 13] = float("nan")
+    held = step({"observation": {key: depth[1:], "observation.state": bad_state}})["observation"]
+    assert held[POINTS_EMPTY_KEY].tolist() == [True]
+    assert torch.equal(held["observation.points"], good["observation.points"])  # the last valid cloud
+    with pytest.raises(ValueError, match="non-finite joint angles in 'observation.state'"):
+        step.points_from_depth({key: depth[1:]}, state=bad_state)
+
+
+def test_a_saved_preprocessor_keeps_the_filter(tmp_path, twin_frames):
+    _, _, config = twin_frames
+    step = DepthToPointsStep(**config, num_points=64, self_filter={"robot": "kinova_gen3", "margin": 0.02})
+    DataProcessorPipeline(steps=[step], name="pre").save_pretrained(tmp_path)
+    (loaded,) = DataProcessorPipeline.from_pretrained(tmp_path, config_filename="pre.json").steps
+    assert loaded.self_filter == {"robot": "kinova_gen3", "margin": 0.02}
+    older = {k: v for k, v in step.get_config().items() if k != "self_filter"}  # saved before the filter
+    assert DepthToPointsStep(**older).self_filter is None

@@ -3,7 +3,9 @@
 Forward kinematics of the twin's chain (``twin_model.GEN3_JOINTS``): link i's frame is link i-1's moved by
 the joint's offset, turned about x by its fixed angle, then about its own z by the joint angle; each link is
 a capsule from its joint to the next one (link 7's to the tool flange), as in the twin's MJCF. The base
-column is a capsule too. The gripper (flange, fingers) is not among them: its points show the grasp.
+column is a capsule too. The gripper has no capsule of its own: its points show the grasp. Link 7's capsule
+ends at the flange, so its round end (radius 36 mm, plus the filter's margin) covers the first ~4-5 cm of
+the gripper's body; the fingers (from 67 mm past the flange) and the object between them are kept.
 
 These are what ``pointcloud/self_filter.py`` removes from a cloud, so that the points go to the scene. On a
 real arm the capsules are the twin's, not the vendor's link meshes: the filter's margin has to cover the

@@ -180,6 +180,14 @@ def test_a_recorded_dataset_can_drop_the_arms_points(robot, tmp_path, capsys):
          "--self-filter-margin", "0.02", "--num-points", "128"]
     )  # fmt: skip
     assert "the robot's own points dropped: kinova_gen3, margin 0.02 m" in capsys.readouterr().out
+    curveflow_camera(["--root", str(root), "--self-filter", "kinova_gen3"])  # again: the stored margin stays
+    assert "margin 0.02 m" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="goes with --self-filter ROBOT"):
+        curveflow_camera(["--root", str(root), "--self-filter-margin", "0.03"])
+    with pytest.raises(
+        SystemExit, match="not this robot's state"
+    ):  # the joint-space arm's state is not this one
+        curveflow_camera(["--root", str(root), "--self-filter", "kinova_gen3_joint_space"])
     step = depth_to_points_step_from_dataset_meta(root)
     assert step.self_filter == {"robot": "kinova_gen3", "margin": 0.02}
     item = LeRobotDataset("local/kinova_recorded", root=root)[0]
