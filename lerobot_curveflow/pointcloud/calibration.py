@@ -547,9 +547,25 @@ def _summary(root: Path, *, num_points: int = 512) -> str:
     return "\n".join(lines)
 
 
+def _check_self_filter_state(config: dict[str, Any], *, info: dict[str, Any], root: Path) -> None:
+    """A self filter's robot must be the dataset's: its state names have that robot's joints (SystemExit)."""
+    from .self_filter import SelfFilter
+
+    try:
+        robot = SelfFilter.from_config(config)
+        names = (info["features"].get(robot.state_key) or {}).get("names")
+        if isinstance(names, dict):  # LeRobot's {"motors": [...]} form
+            names = next((v for v in names.values() if isinstance(v, list)), None)
+        robot.check_state_names(names, where=str(root))
+    except ValueError as e:
+        raise SystemExit(f"curveflow-camera: {e}") from None
+
+
 def main(argv: list[str] | None = None) -> None:
     """``curveflow-camera``: give a LeRobot dataset's depth camera its parameters (module docstring)."""
     import argparse
+
+    from .self_filter import ROBOTS
 
     p = argparse.ArgumentParser(
         prog="curveflow-camera",
@@ -583,7 +599,7 @@ def main(argv: list[str] | None = None) -> None:
         "--self-filter",
         metavar="ROBOT",
         help="drop the robot's own points, placed by each frame's joint angles in observation.state "
-        "(robots: kinova_gen3)",
+        f"(robots: {', '.join(ROBOTS)})",
     )
     p.add_argument(
         "--self-filter-margin",
@@ -670,18 +686,6 @@ def main(argv: list[str] | None = None) -> None:
     given = {k: v for k, v in flags.items() if v is not None}
     if args.self_filter_margin is not None and args.self_filter is None:
         raise SystemExit("curveflow-camera: --self-filter-margin goes with --self-filter ROBOT")
-    if args.self_filter is not None:  # the dataset's state must be that robot's (checked before any write)
-        from .self_filter import SelfFilter
-
-        try:
-            robot = SelfFilter.from_config(given["self_filter"])
-            feature = info["features"].get(robot.state_key) or {}
-            names = feature.get("names")
-            if isinstance(names, dict):  # LeRobot's {"motors": [...]} form
-                names = next((v for v in names.values() if isinstance(v, list)), None)
-            robot.check_state_names(names, where=str(root))
-        except ValueError as e:
-            raise SystemExit(f"curveflow-camera: {e}") from None
     if ("xyz" in given) != ("quaternion_xyzw" in given):
         raise SystemExit("curveflow-camera: --xyz and --quaternion-xyzw go together (or give --extrinsic)")
     if layouts:  # checked before anything is written, so that a bad file changes nothing
@@ -725,6 +729,10 @@ def main(argv: list[str] | None = None) -> None:
                     "self_filter": {**new, "margin": old["margin"]},
                 }  # the same robot: its margin stays
             calib.update(layer)
+        if (
+            calib.get("self_filter") is not None
+        ):  # from a flag or a file: the dataset's state must be that robot's
+            _check_self_filter_state(calib["self_filter"], info=info, root=root)
         try:
             write_dataset_camera(root=root, key=key, calibration=calib)
         except (ValueError, KeyError) as e:

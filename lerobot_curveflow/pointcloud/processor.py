@@ -249,7 +249,8 @@ class DepthToPointsStep(ObservationProcessorStep):
         """The self filter's joint angles (K, J) and which of the K frames have finite ones.
 
         Training and collection raise on a frame without finite joints; a live frame's cloud is then empty
-        (marked, so the policy holds), with one warning per step.
+        (marked), with one warning per step. (In the policy's preprocessor the normalizer after this step
+        refuses a non-finite state in any case.)
         """
         if state is None:
             raise KeyError(
@@ -268,7 +269,7 @@ class DepthToPointsStep(ObservationProcessorStep):
                 self._warned_joints = True
                 logger.warning(
                     "curveflow: a live frame's joint angles in '%s' are not finite: its cloud counts as "
-                    "empty (the policy holds); further such frames are not logged",
+                    "empty; further such frames are not logged",
                     self.state_key,
                 )
             joints = torch.where(placed[:, None], joints, torch.zeros_like(joints))

@@ -14,6 +14,7 @@ are filtered alike (``processor.DepthToPointsStep(self_filter=...)``).
 from __future__ import annotations
 
 import importlib
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -102,10 +103,14 @@ class SelfFilter:
         """``{"robot": ..., "margin": m}`` (margin optional) -> a filter; None -> None."""
         if config is None:
             return None
-        if not isinstance(config, dict) or "robot" not in config or set(config) - {"robot", "margin"}:
+        if (
+            not isinstance(config, dict)
+            or not isinstance(config.get("robot"), str)
+            or set(config) - {"robot", "margin"}
+        ):
             raise ValueError(f"self_filter must be {{'robot': <name>, 'margin': <metres>}}, got {config!r}")
         margin = config.get("margin", 0.01)
-        if isinstance(margin, bool) or not isinstance(margin, (int, float)):
+        if isinstance(margin, bool) or not isinstance(margin, numbers.Real):
             raise ValueError(f"self_filter: margin must be a number of metres, got {margin!r}")
         return cls(robot=config["robot"], margin=margin)
 

@@ -38,15 +38,24 @@ def test_capsule_distance_exact_values():
     assert _one([(0.0, 0.0, 0.24), (0.0, 0.26, 0.0)], a, a, r) == [False, True]
 
 
-def test_the_dense_path_keeps_what_the_ragged_path_keeps():
+def test_both_paths_keep_exactly_the_points_off_the_capsules():
+    """The dense (GPU) and ragged (CPU) calls against a brute-force distance to each capsule."""
     f = SelfFilter(robot="kinova_gen3", margin=0.01)
     joints = torch.tensor(np.random.default_rng(4).uniform(-2, 2, (3, 7)))
-    starts, _, _ = link_capsules(joints)
+    starts, ends, radii = link_capsules(joints)
     # points scattered around each cloud's own arm, so that both sides of the surfaces are hit
     pts = starts.repeat_interleave(40, dim=1) + 0.08 * torch.randn(3, 320, 3, dtype=torch.float64)
+    gap = torch.full((3, 320), float("inf"), dtype=torch.float64)  # distance beyond the nearest surface
+    seg = torch.linspace(0, 1, 20001, dtype=torch.float64)[:, None]  # samples 2.5e-6 m apart or closer
+    for k in range(3):
+        for c in range(len(radii)):
+            line = starts[k, c] + seg * (ends[k, c] - starts[k, c])
+            gap[k] = torch.minimum(gap[k], torch.cdist(pts[k], line).min(1).values - radii[c])
     dense = f.keep_dense(points=pts, joints=joints)
     ragged = f.keep(points=pts.reshape(-1, 3), cloud=torch.arange(3).repeat_interleave(320), joints=joints)
-    assert torch.equal(dense.reshape(-1), ragged) and 0.1 < float(dense.double().mean()) < 0.9
+    assert torch.equal(dense.reshape(-1), ragged) and 0.2 < float(dense.double().mean()) < 0.8
+    # kept exactly where the margin is exceeded, up to 1e-4 m of slack either side
+    assert bool(dense[gap > 0.01 + 1e-4].all()) and not bool(dense[gap < 0.01 - 1e-4].any())
 
 
 def test_each_cloud_is_filtered_by_its_own_capsules():
@@ -194,3 +203,21 @@ def test_a_saved_preprocessor_keeps_the_filter(tmp_path, twin_frames):
     assert loaded.self_filter == {"robot": "kinova_gen3", "margin": 0.02}
     older = {k: v for k, v in step.get_config().items() if k != "self_filter"}  # saved before the filter
     assert DepthToPointsStep(**older).self_filter is None
+
+
+def test_a_batch_with_frames_without_joints_keeps_the_others_as_alone(twin_frames):
+    """Live frames [NaN joints, A, NaN joints, B]: the NaN rows are empty, A and B as each computed alone (the
+    clouds renumbered past the empty rows)."""
+    depth, state, config = twin_frames
+    key = config["cameras"][0]["key"]
+    step = DepthToPointsStep(**config, num_points=64, self_filter={"robot": "kinova_gen3"})
+    nan_state = state[0].clone()
+    nan_state[11] = float("nan")
+    batch_state = torch.stack([nan_state, state[0], nan_state, state[1]])
+    batch_depth = torch.stack([depth[0], depth[0], depth[1], depth[1]])
+    points, empty = step.points_and_empty({key: batch_depth}, state=batch_state)
+    assert empty.tolist() == [True, False, True, False]
+    assert not bool(points[0].any()) and not bool(points[2].any())
+    for row, i in ((1, 0), (3, 1)):
+        alone, _ = step.points_and_empty({key: depth[i : i + 1]}, state=state[i : i + 1])
+        assert torch.equal(points[row], alone[0])

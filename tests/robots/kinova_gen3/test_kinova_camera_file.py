@@ -188,6 +188,13 @@ def test_a_recorded_dataset_can_drop_the_arms_points(robot, tmp_path, capsys):
         SystemExit, match="not this robot's state"
     ):  # the joint-space arm's state is not this one
         curveflow_camera(["--root", str(root), "--self-filter", "kinova_gen3_joint_space"])
+    robot_file = json.loads(robot.camera_file.read_text())
+    for calib in robot_file["cameras"].values():  # the same mistake through a calibration file
+        calib["self_filter"] = {"robot": "kinova_gen3_joint_space"}
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(json.dumps(robot_file))
+    with pytest.raises(SystemExit, match="not this robot's state"):
+        curveflow_camera(["--root", str(root), "--calibration", str(wrong)])
     step = depth_to_points_step_from_dataset_meta(root)
     assert step.self_filter == {"robot": "kinova_gen3", "margin": 0.02}
     item = LeRobotDataset("local/kinova_recorded", root=root)[0]
