@@ -215,7 +215,7 @@ class DepthToPointsStep(ObservationProcessorStep):
                 pts, cloud = pts[order], cloud[order]
             if joints is not None:
                 off_robot = self._self_filter.keep(points=pts, cloud=cloud, joints=joints)
-                off_robot &= placed.to(cloud.device)[cloud]  # a frame without joints: no point (it holds)
+                off_robot &= placed.to(cloud.device)[cloud]  # a frame without joints: no point (empty)
                 pts, cloud = pts[off_robot], cloud[off_robot]
             empty = torch.bincount(cloud, minlength=num_clouds) == 0
         else:
@@ -249,7 +249,7 @@ class DepthToPointsStep(ObservationProcessorStep):
         """The self filter's joint angles (K, J) and which of the K frames have finite ones.
 
         Training and collection raise on a frame without finite joints; a live frame's cloud is then empty
-        (marked), with one warning per step. (In the policy's preprocessor the normalizer after this step
+        (marked), warned once per step object. (In the policy's preprocessor the normalizer after this step
         refuses a non-finite state in any case.)
         """
         if state is None:
