@@ -44,7 +44,8 @@ def test_both_paths_keep_exactly_the_points_off_the_capsules():
     joints = torch.tensor(np.random.default_rng(4).uniform(-2, 2, (3, 7)))
     starts, ends, radii = link_capsules(joints)
     # points scattered around each cloud's own arm, so that both sides of the surfaces are hit
-    pts = starts.repeat_interleave(40, dim=1) + 0.08 * torch.randn(3, 320, 3, dtype=torch.float64)
+    noise = torch.randn(3, 320, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    pts = starts.repeat_interleave(40, dim=1) + 0.06 * noise
     gap = torch.full((3, 320), float("inf"), dtype=torch.float64)  # distance beyond the nearest surface
     seg = torch.linspace(0, 1, 20001, dtype=torch.float64)[:, None]  # samples 2.5e-6 m apart or closer
     for k in range(3):
@@ -53,7 +54,9 @@ def test_both_paths_keep_exactly_the_points_off_the_capsules():
             gap[k] = torch.minimum(gap[k], torch.cdist(pts[k], line).min(1).values - radii[c])
     dense = f.keep_dense(points=pts, joints=joints)
     ragged = f.keep(points=pts.reshape(-1, 3), cloud=torch.arange(3).repeat_interleave(320), joints=joints)
-    assert torch.equal(dense.reshape(-1), ragged) and 0.2 < float(dense.double().mean()) < 0.8
+    assert torch.equal(dense.reshape(-1), ragged) and 0.3 < float(dense.double().mean()) < 0.7, (
+        dense.double().mean()
+    )
     # kept exactly where the margin is exceeded, up to 1e-4 m of slack either side
     assert bool(dense[gap > 0.01 + 1e-4].all()) and not bool(dense[gap < 0.01 - 1e-4].any())
 
