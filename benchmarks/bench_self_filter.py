@@ -54,19 +54,14 @@ def _frames(
 
 
 def _near_arm(points: torch.Tensor, state: torch.Tensor, *, within: float) -> int:
-    from lerobot_curveflow.pointcloud.self_filter import outside_capsules
-    from lerobot_curveflow.robots.kinova_gen3.link_capsules import link_capsules
+    """How many distinct points (N, 3) lie within ``within`` m of the arm's capsules, placed by ``state`` (S,)."""
+    from lerobot_curveflow.pointcloud.self_filter import SelfFilter
 
-    starts, ends, radii = link_capsules(state[10:17].double())
     pts = torch.unique(points, dim=0).double()
-    far = outside_capsules(
-        points=pts,
-        cloud=torch.zeros(len(pts), dtype=torch.long),
-        starts=starts[None],
-        ends=ends[None],
-        radii=radii + within,
-    )
-    return int((~far).sum())
+    arm = SelfFilter(robot="kinova_gen3", margin=within)
+    joints, _ = arm.joints(state[None], lead=(1,))
+    off = arm.keep(points=pts, cloud=torch.zeros(len(pts), dtype=torch.long), joints=joints)
+    return int((~off).sum())
 
 
 def measure(*, task: str, camera: tuple[int, int], frames: int, repeats: int, margin: float) -> dict:

@@ -366,6 +366,18 @@ def test_a_training_seed_other_than_0_is_its_own_run_on_the_same_demos(tmp_path,
     assert (tmp_path / "seeds.png").stat().st_size > 1000
 
 
+def _recorded_runs(tmp_path, monkeypatch):
+    """Commands recorded instead of run, ``collect``'s keywords recorded (it returns two tiny demos), and
+    the command's args at 200 steps and 2 episodes: (calls, seen, args)."""
+    calls, seen = [], []
+    data = _demos(tmp_path / "data", [1.0, 0.0])
+    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
+    monkeypatch.setattr(bench, "collect", lambda **kw: seen.append(kw) or data)
+    args = _args(tmp_path)
+    args.steps, args.episodes = 200, 2
+    return calls, seen, args
+
+
 def test_a_camera_size_reaches_the_collector_the_env_and_the_table(tmp_path, monkeypatch):
     """``--camera WxH``: the demonstrations collected, and every evaluation run, at that size; part of the
     training settings only where it is not the robot's default (older tables still match)."""
@@ -377,12 +389,7 @@ def test_a_camera_size_reaches_the_collector_the_env_and_the_table(tmp_path, mon
     for bad in ("640", "0x480", "axb"):
         with pytest.raises(argparse.ArgumentTypeError, match="WIDTHxHEIGHT"):
             bench._camera_size(bad)
-    calls, seen = [], []
-    data = _demos(tmp_path / "data", [1.0, 0.0])
-    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
-    monkeypatch.setattr(bench, "collect", lambda **kw: seen.append(kw) or data)
-    args = _args(tmp_path)
-    args.steps, args.episodes = 200, 2
+    calls, seen, args = _recorded_runs(tmp_path, monkeypatch)
     assert "camera" not in bench.settings(args, policy="cf_vn", levels=None)
     args.camera = [640, 480]
     run = bench.one_run(args, task="battery_slot", policy="cf_vn")
@@ -447,12 +454,7 @@ def test_a_self_filter_reaches_the_collector_and_the_table(tmp_path, monkeypatch
     for bad in ("10", "-0.01", "cm"):
         with pytest.raises(argparse.ArgumentTypeError, match="in metres"):
             bench._margin(bad)
-    calls, seen = [], []
-    data = _demos(tmp_path / "data", [1.0, 0.0])
-    monkeypatch.setattr(bench, "_run", _fake_commands(calls, wall_s=1.0))
-    monkeypatch.setattr(bench, "collect", lambda **kw: seen.append(kw) or data)
-    args = _args(tmp_path)
-    args.steps, args.episodes = 200, 2
+    calls, seen, args = _recorded_runs(tmp_path, monkeypatch)
     assert "self_filter" not in bench.settings(args, policy="cf_vn", levels=None)
     args.self_filter_margin = 0.01
     run = bench.one_run(args, task="tool_container", policy="cf_vn")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .twin_model import FLANGE_OFFSET, GEN3_JOINTS, TCP_OFFSET
+from .twin_model import FLANGE_OFFSET, GEN3_JOINTS
 
 NUM_JOINTS = len(GEN3_JOINTS)
 # The base column under joint 1 (the twin's "base" geom: a cylinder of radius 0.05 m from z 0 to 0.15 m).
@@ -78,19 +78,4 @@ def link_capsules(joints: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return torch.cat([base_start, origins], -2), torch.cat([base_end, ends], -2), radii
 
 
-def tool_position(joints: Tensor) -> Tensor:
-    """Joint angles (..., 7) rad -> the tool centre point (pinch) (..., 3) in the base frame.
-
-    The flange frame is link 7's moved by ``FLANGE_OFFSET`` and flipped about x; the pinch is ``TCP_OFFSET``
-    along its z.
-    """
-    rots, origins = link_frames(joints)
-    dtype, device = joints.dtype, joints.device
-    flange = origins[..., -1, :] + rots[..., -1, :, :] @ torch.tensor(
-        FLANGE_OFFSET, dtype=dtype, device=device
-    )
-    flip_z = -rots[..., -1, :, 2]  # the flange's z after the flip by pi about x
-    return flange + TCP_OFFSET * flip_z
-
-
-__all__ = ["CAPSULE_NAMES", "NUM_JOINTS", "link_capsules", "link_frames", "tool_position"]
+__all__ = ["CAPSULE_NAMES", "NUM_JOINTS", "link_capsules", "link_frames"]

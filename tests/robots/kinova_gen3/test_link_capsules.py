@@ -6,11 +6,14 @@ import pytest
 import torch
 
 from lerobot_curveflow.robots.kinova_gen3 import twin_model
-from lerobot_curveflow.robots.kinova_gen3.link_capsules import (
-    CAPSULE_NAMES,
-    link_capsules,
-    tool_position,
-)
+from lerobot_curveflow.robots.kinova_gen3.link_capsules import CAPSULE_NAMES, link_capsules, link_frames
+
+
+def tool_position(joints: torch.Tensor) -> torch.Tensor:
+    """The pinch (3,) from link 7's frame: the flange offset, then TCP_OFFSET along the flipped flange z."""
+    rots, origins = link_frames(joints)
+    flange = origins[-1] + rots[-1] @ torch.tensor(twin_model.FLANGE_OFFSET, dtype=joints.dtype)
+    return flange - twin_model.TCP_OFFSET * rots[-1][:, 2]
 
 
 def _twin_at(q: np.ndarray) -> tuple[mujoco.MjModel, mujoco.MjData]:
