@@ -39,11 +39,21 @@ from lerobot_curveflow.validation import is_int
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ACTION", "OBS_HOLD_STATE", "OBS_HOLD_ZERO", "OBS_POINTS", "OBS_STATE", "CurveFlowConfig"]
+__all__ = [
+    "ACTION",
+    "OBS_HOLD_STATE",
+    "OBS_HOLD_ZERO",
+    "OBS_POINTS",
+    "OBS_STATE",
+    "STATE_NONFINITE_KEY",
+    "CurveFlowConfig",
+]
 
 # (B, A): normalised candidate hold actions, added by the preprocessor to batches with a frame without a view.
 OBS_HOLD_ZERO = "observation.hold_zero"
 OBS_HOLD_STATE = "observation.hold_state"
+# (B,) bool: which live frames had a NaN or inf state (the preprocessor put the row's last finite state in).
+STATE_NONFINITE_KEY = "observation.state_nonfinite"
 
 
 @PreTrainedConfig.register_subclass("curveflow")
@@ -176,10 +186,10 @@ class CurveFlowConfig(PreTrainedConfig):
         scheduler_warmup_steps: linear warmup (as given, whatever --steps is), then cosine to 0.
         ema_decay / ema_warmup_steps: EMA of the weights; its decay ramps linearly to ema_decay over
             ema_warmup_steps updates.
-        max_empty_frames: with depth inputs, a live frame with no point in the crop box (marked by the
-            preprocessor) makes ``select_action`` return ``hold_action``; this many in a row raise
-            ``EmptyViewError``, which ends a rollout (0 or 1: the first one does). In training a marked
-            sample is an error.
+        max_empty_frames: a live frame with no point in the crop box (depth inputs) or with a NaN or inf
+            state (both marked by the preprocessor) makes ``select_action`` return ``hold_action``; this
+            many in a row raise ``EmptyViewError``, which ends a rollout (0 or 1: the first one does). In
+            training a marked sample is an error, and a non-finite state raises.
         hold_action: the action that holds the robot: "zero" (delta actions), "pose" (absolute targets:
             the measured pose, the gripper as last commanded) or "auto" (from the layouts;
             ``geometry.layout.resolve_hold_action``). Read at inference, so it can be set when a checkpoint

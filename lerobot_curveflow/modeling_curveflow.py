@@ -25,7 +25,12 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_curveflow import hub
-from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, OBS_HOLD_ZERO, CurveFlowConfig
+from lerobot_curveflow.configuration_curveflow import (
+    OBS_HOLD_STATE,
+    OBS_HOLD_ZERO,
+    STATE_NONFINITE_KEY,
+    CurveFlowConfig,
+)
 from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.data.layouts import resolve_layouts
 from lerobot_curveflow.flow.head import CurveFlowHead
@@ -37,13 +42,27 @@ from lerobot_curveflow.validation import check_all_finite, check_finite
 logger = logging.getLogger(__name__)
 
 
-def _empty_rows(batch: dict[str, Tensor]) -> Tensor | None:
-    """(B,) bool: which samples the preprocessor marked as having an empty view (None: no marks)."""
-    empty = batch.get(POINTS_EMPTY_KEY)
-    if empty is None:
+def _mark_rows(batch: dict[str, Tensor], key: str) -> Tensor | None:
+    """(B,) bool: which samples the preprocessor marked under ``key`` (None: no such mark)."""
+    mark = batch.get(key)
+    if mark is None:
         return None
-    empty = torch.as_tensor(empty, dtype=torch.bool)
-    return empty.reshape(empty.shape[0], -1).any(dim=1) if empty.ndim > 1 else empty.reshape(-1)
+    mark = torch.as_tensor(mark, dtype=torch.bool)
+    return mark.reshape(mark.shape[0], -1).any(dim=1) if mark.ndim > 1 else mark.reshape(-1)
+
+
+def _unusable_rows(batch: dict[str, Tensor]) -> tuple[Tensor | None, str]:
+    """(B,) bool: which live frames the preprocessor marked as unusable, an empty view or a non-finite
+    state (None: no marks), and what marked them, in words."""
+    empty, bad = _mark_rows(batch, POINTS_EMPTY_KEY), _mark_rows(batch, STATE_NONFINITE_KEY)
+    causes = [
+        text
+        for mark, text in ((empty, "no point inside the crop box"), (bad, f"a non-finite '{OBS_STATE}'"))
+        if mark is not None and bool(mark.any())
+    ]
+    if empty is not None and bad is not None:
+        empty = empty | bad.to(empty.device)
+    return (bad if empty is None else empty), " or ".join(causes)
 
 
 def _encoder_from_config(config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
@@ -260,7 +279,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Training loss (eq. 25) and a dict of plain floats (flow loss, curvature loss)."""
-        empty = _empty_rows(batch)
+        empty = _mark_rows(batch, POINTS_EMPTY_KEY)
         if empty is not None and bool(empty.any()):
             raise ValueError(
                 f"'{POINTS_EMPTY_KEY}': sample(s) {torch.nonzero(empty).flatten().tolist()} of the batch have no "
@@ -330,9 +349,10 @@ class CurveFlowPolicy(PreTrainedPolicy):
             if key not in batch:
                 raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
             check_finite(batch[key], key)  # each frame as it arrives (the queued windows are not rechecked)
-        empty = _empty_rows(batch)
+        empty, cause = _unusable_rows(batch)
         if empty is not None:
-            if self._count_empty_views(empty):  # a streak ended: the window restarts from this frame
+            # a streak ended: the window restarts from this frame
+            if self._count_empty_views(empty, cause=cause):
                 for key in (OBS_POINTS, OBS_STATE):
                     self._queues[key].clear()
             if bool(empty.any()):
@@ -349,8 +369,9 @@ class CurveFlowPolicy(PreTrainedPolicy):
             self._last_action = action.clone()
         return action
 
-    def _count_empty_views(self, empty: Tensor) -> bool:
-        """Streaks of (B,) ``empty`` frames per row: log when one starts or ends; raise at max_empty_frames.
+    def _count_empty_views(self, empty: Tensor, *, cause: str = "no point inside the crop box") -> bool:
+        """Streaks of (B,) ``empty`` (unusable) frames per row: log when one starts or ends; raise at
+        max_empty_frames. ``cause`` says what marked this frame's rows, for the messages.
 
         Returns whether a streak ended with this frame.
         """
@@ -360,25 +381,26 @@ class CurveFlowPolicy(PreTrainedPolicy):
             streak = torch.zeros(empty.shape, dtype=torch.long)
         ended = (streak > 0) & ~empty
         if bool(ended.any()):
-            logger.info("curveflow: the view is back after %s empty frame(s)", streak[ended].tolist())
+            logger.info("curveflow: usable frames again after %s unusable frame(s)", streak[ended].tolist())
         started = empty & (streak == 0)
         streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
         self._empty_streak = streak
         limit = self.config.max_empty_frames
         if bool(started.any()) and limit > 1 and self._hold_mode is not None:
             logger.warning(
-                "curveflow: no point inside the crop box in frame(s) of row(s) %s: the policy holds (hold "
-                "action '%s') until the view returns, and stops when %d frames in a row have had none "
-                "(--policy.max_empty_frames)",
+                "curveflow: %s in frame(s) of row(s) %s: the policy holds (hold action '%s') until a usable "
+                "frame returns, and stops when %d frames in a row have been unusable (--policy.max_empty_frames)",
+                cause,
                 torch.nonzero(started).flatten().tolist(),
                 self._hold_mode,
                 limit,
             )
         if int(streak.max()) >= max(limit, 1):
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}': no point inside the crop box for {int(streak.max())} consecutive "
+                f"'{POINTS_EMPTY_KEY}' / '{STATE_NONFINITE_KEY}': {cause} for {int(streak.max())} consecutive "
                 f"frame(s) (max_empty_frames={limit}); stopping. Check the camera (covered, unplugged, pointed "
-                "away) and the crop box of the 'curveflow_depth_to_points' step (policy_preprocessor.json)."
+                "away), the crop box of the 'curveflow_depth_to_points' step (policy_preprocessor.json) and "
+                "the robot's state feedback."
             )
         return bool(ended.any())
 
@@ -391,7 +413,8 @@ class CurveFlowPolicy(PreTrainedPolicy):
         rows = torch.nonzero(empty).flatten().tolist()
         if self._hold_mode is None:
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}': frame(s) {rows} have no point inside the crop box and the policy "
+                f"'{POINTS_EMPTY_KEY}' / '{STATE_NONFINITE_KEY}': frame(s) {rows} cannot be used (no point "
+                "inside the crop box, or a non-finite state) and the policy "
                 f"cannot tell how to hold this robot from its layouts (action {list(self.config.action_layout)}, "
                 f"state {list(self.config.state_layout)}); stopping. Set --policy.hold_action=zero (delta "
                 "actions) or pose (absolute targets)."
@@ -399,7 +422,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
         needed = OBS_HOLD_ZERO if self._hold_mode == "zero" else OBS_HOLD_STATE
         if needed not in batch:
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}' marks frame(s) {rows} as empty but '{needed}' is missing: run the batch "
+                f"frame(s) {rows} are marked unusable but '{needed}' is missing: run the batch "
                 "through the policy's preprocessor."
             )
         hold = batch[needed]

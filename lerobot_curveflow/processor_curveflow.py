@@ -16,6 +16,7 @@ lerobot-eval address them by name when they reload a checkpoint (``--resume``, `
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,12 +42,19 @@ from lerobot.utils.constants import (
     POLICY_PREPROCESSOR_DEFAULT_NAME,
 )
 
-from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, OBS_HOLD_ZERO, CurveFlowConfig
+from lerobot_curveflow.configuration_curveflow import (
+    OBS_HOLD_STATE,
+    OBS_HOLD_ZERO,
+    STATE_NONFINITE_KEY,
+    CurveFlowConfig,
+)
 from lerobot_curveflow.constants import OBS_POINTS
 from lerobot_curveflow.data.layouts import resolve_layouts
 from lerobot_curveflow.geometry.layout import parse_layout, state_starts_with_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 from lerobot_curveflow.validation import check_finite
+
+logger = logging.getLogger(__name__)
 
 
 def _to_tensor(value: Any) -> torch.Tensor:
@@ -95,7 +103,11 @@ class CurveFlowNormalizerStep(ProcessorStep):
     """Rotation-commuting normalisation of ``observation.state`` and ``action`` (see module docstring).
 
     The forward step is where data enters the policy: it also checks that the points, the state and the
-    action are finite (``validation.check_finite``), on the CPU before the device step.
+    action are finite (``validation.check_finite``), on the CPU before the device step. A dataset sample
+    (one with an action) that is not finite raises. A live frame whose state is not finite (a robot's
+    feedback glitch) does not end the rollout: its rows get their last finite state and the mark
+    ``STATE_NONFINITE_KEY``, so the policy holds as on an empty view (``max_empty_frames`` in a row stop
+    it). Only a live frame with no finite state before it in the episode raises.
     """
 
     state_layout: list[str] = field(default_factory=list)
@@ -141,6 +153,12 @@ class CurveFlowNormalizerStep(ProcessorStep):
             )
         )
         self.stats = None  # the tensors above are the state; the raw stats are not serialised twice
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last finite live state (a new episode or rollout)."""
+        self._last_state: torch.Tensor | None = None  # (B, [m,] S) the last live state, all finite
+        self._state_bad: torch.Tensor | None = None  # (B,) rows whose last live state was not finite
 
     # -- serialisation ----------------------------------------------------------------------------
     def get_config(self) -> dict[str, Any]:
@@ -180,6 +198,37 @@ class CurveFlowNormalizerStep(ProcessorStep):
         _check_last_dim(action, self.action_dim, ACTION)
         return self._apply(action, "action", inverse=True)
 
+    def _live_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A live state (B, [m,] S) with each non-finite row replaced by that row's last finite state, and
+        the (B,) mark of the replaced rows. Raises ``NonFiniteError`` when a row has no finite state yet."""
+        rows = state.reshape(state.shape[0], -1) if state.ndim > 1 else state.reshape(1, -1)
+        bad = ~torch.isfinite(rows).all(dim=1)
+        if not bool(bad.any()):
+            self._last_state = state.detach().clone()
+            self._state_bad = bad
+            return state, bad
+        last = self._last_state
+        if last is None or last.shape != state.shape:
+            check_finite(
+                state,
+                OBS_STATE,
+                context="a live frame with no finite state before it in this episode, so there is no pose "
+                "to hold at; check the robot's feedback",
+            )
+        started = bad & ~(self._state_bad if self._state_bad is not None else torch.zeros_like(bad))
+        if bool(started.any()):
+            logger.warning(
+                "curveflow: '%s' is not finite in live row(s) %s: each keeps its last finite state and the "
+                "policy holds until the state is finite again (--policy.max_empty_frames in a row stop it)",
+                OBS_STATE,
+                torch.nonzero(started).flatten().tolist(),
+            )
+        fill = bad.reshape(-1, *([1] * (state.ndim - 1))) if state.ndim > 1 else bad.expand_as(state)
+        state = torch.where(fill.to(state.device), last.to(state), state)
+        self._last_state = state.detach().clone()
+        self._state_bad = bad
+        return state, bad
+
     def holds(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         """Normalised candidate hold actions (B, A) from the raw state (B, [m,] S), for the policy to pick.
 
@@ -207,9 +256,15 @@ class CurveFlowNormalizerStep(ProcessorStep):
         if observation is not None and OBS_STATE in observation:
             observation = dict(observation)
             state = torch.as_tensor(observation[OBS_STATE])
-            check_finite(state, OBS_STATE)
+            hold = False
+            if action is None:  # a live frame
+                state, bad = self._live_state(state)
+                observation[STATE_NONFINITE_KEY] = bad
+                hold = bool(bad.any())
+            else:
+                check_finite(state, OBS_STATE)
             empty = observation.get(POINTS_EMPTY_KEY)
-            if empty is not None and bool(torch.as_tensor(empty).any()):
+            if hold or (empty is not None and bool(torch.as_tensor(empty).any())):
                 observation.update(self.holds(state))
             observation[OBS_STATE] = self.normalize_state(state)
             transition[TransitionKey.OBSERVATION] = observation

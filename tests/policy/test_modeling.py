@@ -179,6 +179,24 @@ def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(ca
         first.select_action(blind)
 
 
+def test_a_non_finite_state_mark_holds_like_an_empty_view_and_shares_its_streak(caplog):
+    policy = CurveFlowPolicy(make_config(max_empty_frames=3)).eval()
+    obs = {k: v[:, -1] for k, v in make_batch(b=2).items() if k != "action"}
+    hold = torch.full((2, ACT), 0.5)
+    ok = {**obs, "observation.state_nonfinite": torch.tensor([False, False])}
+    bad = {**ok, "observation.state_nonfinite": torch.tensor([False, True]), "observation.hold_zero": hold}
+    policy.select_action(ok)
+    with caplog.at_level("WARNING"):
+        action = policy.select_action(bad)
+    assert torch.equal(action[1], hold[1]) and not torch.equal(action[0], hold[0])
+    assert [r.message for r in caplog.records if "non-finite 'observation.state'" in r.message]
+    assert not [r.message for r in caplog.records if "crop box in frame" in r.message]
+    blind = {**bad, "observation.points_empty": torch.tensor([True, False])}  # the other cause, same row 1
+    policy.select_action(blind)
+    with pytest.raises(EmptyViewError, match=r"a non-finite 'observation.state' for 3 consecutive frame"):
+        policy.select_action(bad)
+
+
 def test_hold_pose_keeps_the_measured_pose_and_the_last_gripper_command():
     layouts = dict(
         action_layout=["position:3", "scalar:1"], state_layout=["position:3", "scalar:1", "scalar:4"]

@@ -175,3 +175,47 @@ def test_the_preprocessor_rejects_non_finite_inputs_naming_the_key(key, index, m
     batch[key][index] = float("nan")
     with pytest.raises(NonFiniteError, match=message):
         pre(batch)
+
+
+def test_a_live_non_finite_state_keeps_the_rows_last_finite_state_and_is_marked():
+    from lerobot.lerobot_types import TransitionKey
+
+    from lerobot_curveflow.configuration_curveflow import OBS_HOLD_STATE, STATE_NONFINITE_KEY
+
+    gen = torch.Generator().manual_seed(5)
+    norm = CurveFlowNormalizerStep(
+        state_layout=["position:3", "scalar:1", "scalar:4"],
+        action_layout=["position:3", "scalar:1"],
+        state_dim=8,
+        action_dim=4,
+        stats=_stats(gen),
+    )
+
+    def live(state):
+        return norm({TransitionKey.OBSERVATION: {"observation.state": state}})[TransitionKey.OBSERVATION]
+
+    first = torch.randn(2, 8, generator=gen)
+    bad = first + 1.0
+    bad[1, 2] = float("nan")
+    with pytest.raises(
+        NonFiniteError, match=r"^'observation.state' contains 1 NaN .*no finite state before it"
+    ):
+        live(bad)  # nothing to hold at yet: the first frame of the episode raises, naming why
+    out = live(first)
+    assert out[STATE_NONFINITE_KEY].tolist() == [False, False] and OBS_HOLD_STATE not in out
+    out = live(bad)
+    assert out[STATE_NONFINITE_KEY].tolist() == [False, True]
+    torch.testing.assert_close(out["observation.state"][0], norm.normalize_state(bad[0]))
+    torch.testing.assert_close(out["observation.state"][1], norm.normalize_state(first[1]))
+    torch.testing.assert_close(out[OBS_HOLD_STATE][1], norm.normalize_action(first[1, :4]))
+    again = bad.clone()
+    again[1] = float("inf")
+    out = live(again)  # a second bad frame still holds at the last finite state, not the bad one
+    torch.testing.assert_close(out["observation.state"][1], norm.normalize_state(first[1]))
+    norm.reset()  # a new episode forgets it
+    with pytest.raises(NonFiniteError):
+        live(bad)
+    with pytest.raises(
+        NonFiniteError, match=r"^'observation.state' contains 1 NaN and 0 inf values \(shape \(2, 8\)\)$"
+    ):
+        norm({TransitionKey.OBSERVATION: {"observation.state": bad}, TransitionKey.ACTION: torch.zeros(2, 4)})

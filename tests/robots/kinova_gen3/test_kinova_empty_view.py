@@ -102,6 +102,43 @@ def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(
         assert held == (i % 2 == 1)  # seen frames get the policy's action, blind ones the hold
 
 
+def test_a_non_finite_state_frame_holds_the_arm_and_the_rollout_goes_on(
+    make_twin_robot, tmp_path, monkeypatch, caplog, tiny_depth_policy
+):
+    """A glitch in the robot's feedback (one NaN joint, then an inf position) is one bad frame each, not
+    the end of the rollout: the policy holds at the last finite pose, then acts again."""
+    torch.manual_seed(0)
+    robot = make_twin_robot()
+    engine, features = _engine(robot, tmp_path, tiny_depth_policy)
+    real = robot.get_observation
+    glitch = {"key": None}
+    seen = []
+
+    def observe():
+        obs = real()
+        if glitch["key"] is not None:
+            obs[glitch["key"]] = float("nan") if "joint" in glitch["key"] else float("inf")
+        seen.append(torch.tensor([obs[k] for k in POSE_KEYS]))
+        return obs
+
+    monkeypatch.setattr(robot, "get_observation", observe)
+    for _ in range(3):
+        last, _ = _tick(robot, engine, features)
+    with caplog.at_level("WARNING"):
+        for key in ("joint_4.pos", "ee.y.pos"):
+            glitch["key"] = key
+            action, _ = _tick(robot, engine, features)
+            assert torch.isfinite(action).all()
+            # held at the last finite pose the policy saw (the frame before), the gripper as last commanded
+            torch.testing.assert_close(action[:-1], seen[-2], atol=1e-4, rtol=0)
+            assert action[-1] == last[-1]
+            glitch["key"] = None
+            last, _ = _tick(robot, engine, features)  # and acting again, from the next frame on
+            assert not torch.allclose(last[:-1], seen[-1], atol=1e-4)
+    warned = [r.message for r in caplog.records if "non-finite 'observation.state'" in r.message]
+    assert len(warned) == 2, warned  # the policy's hold, once per bad streak
+
+
 def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch, tiny_depth_policy):
     torch.manual_seed(0)
     robot = make_twin_robot()
