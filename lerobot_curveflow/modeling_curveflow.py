@@ -37,32 +37,46 @@ from lerobot_curveflow.flow.head import CurveFlowHead
 from lerobot_curveflow.geometry.encoder import CurveFlowEncoder
 from lerobot_curveflow.geometry.layout import parse_layout, resolve_hold_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY, EmptyViewError
-from lerobot_curveflow.validation import check_all_finite, check_finite
+from lerobot_curveflow.validation import NonFiniteError, check_all_finite, check_finite
 
 logger = logging.getLogger(__name__)
 
 
+# What each of the preprocessor's marks of an unusable live frame means, and what to check.
+_MARKS = {
+    POINTS_EMPTY_KEY: (
+        "no point inside the crop box",
+        "the camera (covered, unplugged, pointed away) and the crop box of the 'curveflow_depth_to_points' "
+        "step (policy_preprocessor.json)",
+    ),
+    STATE_NONFINITE_KEY: (f"a non-finite '{OBS_STATE}'", "the robot's (or the simulator's) state feedback"),
+}
+
+
 def _mark_rows(batch: dict[str, Tensor], key: str) -> Tensor | None:
-    """(B,) bool: which samples the preprocessor marked under ``key`` (None: no such mark)."""
+    """(B,) bool on the CPU: which samples the preprocessor marked under ``key`` (None: no such mark)."""
     mark = batch.get(key)
     if mark is None:
         return None
-    mark = torch.as_tensor(mark, dtype=torch.bool)
+    mark = torch.as_tensor(mark, dtype=torch.bool).cpu()
     return mark.reshape(mark.shape[0], -1).any(dim=1) if mark.ndim > 1 else mark.reshape(-1)
 
 
-def _unusable_rows(batch: dict[str, Tensor]) -> tuple[Tensor | None, str]:
-    """(B,) bool: which live frames the preprocessor marked as unusable, an empty view or a non-finite
-    state (None: no marks), and what marked them, in words."""
-    empty, bad = _mark_rows(batch, POINTS_EMPTY_KEY), _mark_rows(batch, STATE_NONFINITE_KEY)
-    causes = [
-        text
-        for mark, text in ((empty, "no point inside the crop box"), (bad, f"a non-finite '{OBS_STATE}'"))
-        if mark is not None and bool(mark.any())
-    ]
-    if empty is not None and bad is not None:
-        empty = empty | bad.to(empty.device)
-    return (bad if empty is None else empty), " or ".join(causes)
+def _unusable_rows(batch: dict[str, Tensor]) -> tuple[Tensor | None, dict[str, Tensor]]:
+    """(B,) bool on the CPU: which live frames the preprocessor marked as unusable (an empty view or a
+    non-finite state; None: no marks), and each mark key that marked a row, with its (B,) rows."""
+    marks = {key: rows for key in _MARKS if (rows := _mark_rows(batch, key)) is not None}
+    if not marks:
+        return None, {}
+    unusable = torch.stack(list(marks.values())).any(dim=0)
+    return unusable, {key: rows for key, rows in marks.items() if bool(rows.any())}
+
+
+def _describe(marked: dict[str, Tensor]) -> str:
+    """``marked`` (mark key -> (B,) rows) in words: what marked which rows."""
+    return " and ".join(
+        f"{_MARKS[key][0]} (row(s) {torch.nonzero(rows).flatten().tolist()})" for key, rows in marked.items()
+    )
 
 
 def _encoder_from_config(config: CurveFlowConfig, *, state_dim: int) -> CurveFlowEncoder:
@@ -231,7 +245,8 @@ class CurveFlowPolicy(PreTrainedPolicy):
             OBS_STATE: deque(maxlen=self.config.n_obs_steps),
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
-        self._empty_streak: Tensor | None = None  # (B,) consecutive frames without a view
+        self._empty_streak: Tensor | None = None  # (B,) consecutive unusable live frames
+        self._streak_marks: set[str] = set()  # the mark keys seen in the current streaks
         self._last_action: Tensor | None = None  # (B, A) the last action returned (hold_action="pose")
 
     def _inputs(self, batch: dict[str, Tensor], *, check_values: bool = True) -> tuple[Tensor, Tensor]:
@@ -349,10 +364,17 @@ class CurveFlowPolicy(PreTrainedPolicy):
             if key not in batch:
                 raise KeyError(f"select_action needs '{key}'; found {sorted(batch)}.")
             check_finite(batch[key], key)  # each frame as it arrives (the queued windows are not rechecked)
-        empty, cause = _unusable_rows(batch)
+        empty, marked = _unusable_rows(batch)
         if empty is not None:
+            if STATE_NONFINITE_KEY in marked and self._last_action is None:
+                raise NonFiniteError(
+                    f"'{OBS_STATE}' is not finite in row(s) "
+                    f"{torch.nonzero(marked[STATE_NONFINITE_KEY]).flatten().tolist()} of the first frame "
+                    "since policy.reset(), so there is no pose of this episode to hold at; check the robot's "
+                    "(or the simulator's) state feedback"
+                )
             # a streak ended: the window restarts from this frame
-            if self._count_empty_views(empty, cause=cause):
+            if self._count_empty_views(empty, marked=marked):
                 for key in (OBS_POINTS, OBS_STATE):
                     self._queues[key].clear()
             if bool(empty.any()):
@@ -365,13 +387,13 @@ class CurveFlowPolicy(PreTrainedPolicy):
             start = self.config.n_obs_steps - 1
             self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
         action = self._queues[ACTION].popleft()
-        if empty is not None:  # only live frames from the depth step need the last action (holding)
+        if empty is not None:  # marked live frames (the preprocessor's): holding needs the last action
             self._last_action = action.clone()
         return action
 
-    def _count_empty_views(self, empty: Tensor, *, cause: str = "no point inside the crop box") -> bool:
+    def _count_empty_views(self, empty: Tensor, *, marked: dict[str, Tensor]) -> bool:
         """Streaks of (B,) ``empty`` (unusable) frames per row: log when one starts or ends; raise at
-        max_empty_frames. ``cause`` says what marked this frame's rows, for the messages.
+        max_empty_frames. ``marked``: which mark keys marked which rows of this frame (``_unusable_rows``).
 
         Returns whether a streak ended with this frame.
         """
@@ -385,22 +407,25 @@ class CurveFlowPolicy(PreTrainedPolicy):
         started = empty & (streak == 0)
         streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
         self._empty_streak = streak
+        if not bool(streak.any()):
+            self._streak_marks = set()
+        self._streak_marks |= set(marked)
         limit = self.config.max_empty_frames
         if bool(started.any()) and limit > 1 and self._hold_mode is not None:
             logger.warning(
-                "curveflow: %s in frame(s) of row(s) %s: the policy holds (hold action '%s') until a usable "
-                "frame returns, and stops when %d frames in a row have been unusable (--policy.max_empty_frames)",
-                cause,
+                "curveflow: %s: the policy holds row(s) %s (hold action '%s') until a usable frame returns, "
+                "and stops when %d frames in a row have been unusable (--policy.max_empty_frames)",
+                _describe(marked),
                 torch.nonzero(started).flatten().tolist(),
                 self._hold_mode,
                 limit,
             )
         if int(streak.max()) >= max(limit, 1):
+            keys = [k for k in _MARKS if k in self._streak_marks]
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}' / '{STATE_NONFINITE_KEY}': {cause} for {int(streak.max())} consecutive "
-                f"frame(s) (max_empty_frames={limit}); stopping. Check the camera (covered, unplugged, pointed "
-                "away), the crop box of the 'curveflow_depth_to_points' step (policy_preprocessor.json) and "
-                "the robot's state feedback."
+                f"{int(streak.max())} consecutive unusable live frame(s) (max_empty_frames={limit}; marked by "
+                f"{', '.join(repr(k) for k in keys)}; this one: {_describe(marked)}); stopping. Check "
+                f"{' and '.join(_MARKS[k][1] for k in keys)}."
             )
         return bool(ended.any())
 
@@ -412,9 +437,9 @@ class CurveFlowPolicy(PreTrainedPolicy):
         """
         rows = torch.nonzero(empty).flatten().tolist()
         if self._hold_mode is None:
+            marked = _unusable_rows(batch)[1]
             raise EmptyViewError(
-                f"'{POINTS_EMPTY_KEY}' / '{STATE_NONFINITE_KEY}': frame(s) {rows} cannot be used (no point "
-                "inside the crop box, or a non-finite state) and the policy "
+                f"frame(s) {rows} cannot be used ({_describe(marked) or 'marked unusable'}) and the policy "
                 f"cannot tell how to hold this robot from its layouts (action {list(self.config.action_layout)}, "
                 f"state {list(self.config.state_layout)}); stopping. Set --policy.hold_action=zero (delta "
                 "actions) or pose (absolute targets)."
@@ -442,12 +467,14 @@ class CurveFlowPolicy(PreTrainedPolicy):
         noise: Tensor | None,
         generator: torch.Generator | None,
     ) -> Tensor:
-        """An action (B, A) for a batch in which the (B,) ``empty`` frames had no point in the crop.
+        """An action (B, A) for a batch in which the (B,) ``empty`` frames are unusable (no point in the crop,
+        or a non-finite state).
 
-        Those rows get their hold action (no motion built from a cloud that was not seen). If every row is
-        empty the observation window keeps the last real frames; otherwise the others act on a fresh chunk
-        (their window takes this frame, whose empty clouds the preprocessor filled with the last valid
-        ones). The action queue is cleared either way, so the next frame replans.
+        Those rows get their hold action (no motion built from a frame that was not seen). If every row is
+        unusable the observation window keeps the last real frames; otherwise the others act on a fresh
+        chunk (their window takes this frame, in which the preprocessor filled empty clouds with the row's
+        last valid cloud and a non-finite state with its last finite one). The action queue is cleared
+        either way, so the next frame replans.
         """
         hold = self._hold_actions(batch, empty)
         self._queues[ACTION].clear()

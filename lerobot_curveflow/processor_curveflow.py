@@ -106,8 +106,10 @@ class CurveFlowNormalizerStep(ProcessorStep):
     action are finite (``validation.check_finite``), on the CPU before the device step. A dataset sample
     (one with an action) that is not finite raises. A live frame whose state is not finite (a robot's
     feedback glitch) does not end the rollout: its rows get their last finite state and the mark
-    ``STATE_NONFINITE_KEY``, so the policy holds as on an empty view (``max_empty_frames`` in a row stop
-    it). Only a live frame with no finite state before it in the episode raises.
+    ``STATE_NONFINITE_KEY`` (every live frame carries the mark, mostly all False), so the policy holds as
+    on an empty view (``max_empty_frames`` in a row stop it). A live frame with no finite state before it
+    since ``reset()`` raises here; ``lerobot-eval`` resets only the policy between episodes, and the policy
+    raises on a marked first frame of its own.
     """
 
     state_layout: list[str] = field(default_factory=list)
@@ -199,8 +201,9 @@ class CurveFlowNormalizerStep(ProcessorStep):
         return self._apply(action, "action", inverse=True)
 
     def _live_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A live state (B, [m,] S) with each non-finite row replaced by that row's last finite state, and
-        the (B,) mark of the replaced rows. Raises ``NonFiniteError`` when a row has no finite state yet."""
+        """A live state (B, [m,] S) or (S,) with each non-finite row replaced by that row's last finite
+        state, and the (B,) (or (1,)) mark of the replaced rows. Raises ``NonFiniteError`` when there is no
+        earlier finite state of the same shape since ``reset()``."""
         rows = state.reshape(state.shape[0], -1) if state.ndim > 1 else state.reshape(1, -1)
         bad = ~torch.isfinite(rows).all(dim=1)
         if not bool(bad.any()):
@@ -212,12 +215,13 @@ class CurveFlowNormalizerStep(ProcessorStep):
             check_finite(
                 state,
                 OBS_STATE,
-                context="a live frame with no finite state before it in this episode, so there is no pose "
-                "to hold at; check the robot's feedback",
+                context="a live frame with no finite state of this shape before it since the processor's "
+                "reset(), so there is no pose to hold at; check the robot's (or the simulator's) state feedback",
             )
-        started = bad & ~(self._state_bad if self._state_bad is not None else torch.zeros_like(bad))
-        if bool(started.any()):
-            logger.warning(
+        before = self._state_bad
+        started = bad & ~(before.to(bad.device) if before is not None else torch.zeros_like(bad))
+        if bool(started.any()):  # the policy logs the hold itself (with the cause)
+            logger.debug(
                 "curveflow: '%s' is not finite in live row(s) %s: each keeps its last finite state and the "
                 "policy holds until the state is finite again (--policy.max_empty_frames in a row stop it)",
                 OBS_STATE,

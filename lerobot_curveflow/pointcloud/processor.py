@@ -36,7 +36,8 @@ logger = logging.getLogger(__name__)
 
 
 class EmptyViewError(RuntimeError):
-    """Live frames had no point in the crop box for ``max_empty_frames`` in a row (raised by the policy)."""
+    """Live frames were unusable (no point in the crop box, or a non-finite state) for ``max_empty_frames``
+    in a row, or the policy cannot hold this robot (raised by the policy)."""
 
 
 # (*lead,) bool: which clouds of the batch had no point after the depth range and crop.
@@ -250,7 +251,7 @@ class DepthToPointsStep(ObservationProcessorStep):
 
         Training and collection raise on a frame without finite joints; a live frame's cloud is then empty
         (marked), warned once per step object. (In the policy's preprocessor the normalizer after this step
-        refuses a non-finite state in any case.)
+        also marks the frame's non-finite state and gives it the last finite one, and the policy holds.)
         """
         if state is None:
             raise KeyError(

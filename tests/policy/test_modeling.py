@@ -170,12 +170,12 @@ def test_a_streak_of_empty_views_is_logged_once_and_stops_at_max_empty_frames(ca
     assert sum("no point inside the crop box" in r.message for r in caplog.records) == 2
     policy.select_action(blind)
     policy.select_action(blind)
-    with pytest.raises(EmptyViewError, match="for 3 consecutive frame"):
+    with pytest.raises(EmptyViewError, match="^3 consecutive unusable live frame"):
         policy.select_action(blind)
     policy.reset()  # a new episode starts a new count
     policy.select_action(blind)
     first = CurveFlowPolicy(make_config(max_empty_frames=0)).eval()
-    with pytest.raises(EmptyViewError, match="for 1 consecutive frame"):
+    with pytest.raises(EmptyViewError, match="^1 consecutive unusable live frame"):
         first.select_action(blind)
 
 
@@ -191,10 +191,27 @@ def test_a_non_finite_state_mark_holds_like_an_empty_view_and_shares_its_streak(
     assert torch.equal(action[1], hold[1]) and not torch.equal(action[0], hold[0])
     assert [r.message for r in caplog.records if "non-finite 'observation.state'" in r.message]
     assert not [r.message for r in caplog.records if "crop box in frame" in r.message]
-    blind = {**bad, "observation.points_empty": torch.tensor([True, False])}  # the other cause, same row 1
-    policy.select_action(blind)
-    with pytest.raises(EmptyViewError, match=r"a non-finite 'observation.state' for 3 consecutive frame"):
+    blind = {**ok, "observation.points_empty": torch.tensor([False, True]), "observation.hold_zero": hold}
+    policy.select_action(blind)  # the other cause, the same row 1: one streak of 2
+    assert policy._empty_streak.tolist() == [0, 2]
+    with pytest.raises(EmptyViewError, match=r"^3 consecutive unusable live frame") as err:
         policy.select_action(bad)
+    message = str(err.value)
+    assert "'observation.points_empty', 'observation.state_nonfinite'" in message
+    assert "this one: a non-finite 'observation.state' (row(s) [1])" in message
+    assert "the camera" in message and "state feedback" in message
+    policy.reset()  # a marked first frame since reset: no pose of this episode to hold at
+    with pytest.raises(NonFiniteError, match=r"row\(s\) \[1\] of the first frame since policy.reset"):
+        policy.select_action(bad)
+    only_view = CurveFlowPolicy(make_config(max_empty_frames=1)).eval()
+    blind_only = {
+        **ok,
+        "observation.points_empty": torch.tensor([True, False]),
+        "observation.hold_zero": hold,
+    }
+    with pytest.raises(EmptyViewError, match=r"Check the camera .*\)\.$") as err:
+        only_view.select_action(blind_only)
+    assert "state" not in str(err.value).split("Check")[1]  # only the advice that applies
 
 
 def test_hold_pose_keeps_the_measured_pose_and_the_last_gripper_command():

@@ -1,5 +1,7 @@
 """The rotation-commuting normalizer and the processor pipelines (round trip, save/load)."""
 
+import dataclasses
+
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -198,7 +200,7 @@ def test_a_live_non_finite_state_keeps_the_rows_last_finite_state_and_is_marked(
     bad = first + 1.0
     bad[1, 2] = float("nan")
     with pytest.raises(
-        NonFiniteError, match=r"^'observation.state' contains 1 NaN .*no finite state before it"
+        NonFiniteError, match=r"^'observation.state' contains 1 NaN .*no finite state of this shape before it"
     ):
         live(bad)  # nothing to hold at yet: the first frame of the episode raises, naming why
     out = live(first)
@@ -215,7 +217,73 @@ def test_a_live_non_finite_state_keeps_the_rows_last_finite_state_and_is_marked(
     norm.reset()  # a new episode forgets it
     with pytest.raises(NonFiniteError):
         live(bad)
+    # A dataset sample (with an action) is neither marked nor remembered as the last live state.
+    sample = norm(
+        {TransitionKey.OBSERVATION: {"observation.state": first}, TransitionKey.ACTION: first[:, :4]}
+    )
+    assert STATE_NONFINITE_KEY not in sample[TransitionKey.OBSERVATION] and norm._last_state is None
+    # An unbatched (S,) frame and a (B, m, S) window: each row is replaced whole.
+    one = first[0]
+    live(one)
+    broken = torch.full_like(one, float("nan"))
+    out = live(broken)
+    assert out[STATE_NONFINITE_KEY].tolist() == [True]
+    torch.testing.assert_close(out["observation.state"], norm.normalize_state(one))
+    norm.reset()
+    window = torch.randn(2, 3, 8, generator=gen)
+    live(window)
+    glitch = window + 1.0
+    glitch[0, 1, 5] = float("inf")
+    out = live(glitch)
+    assert out[STATE_NONFINITE_KEY].tolist() == [True, False]
+    torch.testing.assert_close(out["observation.state"][0], norm.normalize_state(window[0]))
+    torch.testing.assert_close(out["observation.state"][1], norm.normalize_state(glitch[1]))
     with pytest.raises(
         NonFiniteError, match=r"^'observation.state' contains 1 NaN and 0 inf values \(shape \(2, 8\)\)$"
     ):
         norm({TransitionKey.OBSERVATION: {"observation.state": bad}, TransitionKey.ACTION: torch.zeros(2, 4)})
+
+
+def test_a_points_policy_through_its_preprocessor_acts_as_before_and_holds_on_a_non_finite_state():
+    """Fetch-like inputs (points given, no depth step, delta actions): the always-present all-False mark
+    changes no action; a NaN state gives the zero hold, and max_empty_frames of them in a row stop it."""
+    from lerobot_curveflow.modeling_curveflow import CurveFlowPolicy
+    from lerobot_curveflow.pointcloud.processor import EmptyViewError
+
+    gen = torch.Generator().manual_seed(4)
+    small = dict(
+        num_points=64, down_dims=(16, 32), time_embed_dim=16, dp3_channels=(16, 32), dp3_out_channels=16
+    )
+    config = dataclasses.replace(_config(), max_empty_frames=3, num_inference_steps=2, use_ema=False, **small)
+    torch.manual_seed(0)
+    policy = CurveFlowPolicy(config).eval()
+    pre, post = make_curveflow_pre_post_processors(config, dataset_stats=_stats(gen))
+    frames = [
+        {
+            "observation.points": torch.randn(1, 64, 3, generator=gen),
+            "observation.state": torch.randn(1, 8, generator=gen),
+        }
+        for _ in range(6)
+    ]
+
+    def run(drop_mark):
+        policy.reset()
+        pre.reset()
+        out = []
+        for i, frame in enumerate(frames):
+            batch = pre(dict(frame))
+            if drop_mark:
+                batch.pop("observation.state_nonfinite")
+            out.append(policy.select_action(batch, generator=torch.Generator().manual_seed(i)))
+        return torch.cat(out)
+
+    torch.testing.assert_close(run(drop_mark=True), run(drop_mark=False), rtol=0, atol=0)
+    policy.reset()
+    pre.reset()
+    policy.select_action(pre(dict(frames[0])))
+    nan = {**frames[1], "observation.state": torch.full((1, 8), float("nan"))}
+    for _ in range(2):
+        held = post(policy.select_action(pre(dict(nan))))
+        torch.testing.assert_close(held, torch.zeros(1, 4), atol=1e-6, rtol=0)  # the zero delta
+    with pytest.raises(EmptyViewError, match=r"^3 consecutive unusable live frame.*state feedback\.$"):
+        policy.select_action(pre(dict(nan)))

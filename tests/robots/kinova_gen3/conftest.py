@@ -35,10 +35,10 @@ def tiny_depth_policy():
     return _tiny_depth_policy
 
 
-def _tiny_depth_policy(robot: KinovaGen3, root, **overrides):
+def _tiny_depth_policy(robot: KinovaGen3, root, *, self_filter: dict | None = None, **overrides):
     """A tiny untrained CurveFlow on this robot's depth camera and state, its preprocessor built from the
     camera as a trained checkpoint's is (the collector's ``meta/curveflow_pointcloud.json`` written under
-    ``root``): ``(policy, preprocessor, postprocessor)``."""
+    ``root``, with ``self_filter`` when given): ``(policy, preprocessor, postprocessor)``."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_curveflow.configuration_curveflow import CurveFlowConfig
@@ -57,7 +57,12 @@ def _tiny_depth_policy(robot: KinovaGen3, root, **overrides):
     depth_key = f"observation.images.{cam.name}_depth"
     spec = {**robot.depth_to_points_camera_spec(), "key": depth_key, "depth_scale": 1e-3}
     step = DepthToPointsStep(
-        cameras=[spec], crop_min=list(CROP_MIN), crop_max=list(CROP_MAX), plane_z=PLANE_Z, num_points=64
+        cameras=[spec],
+        crop_min=list(CROP_MIN),
+        crop_max=list(CROP_MAX),
+        plane_z=PLANE_Z,
+        num_points=64,
+        self_filter=self_filter,
     )
     write_pointcloud_meta(root=root, step=step)
     settings = dict(

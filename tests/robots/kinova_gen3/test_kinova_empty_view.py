@@ -15,13 +15,14 @@ from lerobot_curveflow.pointcloud.processor import EmptyViewError
 from lerobot_curveflow.robots.kinova_gen3.schema import (
     ACTION_KEYS,
 )
+from lerobot_curveflow.validation import NonFiniteError
 
 MAX_EMPTY = 4
 
 
-def _engine(robot, tmp_path, tiny_depth_policy):
+def _engine(robot, tmp_path, tiny_depth_policy, **fixture):
     cam = robot.config.camera
-    policy, pre, post = tiny_depth_policy(robot, tmp_path, max_empty_frames=MAX_EMPTY)
+    policy, pre, post = tiny_depth_policy(robot, tmp_path, max_empty_frames=MAX_EMPTY, **fixture)
     obs_hw = {k: v for k, v in robot.observation_features.items() if k != cam.name}  # depth + state
     features = combine_feature_dicts(
         hw_to_dataset_features(robot.action_features, "action"), hw_to_dataset_features(obs_hw, OBS_STR)
@@ -76,7 +77,7 @@ def test_a_covered_camera_holds_the_arm_then_stops_the_rollout(
         assert (
             sum("no point inside the crop box" in r.message for r in caplog.records) == 1
         )  # once per streak
-        with pytest.raises(EmptyViewError, match=rf"{MAX_EMPTY} consecutive frame"):
+        with pytest.raises(EmptyViewError, match=rf"^{MAX_EMPTY} consecutive unusable live frame"):
             _tick(robot, engine, features)
     assert (_pose(robot)[:3] - start[:3]).norm() < 0.01  # the arm stayed (it was moving before)
 
@@ -102,14 +103,16 @@ def test_the_view_returning_ends_the_hold_and_the_policy_acts_again(
         assert held == (i % 2 == 1)  # seen frames get the policy's action, blind ones the hold
 
 
+@pytest.mark.parametrize("self_filter", [None, {"robot": "kinova_gen3", "margin": 0.01}])
 def test_a_non_finite_state_frame_holds_the_arm_and_the_rollout_goes_on(
-    make_twin_robot, tmp_path, monkeypatch, caplog, tiny_depth_policy
+    make_twin_robot, tmp_path, monkeypatch, caplog, tiny_depth_policy, self_filter
 ):
     """A glitch in the robot's feedback (one NaN joint, then an inf position) is one bad frame each, not
-    the end of the rollout: the policy holds at the last finite pose, then acts again."""
+    the end of the rollout: the policy holds at the last finite pose, then acts again. With the self filter
+    the NaN joint also empties the frame's cloud (it cannot place the arm): the same hold."""
     torch.manual_seed(0)
     robot = make_twin_robot()
-    engine, features = _engine(robot, tmp_path, tiny_depth_policy)
+    engine, features = _engine(robot, tmp_path, tiny_depth_policy, self_filter=self_filter)
     real = robot.get_observation
     glitch = {"key": None}
     seen = []
@@ -137,6 +140,10 @@ def test_a_non_finite_state_frame_holds_the_arm_and_the_rollout_goes_on(
             assert not torch.allclose(last[:-1], seen[-1], atol=1e-4)
     warned = [r.message for r in caplog.records if "non-finite 'observation.state'" in r.message]
     assert len(warned) == 2, warned  # the policy's hold, once per bad streak
+    engine.reset()  # a new episode whose first frame has no finite state: nothing to hold at, it says so
+    glitch["key"] = "joint_4.pos"
+    with pytest.raises(NonFiniteError, match=r"^'observation.state' contains 1 NaN .*no finite state"):
+        _tick(robot, engine, features)
 
 
 def test_camera_read_failures(make_twin_robot, tmp_path, monkeypatch, tiny_depth_policy):
