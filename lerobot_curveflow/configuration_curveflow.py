@@ -49,7 +49,8 @@ __all__ = [
     "CurveFlowConfig",
 ]
 
-# (B, A): normalised candidate hold actions, added by the preprocessor to batches with a frame without a view.
+# (B, A): normalised candidate hold actions, added by the preprocessor to batches with an unusable live frame
+# (no point in the crop box, or a non-finite state).
 OBS_HOLD_ZERO = "observation.hold_zero"
 OBS_HOLD_STATE = "observation.hold_state"
 # (B,) bool: which live frames had a NaN or inf state (the preprocessor put the row's last finite state in).

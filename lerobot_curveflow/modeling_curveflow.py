@@ -69,6 +69,10 @@ def _unusable_rows(batch: dict[str, Tensor]) -> tuple[Tensor | None, dict[str, T
     if not marks:
         return None, {}
     unusable = torch.stack(list(marks.values())).any(dim=0)
+    if POINTS_EMPTY_KEY in marks and STATE_NONFINITE_KEY in marks:
+        # A non-finite state also empties the cloud when the self filter cannot place the arm: the state is
+        # the cause, not the camera.
+        marks[POINTS_EMPTY_KEY] = marks[POINTS_EMPTY_KEY] & ~marks[STATE_NONFINITE_KEY]
     return unusable, {key: rows for key, rows in marks.items() if bool(rows.any())}
 
 
@@ -216,7 +220,8 @@ class CurveFlowPolicy(PreTrainedPolicy):
         if config.depth_features and self._hold_mode is None:
             logger.warning(
                 "curveflow: the layouts (action %s, state %s) do not say how to hold the robot, so a live "
-                "frame without a view will stop the run at once; set --policy.hold_action (zero | pose)",
+                "frame without a view (or with a NaN or inf state) will stop the run at once; set "
+                "--policy.hold_action (zero | pose)",
                 list(config.action_layout),
                 list(config.state_layout),
             )
@@ -246,7 +251,7 @@ class CurveFlowPolicy(PreTrainedPolicy):
             ACTION: deque(maxlen=self.config.n_action_steps),
         }
         self._empty_streak: Tensor | None = None  # (B,) consecutive unusable live frames
-        self._streak_marks: set[str] = set()  # the mark keys seen in the current streaks
+        self._streak_marks: Tensor | None = None  # (B, len(_MARKS)) the marks seen in each row's streak
         self._last_action: Tensor | None = None  # (B, A) the last action returned (hold_action="pose")
 
     def _inputs(self, batch: dict[str, Tensor], *, check_values: bool = True) -> tuple[Tensor, Tensor]:
@@ -370,8 +375,8 @@ class CurveFlowPolicy(PreTrainedPolicy):
                 raise NonFiniteError(
                     f"'{OBS_STATE}' is not finite in row(s) "
                     f"{torch.nonzero(marked[STATE_NONFINITE_KEY]).flatten().tolist()} of the first frame "
-                    "since policy.reset(), so there is no pose of this episode to hold at; check the robot's "
-                    "(or the simulator's) state feedback"
+                    "since policy.reset(), so this episode has no finite state yet to hold with; check the "
+                    "robot's (or the simulator's) state feedback"
                 )
             # a streak ended: the window restarts from this frame
             if self._count_empty_views(empty, marked=marked):
@@ -398,34 +403,34 @@ class CurveFlowPolicy(PreTrainedPolicy):
         Returns whether a streak ended with this frame.
         """
         empty = empty.cpu()
-        streak = self._empty_streak
+        streak, seen = self._empty_streak, self._streak_marks
         if streak is None or streak.shape != empty.shape:
             streak = torch.zeros(empty.shape, dtype=torch.long)
+            seen = torch.zeros(*empty.shape, len(_MARKS), dtype=torch.bool)
+        now = torch.stack([marked.get(k, torch.zeros_like(empty)) for k in _MARKS], dim=1)
+        self._streak_marks = torch.where(empty[:, None], seen | now, torch.zeros_like(seen))
         ended = (streak > 0) & ~empty
         if bool(ended.any()):
             logger.info("curveflow: usable frames again after %s unusable frame(s)", streak[ended].tolist())
         started = empty & (streak == 0)
         streak = torch.where(empty, streak + 1, torch.zeros_like(streak))
         self._empty_streak = streak
-        if not bool(streak.any()):
-            self._streak_marks = set()
-        self._streak_marks |= set(marked)
         limit = self.config.max_empty_frames
         if bool(started.any()) and limit > 1 and self._hold_mode is not None:
             logger.warning(
-                "curveflow: %s: the policy holds row(s) %s (hold action '%s') until a usable frame returns, "
-                "and stops when %d frames in a row have been unusable (--policy.max_empty_frames)",
-                _describe(marked),
-                torch.nonzero(started).flatten().tolist(),
+                "curveflow: %s: the policy holds there (hold action '%s') until a usable frame returns, and "
+                "stops when %d frames in a row have been unusable (--policy.max_empty_frames)",
+                _describe({k: rows & started for k, rows in marked.items() if bool((rows & started).any())}),
                 self._hold_mode,
                 limit,
             )
-        if int(streak.max()) >= max(limit, 1):
-            keys = [k for k in _MARKS if k in self._streak_marks]
+        over = streak >= max(limit, 1)
+        if bool(over.any()):
+            keys = [k for i, k in enumerate(_MARKS) if bool(self._streak_marks[over, i].any())]
             raise EmptyViewError(
-                f"{int(streak.max())} consecutive unusable live frame(s) (max_empty_frames={limit}; marked by "
-                f"{', '.join(repr(k) for k in keys)}; this one: {_describe(marked)}); stopping. Check "
-                f"{' and '.join(_MARKS[k][1] for k in keys)}."
+                f"{int(streak.max())} consecutive unusable live frame(s) in row(s) "
+                f"{torch.nonzero(over).flatten().tolist()} (max_empty_frames={limit}; marked by "
+                f"{', '.join(repr(k) for k in keys)}); stopping. Check {' and '.join(_MARKS[k][1] for k in keys)}."
             )
         return bool(ended.any())
 

@@ -147,7 +147,8 @@ def state_starts_with_action(state: Sequence[LayoutSlice], action: Sequence[Layo
 def resolve_hold_action(
     hold: str, *, state_layout: Sequence[str], action_layout: Sequence[str], state_dim: int, action_dim: int
 ) -> str | None:
-    """How the policy holds the robot on a frame without a view: "zero", "pose" or None (it cannot).
+    """How the policy holds the robot on an unusable live frame (no view, or a non-finite state): "zero",
+    "pose" or None (it cannot).
 
     "zero": every action component 0, for delta actions (Fetch: delta xyz, relative gripper command); not
     for actions with absolute (position, rotation6d) slices, where 0 is a place.
@@ -156,7 +157,7 @@ def resolve_hold_action(
     before the first action, the state's scalars too. Not for actions with vector (delta) slices.
     "auto" picks "zero" when the action has vector slices and no absolute slice, "pose" when it has
     absolute slices and the state starts with them, and None otherwise (e.g. scalar joint targets:
-    absolute or relative is not in the layout); with None an empty view stops the run at once and the
+    absolute or relative is not in the layout); with None an unusable frame stops the run at once and the
     error says to set ``hold_action``.
     """
     if hold not in HOLD_ACTIONS:

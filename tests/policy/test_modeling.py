@@ -189,29 +189,32 @@ def test_a_non_finite_state_mark_holds_like_an_empty_view_and_shares_its_streak(
     with caplog.at_level("WARNING"):
         action = policy.select_action(bad)
     assert torch.equal(action[1], hold[1]) and not torch.equal(action[0], hold[0])
-    assert [r.message for r in caplog.records if "non-finite 'observation.state'" in r.message]
-    assert not [r.message for r in caplog.records if "crop box in frame" in r.message]
+    assert [r.message for r in caplog.records if "non-finite 'observation.state' (row(s) [1])" in r.message]
+    assert not [r.message for r in caplog.records if "no point inside the crop box" in r.message]
     blind = {**ok, "observation.points_empty": torch.tensor([False, True]), "observation.hold_zero": hold}
     policy.select_action(blind)  # the other cause, the same row 1: one streak of 2
     assert policy._empty_streak.tolist() == [0, 2]
     with pytest.raises(EmptyViewError, match=r"^3 consecutive unusable live frame") as err:
         policy.select_action(bad)
     message = str(err.value)
+    assert "in row(s) [1]" in message
     assert "'observation.points_empty', 'observation.state_nonfinite'" in message
-    assert "this one: a non-finite 'observation.state' (row(s) [1])" in message
     assert "the camera" in message and "state feedback" in message
-    policy.reset()  # a marked first frame since reset: no pose of this episode to hold at
+    policy.reset()  # a marked first frame since reset: no state of this episode to hold with
     with pytest.raises(NonFiniteError, match=r"row\(s\) \[1\] of the first frame since policy.reset"):
         policy.select_action(bad)
-    only_view = CurveFlowPolicy(make_config(max_empty_frames=1)).eval()
-    blind_only = {
-        **ok,
-        "observation.points_empty": torch.tensor([True, False]),
-        "observation.hold_zero": hold,
-    }
-    with pytest.raises(EmptyViewError, match=r"Check the camera .*\)\.$") as err:
-        only_view.select_action(blind_only)
-    assert "state" not in str(err.value).split("Check")[1]  # only the advice that applies
+    # The advice names only what marked the rows that stopped: a state streak in row 1 ended, a points
+    # streak in row 0 stops, while row 1 is in a state streak again (below the limit).
+    policy.select_action(ok)
+    policy.select_action(bad)
+    policy.select_action(ok)
+    blind_0 = {**ok, "observation.points_empty": torch.tensor([True, False]), "observation.hold_zero": hold}
+    policy.select_action(blind_0)
+    policy.select_action(blind_0)
+    with pytest.raises(EmptyViewError, match=r"in row\(s\) \[0\].*Check the camera .*\)\.$") as err:
+        policy.select_action({**blind_0, "observation.state_nonfinite": torch.tensor([False, True])})
+    assert "state" not in str(err.value).split("Check")[1]
+    assert policy._empty_streak.tolist() == [3, 1]
 
 
 def test_hold_pose_keeps_the_measured_pose_and_the_last_gripper_command():

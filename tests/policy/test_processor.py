@@ -287,3 +287,8 @@ def test_a_points_policy_through_its_preprocessor_acts_as_before_and_holds_on_a_
         torch.testing.assert_close(held, torch.zeros(1, 4), atol=1e-6, rtol=0)  # the zero delta
     with pytest.raises(EmptyViewError, match=r"^3 consecutive unusable live frame.*state feedback\.$"):
         policy.select_action(pre(dict(nan)))
+    # lerobot-eval resets only the policy between episodes: the preprocessor still has the last episode's
+    # state, and the policy refuses to hold with it on the new episode's first frame.
+    policy.reset()
+    with pytest.raises(NonFiniteError, match=r"first frame since policy.reset"):
+        policy.select_action(pre(dict(nan)))
