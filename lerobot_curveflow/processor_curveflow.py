@@ -16,7 +16,6 @@ lerobot-eval address them by name when they reload a checkpoint (``--resume``, `
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,8 +52,6 @@ from lerobot_curveflow.data.layouts import resolve_layouts
 from lerobot_curveflow.geometry.layout import parse_layout, state_starts_with_action
 from lerobot_curveflow.pointcloud.processor import POINTS_EMPTY_KEY
 from lerobot_curveflow.validation import check_finite
-
-logger = logging.getLogger(__name__)
 
 
 def _to_tensor(value: Any) -> torch.Tensor:
@@ -160,7 +157,6 @@ class CurveFlowNormalizerStep(ProcessorStep):
     def reset(self) -> None:
         """Forget the last finite live state (a new episode or rollout)."""
         self._last_state: torch.Tensor | None = None  # (B, [m,] S) the last live state, all finite
-        self._state_bad: torch.Tensor | None = None  # (B,) rows whose last live state was not finite
 
     # -- serialisation ----------------------------------------------------------------------------
     def get_config(self) -> dict[str, Any]:
@@ -208,7 +204,6 @@ class CurveFlowNormalizerStep(ProcessorStep):
         bad = ~torch.isfinite(rows).all(dim=1)
         if not bool(bad.any()):
             self._last_state = state.detach().clone()
-            self._state_bad = bad
             return state, bad
         last = self._last_state
         if last is None or last.shape != state.shape:
@@ -218,19 +213,9 @@ class CurveFlowNormalizerStep(ProcessorStep):
                 context="a live frame with no finite state of this shape before it since the processor's "
                 "reset(), so there is no pose to hold at; check the robot's (or the simulator's) state feedback",
             )
-        before = self._state_bad
-        started = bad & ~(before.to(bad.device) if before is not None else torch.zeros_like(bad))
-        if bool(started.any()):  # the policy logs the hold itself (with the cause)
-            logger.debug(
-                "curveflow: '%s' is not finite in live row(s) %s: each keeps its last finite state and the "
-                "policy holds until the state is finite again (--policy.max_empty_frames in a row stop it)",
-                OBS_STATE,
-                torch.nonzero(started).flatten().tolist(),
-            )
         fill = bad.reshape(-1, *([1] * (state.ndim - 1))) if state.ndim > 1 else bad.expand_as(state)
         state = torch.where(fill.to(state.device), last.to(state), state)
-        self._last_state = state.detach().clone()
-        self._state_bad = bad
+        self._last_state = state.detach().clone()  # the policy logs the hold, with its cause
         return state, bad
 
     def holds(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
